@@ -1,0 +1,1 @@
+"""The bundled configuration files, shipped as package data (``rqd.configs``)."""

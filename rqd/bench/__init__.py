@@ -1,0 +1,1 @@
+"""Benchmarks run by ``rqd bench``: they print figures, they never assert timings."""

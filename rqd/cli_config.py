@@ -1,0 +1,56 @@
+"""``rqd config check FILE``: validate a config, one problem a line with its dotted key path."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+from rqd.config import ConfigError, load_config
+
+
+def register(sub: Any) -> None:
+    """Add ``config`` to the CLI."""
+    p = sub.add_parser("config", help="inspect and validate configuration files")
+    csub = p.add_subparsers(dest="config_command", metavar="ACTION")
+    c = csub.add_parser("check", help="validate FILE; exit 0 if good, 1 if not")
+    c.add_argument("file", metavar="FILE")
+    c.add_argument("--json", action="store_true", help="print the problems as JSON")
+    c.set_defaults(func=check)
+    s = csub.add_parser("show", help="print the fully merged, validated config as JSON")
+    s.add_argument("file", metavar="FILE")
+    s.set_defaults(func=show)
+    p.set_defaults(func=lambda a: (p.print_help(sys.stderr), 2)[1])
+
+
+def check(args: argparse.Namespace) -> int:
+    """Validate and report."""
+    try:
+        load_config(args.file)
+    except ConfigError as e:
+        if args.json:
+            print(json.dumps({"ok": False, "file": args.file,
+                              "problems": [{"path": p.path, "message": p.message} for p in e]}))
+        else:
+            print(f"{args.file}: {len(e.problems)} problem(s)", file=sys.stderr)
+            for p in e:
+                print(f"{args.file}: {p}")
+        return 1
+    if args.json:
+        print(json.dumps({"ok": True, "file": args.file, "problems": []}))
+    else:
+        print(f"{args.file}: ok")
+    return 0
+
+
+def show(args: argparse.Namespace) -> int:
+    """Print the merged config."""
+    try:
+        cfg = load_config(args.file)
+    except ConfigError as e:
+        for p in e:
+            print(f"{args.file}: {p}", file=sys.stderr)
+        return 1
+    print(cfg.model_dump_json(indent=2))
+    return 0

@@ -1,0 +1,80 @@
+"""Controller tuning: rolling MPC, yaw-rate loop, transition, flight setpoints."""
+
+from __future__ import annotations
+
+from pydantic import Field, model_validator
+
+from rqd.config.base import Model
+
+Vec4 = tuple[float, float, float, float]
+Vec2 = tuple[float, float]
+
+
+class Mpc(Model):
+    """Linearised unicycle MPC, Eqs. 10-16. State [p_x, p_y, v, yaw], input [a, w]."""
+
+    horizon: int = Field(20, ge=2, le=200, description="N, steps in the horizon [-]")
+    dt: float = Field(0.05, gt=0, le=1.0, description="Step of the horizon [s]")
+    q: Vec4 = Field((200.0, 200.0, 1.0, 5.0),
+                    description="Diagonal of Q on [p_x, p_y, v, yaw] [1/m^2, 1/m^2, s^2/m^2, 1/rad^2]")
+    r: Vec2 = Field((0.5, 0.5), description="Diagonal of R on [a, w] [s^4/m^2, s^2/rad^2]")
+    s: Vec4 = Field((400.0, 400.0, 2.0, 10.0), description="Diagonal of terminal weight S [-]")
+    accel_max: float = Field(1.0, gt=0, le=20, description="|a| bound [m/s^2]")
+    yaw_rate_max: float = Field(2.0, gt=0, le=20, description="|w| bound [rad/s]")
+    speed_max: float = Field(0.6, gt=0, le=10, description="|v| bound [m/s]")
+    max_iter: int = Field(200, ge=10, le=100000, description="OSQP iteration cap [-]")
+    eps_abs: float = Field(1e-4, gt=0, le=1, description="OSQP absolute tolerance [-]")
+    eps_rel: float = Field(1e-4, gt=0, le=1, description="OSQP relative tolerance [-]")
+    time_limit: float = Field(0.01, gt=0, le=1, description="OSQP wall-time limit per solve [s]")
+
+    @model_validator(mode="after")
+    def _weights(self) -> Mpc:
+        if any(w < 0 for w in (*self.q, *self.s)) or any(w <= 0 for w in self.r):
+            raise ValueError("q and s must be >= 0 and r > 0")
+        return self
+
+
+class YawLoop(Model):
+    """Yaw-rate loop: MPC yaw-rate demand -> yaw torque (Eq. 9)."""
+
+    kp: float = Field(0.15, ge=0, le=100, description="Rate error gain [N m/(rad/s)]")
+    ki: float = Field(0.3, ge=0, le=100, description="Rate integral gain [N m/rad]")
+    integral_limit: float = Field(0.1, ge=0, le=10, description="Integrator clamp [N m]")
+    resistance_estimate: float = Field(0.02, ge=0, le=10,
+                                       description="Coulomb turning resistance feed-forward [N m]")
+
+
+class Transition(Model):
+    """Computed-torque transition (Eqs. 6-8) between lying flat (0) and upright (pi/2)."""
+
+    duration: float = Field(2.0, gt=0.1, le=30, description="Reference profile duration [s]")
+    kp: float = Field(36.0, gt=0, le=1e4, description="k_p [1/s^2]")
+    kv: float = Field(12.0, gt=0, le=1e3, description="k_v [1/s]")
+    done_angle: float = Field(0.03, gt=0, le=0.5, description="Completion band on theta [rad]")
+    done_rate: float = Field(0.1, gt=0, le=5, description="Completion band on theta rate [rad/s]")
+    done_time: float = Field(0.3, ge=0, le=10, description="Time inside the band to finish [s]")
+    timeout: float = Field(6.0, gt=0, le=120, description="Abort after this long [s]")
+    overshoot_limit: float = Field(0.0524, gt=0, le=0.5,
+                                   description="Overshoot past the target that aborts (3 deg) [rad]")
+    friction_margin: float = Field(0.7, gt=0, le=1,
+                                   description="Fraction of the friction cone the controller "
+                                               "may use [-]")
+    touchdown_rate_max: float = Field(0.5, gt=0, le=10,
+                                      description="Allowed theta rate on reaching flat [rad/s]")
+
+
+class Flight(Model):
+    """Flying: setpoints to the flight controller."""
+
+    takeoff_altitude: float = Field(1.0, gt=0.1, le=100, description="Default take-off [m]")
+    speed_max: float = Field(1.0, gt=0, le=20, description="Horizontal speed cap [m/s]")
+    landed_altitude: float = Field(0.05, gt=0, le=1, description="On-ground threshold [m]")
+
+
+class Controllers(Model):
+    """All controllers."""
+
+    mpc: Mpc = Mpc()
+    yaw: YawLoop = YawLoop()
+    transition: Transition = Transition()
+    flight: Flight = Flight()
