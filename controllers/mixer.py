@@ -41,12 +41,14 @@ def mixer_matrix(vehicle: Vehicle) -> F64:
 
 def mix(vehicle: Vehicle, thrusts: ArrayLike) -> F64:
     """[U1, tau_x, tau_y, tau_z] from four forward thrusts [N]."""
-    return mixer_matrix(vehicle) @ np.asarray(thrusts, dtype=float)
+    out: F64 = mixer_matrix(vehicle) @ np.asarray(thrusts, dtype=float)
+    return out
 
 
 def unmix(vehicle: Vehicle, wrench: ArrayLike) -> F64:
     """Four thrusts [N] that produce [U1, tau_x, tau_y, tau_z] (inverse of Eq. 4)."""
-    return np.linalg.solve(mixer_matrix(vehicle), np.asarray(wrench, dtype=float))
+    out: F64 = np.linalg.solve(mixer_matrix(vehicle), np.asarray(wrench, dtype=float))
+    return out
 
 
 def rolling_wrench(vehicle: Vehicle, thrusts: ArrayLike) -> F64:

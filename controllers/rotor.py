@@ -20,13 +20,15 @@ F64 = NDArray[np.float64]
 def thrust(rotor: Rotor, omega: ArrayLike) -> F64:
     """Signed thrust [N] from signed rotor speed [rad/s] (Eq. 1)."""
     w = np.asarray(omega, dtype=float)
-    return np.where(w >= 0, rotor.k_f * w * w, -rotor.k_f_rev * w * w)
+    out: F64 = np.where(w >= 0, rotor.k_f * w * w, -rotor.k_f_rev * w * w)
+    return out
 
 
 def drag_torque(rotor: Rotor, omega: ArrayLike) -> F64:
     """Signed drag torque magnitude [N m], sign of the speed: k_m w |w| (Eq. 1)."""
     w = np.asarray(omega, dtype=float)
-    return rotor.k_m * w * np.abs(w)
+    out: F64 = rotor.k_m * w * np.abs(w)
+    return out
 
 
 @dataclass(frozen=True)

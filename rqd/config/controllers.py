@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import Field, model_validator
 
 from rqd.config.base import Model
@@ -16,7 +18,9 @@ class Mpc(Model):
     horizon: int = Field(20, ge=2, le=200, description="N, steps in the horizon [-]")
     dt: float = Field(0.05, gt=0, le=1.0, description="Step of the horizon [s]")
     q: Vec4 = Field((200.0, 200.0, 1.0, 5.0),
-                    description="Diagonal of Q on [p_x, p_y, v, yaw] [1/m^2, 1/m^2, s^2/m^2, 1/rad^2]")
+                    description="Diagonal of Q on the tracking error [along-track, cross-track, "
+                                "v, yaw] (path frame; equal to [p_x, p_y, v, yaw] when the two "
+                                "position weights are equal) [1/m^2, 1/m^2, s^2/m^2, 1/rad^2]")
     r: Vec2 = Field((0.5, 0.5), description="Diagonal of R on [a, w] [s^4/m^2, s^2/rad^2]")
     s: Vec4 = Field((400.0, 400.0, 2.0, 10.0), description="Diagonal of terminal weight S [-]")
     accel_max: float = Field(1.0, gt=0, le=20, description="|a| bound [m/s^2]")
@@ -26,12 +30,38 @@ class Mpc(Model):
     eps_abs: float = Field(1e-4, gt=0, le=1, description="OSQP absolute tolerance [-]")
     eps_rel: float = Field(1e-4, gt=0, le=1, description="OSQP relative tolerance [-]")
     time_limit: float = Field(0.01, gt=0, le=1, description="OSQP wall-time limit per solve [s]")
+    formulation: Literal["path", "world"] = Field(
+        "path", description="Error dynamics in the path frame (constant constraint matrix on "
+                            "lines and arcs) or the world frame linearised about the reference")
+    corridor_weight: float = Field(1e4, gt=0, le=1e9,
+                                   description="Penalty on corridor violation (soft constraint, "
+                                               "quadratic and linear) [1/m^2, 1/m]")
 
     @model_validator(mode="after")
     def _weights(self) -> Mpc:
         if any(w < 0 for w in (*self.q, *self.s)) or any(w <= 0 for w in self.r):
             raise ValueError("q and s must be >= 0 and r > 0")
         return self
+
+
+class Paths(Model):
+    """Reference generation for rolling paths: speed profile and corner rounding."""
+
+    accel: float = Field(0.3, gt=0, le=20, description="Speed-profile acceleration [m/s^2]")
+    decel: float = Field(0.3, gt=0, le=20, description="Speed-profile deceleration [m/s^2]")
+    corner_radius: float = Field(0.15, gt=0, le=10,
+                                 description="Fillet radius at waypoint corners [m]")
+    yaw_rate_fraction: float = Field(0.8, gt=0, le=1,
+                                     description="Share of the MPC yaw-rate bound a path's "
+                                                 "curvature may use at its speed [-]")
+    max_turn: float = Field(2.6, gt=0, le=3.1,
+                            description="Sharpest turn allowed at a waypoint [rad]")
+
+
+class Corridor(Model):
+    """Corridor (gap) constraints for the rolling MPC (experiment 4)."""
+
+    margin: float = Field(0.005, ge=0, le=1, description="Clearance kept to the walls [m]")
 
 
 class YawLoop(Model):
@@ -75,6 +105,8 @@ class Controllers(Model):
     """All controllers."""
 
     mpc: Mpc = Mpc()
+    paths: Paths = Paths()
+    corridor: Corridor = Corridor()
     yaw: YawLoop = YawLoop()
     transition: Transition = Transition()
     flight: Flight = Flight()

@@ -1,0 +1,45 @@
+# rqd: each target sets up what it needs. `make sim` runs the hybrid mission on fake hardware;
+# `make test` runs the whole test suite. PYTHON must be a Python >= 3.11.
+PYTHON ?= python3.11
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.rqd-installed
+
+.PHONY: all venv sim test lint bench wheel-check clean
+
+all: test
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -c 'import sys; sys.exit(sys.version_info < (3, 11))' || \
+	  { echo "rqd needs Python >= 3.11 (PYTHON=$(PYTHON))"; exit 1; }
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e '.[dev,plots]'
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+sim: $(STAMP)
+	$(BIN)/rqd sim $(ARGS)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest $(ARGS)
+
+lint: $(STAMP)
+	$(BIN)/ruff check rqd drivers controllers tests
+	$(BIN)/mypy rqd drivers controllers
+
+bench: $(STAMP)
+	$(BIN)/rqd bench $(ARGS)
+
+# Build a wheel and import it in a fresh venv (no editable paths involved).
+wheel-check: $(STAMP)
+	rm -rf build/wheel-check && mkdir -p build/wheel-check
+	$(BIN)/python -m pip wheel -q --no-deps -w build/wheel-check .
+	$(PYTHON) -m venv build/wheel-check/venv
+	build/wheel-check/venv/bin/python -m pip install -q build/wheel-check/rqd-*.whl
+	cd build/wheel-check && venv/bin/python -c "import rqd.drivers, rqd.controllers, rqd.config; print('wheel imports ok:', rqd.drivers.__file__)"
+	cd build/wheel-check && venv/bin/rqd config check venv/lib/python*/site-packages/rqd/configs/sim.toml
+
+clean:
+	rm -rf $(VENV) build dist *.egg-info .mypy_cache .ruff_cache .pytest_cache
