@@ -13,10 +13,12 @@ from collections.abc import Sequence
 
 from rqd import __version__
 
-# sub-command name -> module that registers it
+# sub-command name -> module that registers it (a module may register several)
 COMMANDS: dict[str, str] = {
     "config": "rqd.cli_config",
     "sim": "rqd.cli_sim",
+    "cmd": "rqd.cli_remote",
+    "watch": "rqd.cli_remote",
 }
 
 
@@ -31,7 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="rqd", description="The Roller-Quadrotor's flight stack.")
     p.add_argument("--version", action="version", version=f"rqd {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    for module in COMMANDS.values():
+    for module in dict.fromkeys(COMMANDS.values()):
         importlib.import_module(module).register(sub)
     return p
 

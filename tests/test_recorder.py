@@ -1,0 +1,96 @@
+"""The MCAP flight log: readable by the mcap library, Foxglove pose schema, and at most about
+one chunk lost when the writing process is killed."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from mcap.reader import make_reader
+
+from rqd.recorder import CHANNELS, Recorder, pose_message, read_log
+
+
+def test_round_trip(tmp_path: Path) -> None:
+    p = tmp_path / "log.mcap"
+    r = Recorder(p, chunk_seconds=0.1)
+    r.start()
+    for i in range(200):
+        t = i * 0.01
+        r.write("/state", t, {"t": t, "mode": "rolling"})
+        r.write("/pose", t, pose_message(t, [i * 0.01, 0, 0.18], [1, 0, 0, 0]))
+    r.write("/event", 2.0, {"t": 2.0, "level": "info", "kind": "mode", "message": "x"})
+    r.close()
+    assert r.stats.written == 401 and r.stats.dropped == 0
+    with open(p, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        topics = {c.topic for c in summary.channels.values()}
+        assert topics == set(CHANNELS)
+        schemas = {s.name: s.encoding for s in summary.schemas.values()}
+        assert schemas["foxglove.PoseInFrame"] == "jsonschema"
+        msgs = list(reader.iter_messages(topics=["/pose"]))
+    assert len(msgs) == 200
+    poses = list(m for m in read_log(p) if m.topic == "/pose")
+    assert poses[-1].data["pose"]["position"]["x"] == 1.99
+    assert poses[-1].data["pose"]["orientation"]["w"] == 1.0
+
+
+def test_unknown_topic_refused(tmp_path: Path) -> None:
+    r = Recorder(tmp_path / "x.mcap")
+    try:
+        r.write("/nope", 0.0, {})
+    except ValueError as e:
+        assert "/nope" in str(e)
+    else:
+        raise AssertionError("unknown topic accepted")
+
+
+def test_unencodable_message_counted_not_fatal(tmp_path: Path) -> None:
+    p = tmp_path / "log.mcap"
+    r = Recorder(p)
+    r.start()
+    r.write("/state", 0.0, {"x": float("nan")})  # json allows NaN; fine
+    r.write("/state", 0.1, {"bad": {1, 2}})  # a set: encoded via str()
+    r.write("/state", 0.2, {"ok": 1})
+    r.close()
+    assert [m.data for m in read_log(p)][-1] == {"ok": 1}
+
+
+CHILD = """
+import sys, time
+from pathlib import Path
+from rqd.recorder import Recorder
+r = Recorder(Path(sys.argv[1]), chunk_seconds=0.25)
+r.start()
+t0 = time.monotonic()
+print("started", flush=True)
+while True:
+    t = time.monotonic() - t0
+    r.write("/state", t, {"t": t})
+    time.sleep(0.005)
+"""
+
+
+def test_sigkill_loses_at_most_about_a_second(tmp_path: Path) -> None:
+    p = tmp_path / "killed.mcap"
+    proc = subprocess.Popen([sys.executable, "-c", CHILD, str(p)], stdout=subprocess.PIPE,
+                            text=True)
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().strip() == "started"
+        t_start = time.monotonic()
+        time.sleep(2.0)
+        os.kill(proc.pid, signal.SIGKILL)
+        lived = time.monotonic() - t_start
+    finally:
+        proc.kill()
+        proc.wait(10)
+    msgs = list(read_log(p))
+    assert msgs, "nothing readable after the kill"
+    last_t = msgs[-1].data["t"]
+    assert last_t > lived - 1.0, (last_t, lived)
