@@ -20,8 +20,7 @@ from typing import Any
 import zenoh
 
 from rqd.config.zenoh import Zenoh
-from rqd.zenoh_session import (alive_key, build_config, cmd_key, event_key, mocap_key,
-                               state_key)
+from rqd.zenoh_session import alive_key, build_config, cmd_key, event_key, mocap_key, state_key
 
 log = logging.getLogger(__name__)
 

@@ -19,6 +19,7 @@ COMMANDS: dict[str, str] = {
     "sim": "rqd.cli_sim",
     "cmd": "rqd.cli_remote",
     "watch": "rqd.cli_remote",
+    "bench": "rqd.cli_bench",
 }
 
 

@@ -5,6 +5,7 @@ Used by ``rqd cmd`` and ``rqd watch``, by the tests, and by anyone scripting a v
 
 from __future__ import annotations
 
+import contextlib
 import json
 import threading
 from collections.abc import Callable
@@ -43,10 +44,8 @@ class Client:
     def close(self) -> None:
         """Undeclare and close."""
         for s in self._subs:
-            try:
+            with contextlib.suppress(Exception):
                 s.undeclare()
-            except Exception:
-                pass
         self._subs.clear()
         self.session.close()
 
@@ -64,8 +63,8 @@ class Client:
                     return {"ok": False, "error": {"code": "bad_reply",
                                                    "message": f"reply is not JSON: {e}"}}
                 return body
-            return {"ok": False, "error": {"code": "zenoh_error",
-                                           "message": r.err.payload.to_string()}}
+            err = r.err.payload.to_string() if r.err is not None else "empty reply"
+            return {"ok": False, "error": {"code": "zenoh_error", "message": err}}
         return {"ok": False, "error": {"code": "no_reply",
                                        "message": f"no vehicle {vid!r} answered within "
                                                   f"{timeout:g} s"}}
@@ -94,10 +93,8 @@ class Client:
 
     def _subscribe(self, k: str, cb: Callable[[dict[str, Any]], None]) -> None:
         def handler(sample: Any) -> None:
-            try:
+            with contextlib.suppress(ValueError):
                 cb(json.loads(sample.payload.to_bytes()))
-            except ValueError:
-                pass
 
         self._subs.append(self.session.declare_subscriber(k, handler))
 
