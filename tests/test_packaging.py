@@ -39,9 +39,10 @@ def test_no_generic_top_level_names() -> None:
 @pytest.mark.slow
 def test_wheel_installs_and_imports(tmp_path: Path) -> None:
     out = tmp_path / "dist"
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation",
-                    "-q", "-w", str(out), str(ROOT)], check=True, timeout=300,
-                   capture_output=True)
+    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation",
+                        "-q", "-w", str(out), str(ROOT)], timeout=300, capture_output=True,
+                       text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
     (whl,) = out.glob("rqd-*.whl")
     names = zipfile.ZipFile(whl).namelist()
     for must in ("rqd/drivers/__init__.py", "rqd/controllers/__init__.py",
