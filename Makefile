@@ -25,9 +25,16 @@ sim: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest $(ARGS)
 
+# mypy does not understand setuptools' package-dir mapping, so it checks a tree of links laid
+# out as the installed package is (rqd/drivers -> drivers, rqd/controllers -> controllers).
+TYPECHECK := build/typecheck
 lint: $(STAMP)
 	$(BIN)/ruff check rqd drivers controllers tests
-	$(BIN)/mypy rqd drivers controllers
+	rm -rf $(TYPECHECK) && mkdir -p $(TYPECHECK)/rqd
+	for f in rqd/*; do ln -s "$$PWD/$$f" $(TYPECHECK)/rqd/; done
+	ln -s "$$PWD/drivers" $(TYPECHECK)/rqd/drivers
+	ln -s "$$PWD/controllers" $(TYPECHECK)/rqd/controllers
+	cd $(TYPECHECK) && $(CURDIR)/$(BIN)/mypy --config-file $(CURDIR)/pyproject.toml -p rqd
 
 bench: $(STAMP)
 	$(BIN)/rqd bench $(ARGS)

@@ -40,9 +40,10 @@ class MavResponder:
     """ArduCopter-ish autopilot on 127.0.0.1:<port> (it binds; clients use udpout://)."""
 
     def __init__(self, *, heartbeat_period: float = 0.2, never_ack: set[int] | None = None,
-                 actuator_result: int = 0) -> None:
+                 actuator_result: int = 0, port: int = 0) -> None:
         self.conn: Any = mavutil.mavlink_connection(
-            "udpin:127.0.0.1:0", source_system=1, source_component=1, dialect="ardupilotmega")
+            f"udpin:127.0.0.1:{port}", source_system=1, source_component=1,
+            dialect="ardupilotmega")
         self.port: int = self.conn.port.getsockname()[1]
         self.url = f"udpout://127.0.0.1:{self.port}"
         self.state = ResponderState()

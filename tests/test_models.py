@@ -158,7 +158,8 @@ def test_pendulum_equilibria(vehicle: Vehicle) -> None:
     assert pendulum.angular_acceleration(vehicle, 0.7, tau) == pytest.approx(0.0)
     f14 = pendulum.thrust_for_torque(vehicle, tau)
     assert pendulum.lift_torque(vehicle, f14 / 2, f14 / 2) == pytest.approx(tau)
-    assert pendulum.pivot_inertia(vehicle) == pytest.approx(1.5 * 0.18**2)
+    assert pendulum.pivot_inertia(vehicle) == pytest.approx(
+        vehicle.inertia.body_about_cg + 1.5 * 0.18**2)
 
 
 @settings(max_examples=50)

@@ -26,14 +26,16 @@ class Mpc(Model):
     accel_max: float = Field(1.0, gt=0, le=20, description="|a| bound [m/s^2]")
     yaw_rate_max: float = Field(2.0, gt=0, le=20, description="|w| bound [rad/s]")
     speed_max: float = Field(0.6, gt=0, le=10, description="|v| bound [m/s]")
-    max_iter: int = Field(200, ge=10, le=100000, description="OSQP iteration cap [-]")
-    eps_abs: float = Field(1e-4, gt=0, le=1, description="OSQP absolute tolerance [-]")
-    eps_rel: float = Field(1e-4, gt=0, le=1, description="OSQP relative tolerance [-]")
+    max_iter: int = Field(400, ge=10, le=100000, description="OSQP iteration cap [-]")
+    eps_abs: float = Field(1e-3, gt=0, le=1, description="OSQP absolute tolerance [-]")
+    eps_rel: float = Field(1e-3, gt=0, le=1, description="OSQP relative tolerance [-]")
     time_limit: float = Field(0.01, gt=0, le=1, description="OSQP wall-time limit per solve [s]")
+    polish: bool = Field(True, description="OSQP solution polishing (active-set refinement: "
+                                           "solutions accurate to ~1e-6 for ~25 % more time)")
     formulation: Literal["path", "world"] = Field(
         "path", description="Error dynamics in the path frame (constant constraint matrix on "
                             "lines and arcs) or the world frame linearised about the reference")
-    corridor_weight: float = Field(1e4, gt=0, le=1e9,
+    corridor_weight: float = Field(1e3, gt=0, le=1e9,
                                    description="Penalty on corridor violation (soft constraint, "
                                                "quadratic and linear) [1/m^2, 1/m]")
 
@@ -62,6 +64,9 @@ class Corridor(Model):
     """Corridor (gap) constraints for the rolling MPC (experiment 4)."""
 
     margin: float = Field(0.005, ge=0, le=1, description="Clearance kept to the walls [m]")
+    lead_in: float = Field(0.4, ge=0, le=10,
+                           description="Distance before the entry over which the reference is "
+                                       "moved into the corridor [m]")
 
 
 class YawLoop(Model):
@@ -72,6 +77,12 @@ class YawLoop(Model):
     integral_limit: float = Field(0.1, ge=0, le=10, description="Integrator clamp [N m]")
     resistance_estimate: float = Field(0.02, ge=0, le=10,
                                        description="Coulomb turning resistance feed-forward [N m]")
+    damping_estimate: float = Field(0.01, ge=0, le=10,
+                                    description="Viscous turning resistance feed-forward "
+                                                "[N m/(rad/s)]")
+    resistance_smoothing: float = Field(0.05, gt=0, le=10,
+                                        description="Yaw rate over which the Coulomb "
+                                                    "feed-forward changes sign [rad/s]")
 
 
 class Transition(Model):
@@ -91,6 +102,14 @@ class Transition(Model):
                                                "may use [-]")
     touchdown_rate_max: float = Field(0.5, gt=0, le=10,
                                       description="Allowed theta rate on reaching flat [rad/s]")
+    normal_force_min: float = Field(0.1, ge=0, le=1,
+                                    description="Smallest floor normal force the controller "
+                                                "keeps, as a fraction of m g [-]")
+    abort_error: float = Field(0.3, gt=0, le=1.6,
+                               description="Tracking error on theta that aborts [rad]")
+    abort_saturated_time: float = Field(0.4, gt=0, le=10,
+                                        description="Thrust saturated this long with a growing "
+                                                    "error aborts [s]")
 
 
 class Flight(Model):

@@ -20,9 +20,18 @@ class FlightControllerLink(Model):
                      description="MAVSDK connection URL: udpin://HOST:PORT, udpout://HOST:PORT, "
                                  "tcpout://HOST:PORT or serial:///dev/ttyTHS0:921600")
     system_id: int = Field(245, ge=1, le=255, description="rqd's own MAVLink system id")
-    timeout: float = Field(1.5, gt=0, le=60, description="Heartbeat loss declares link lost [s]")
+    timeout: float = Field(1.5, gt=0, le=60,
+                           description="Nothing from the FC (heartbeat or telemetry) this long "
+                                       "declares the link lost [s]")
     command_timeout: float = Field(2.5, gt=0, le=30, description="Deadline on a command [s]")
     setpoint_rate: float = Field(20.0, gt=0, le=200, description="Setpoint stream rate [Hz]")
+    component_id: int = Field(191, ge=1, le=255,
+                              description="rqd's own MAVLink component id (191: onboard computer)")
+    target_system: int = Field(1, ge=1, le=255, description="The FC's MAVLink system id")
+    target_component: int = Field(1, ge=1, le=255, description="The FC's MAVLink component id")
+    connect_timeout: float = Field(5.0, gt=0, le=60,
+                                   description="Deadline on opening the link and discovering "
+                                               "the FC [s]")
 
     @field_validator("url")
     @classmethod
@@ -58,6 +67,9 @@ class RotorLink(Model):
     actuator_timeout: float = Field(0.25, gt=0, le=5,
                                     description="Rotors stop this long after the last command [s]")
     rate: float = Field(50.0, gt=0, le=500, description="Command rate [Hz]")
+    ack_timeout: float = Field(0.5, gt=0, le=10,
+                               description="No accepted COMMAND_ACK for MAV_CMD_DO_SET_ACTUATOR "
+                                           "this long while sending: rotor link lost [s]")
 
 
 class Links(Model):

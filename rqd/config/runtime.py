@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from rqd.config.base import Model
 
@@ -34,6 +34,38 @@ class Failsafe(Model):
     stall_speed: float = Field(0.02, gt=0, le=10, description="Speed below which counts as stopped [m/s]")
     hold_then_land: float = Field(5.0, gt=0, le=600,
                                   description="Flying hold before landing on link loss [s]")
+    stall_demand: float = Field(0.7, gt=0, le=1,
+                                description="Wheel torque demand, as a fraction of the servo's "
+                                            "limit, that counts as pushing hard (stall check) [-]")
+    stall_yaw_rate: float = Field(0.1, gt=0, le=10,
+                                  description="Yaw rate above which the vehicle counts as moving "
+                                              "(stall check) [rad/s]")
+    battery_low_remaining: float = Field(0.25, ge=0, le=1,
+                                         description="Remaining charge below this is low [-]")
+    battery_critical_remaining: float = Field(0.1, ge=0, le=1,
+                                              description="Remaining charge below this is "
+                                                          "critical [-]")
+    battery_delay: float = Field(2.0, ge=0, le=60,
+                                 description="A battery condition must last this long (rides "
+                                             "through voltage sag) [s]")
+    flat_tolerance: float = Field(0.15, gt=0, le=0.8,
+                                  description="|theta| within this is lying flat [rad]")
+    upright_tolerance: float = Field(0.15, gt=0, le=0.8,
+                                     description="|theta - pi/2| within this is upright [rad]")
+    settle_timeout: float = Field(3.0, gt=0, le=60,
+                                  description="A transition's settle phase must finish within "
+                                              "this [s]")
+    mpc_failures: int = Field(10, ge=1, le=10000,
+                              description="Consecutive failed MPC solves that stop rolling [-]")
+    altitude_tolerance: float = Field(0.1, gt=0, le=10,
+                                      description="Take-off is done within this of the target "
+                                                  "altitude [m]")
+
+    @model_validator(mode="after")
+    def _battery(self) -> Failsafe:
+        if self.battery_critical_remaining >= self.battery_low_remaining > 0:
+            raise ValueError("battery_critical_remaining must be below battery_low_remaining")
+        return self
 
 
 class Logging(Model):
@@ -57,6 +89,17 @@ class Sensors(Model):
     gyro_noise: float = Field(0.005, ge=0, le=1, description="1-sigma [rad/s]")
     attitude_noise: float = Field(0.002, ge=0, le=1, description="1-sigma [rad]")
     wheel_speed_noise: float = Field(0.01, ge=0, le=10, description="1-sigma [rad/s]")
+    imu_latency: float = Field(0.002, ge=0, le=1, description="IMU delay [s]")
+    accel_noise: float = Field(0.05, ge=0, le=10, description="Accelerometer 1-sigma [m/s^2]")
+    wheel_speed_rate: float = Field(200.0, gt=0, le=10000, description="Wheel speed rate [Hz]")
+    wheel_speed_latency: float = Field(0.002, ge=0, le=1, description="Wheel speed delay [s]")
+    esc_rate: float = Field(50.0, gt=0, le=10000, description="ESC RPM telemetry rate [Hz]")
+    esc_rpm_noise: float = Field(20.0, ge=0, le=10000, description="ESC RPM 1-sigma [rpm]")
+    esc_latency: float = Field(0.01, ge=0, le=1, description="ESC telemetry delay [s]")
+    battery_rate: float = Field(10.0, gt=0, le=1000, description="Battery monitor rate [Hz]")
+    voltage_noise: float = Field(0.02, ge=0, le=10, description="Voltage 1-sigma [V]")
+    current_noise: float = Field(0.1, ge=0, le=100, description="Current 1-sigma [A]")
+    battery_latency: float = Field(0.0, ge=0, le=1, description="Battery monitor delay [s]")
 
 
 class Fakes(Model):
@@ -70,3 +113,13 @@ class Fakes(Model):
     seed: int = Field(1, ge=0, description="Noise seed")
     dataflash_log: Path | None = Field(None, description="Where the fake FC writes its .bin log")
     sensors: Sensors = Sensors()
+    fc_params: dict[Annotated[str, Field(pattern=r"^[A-Z][A-Z0-9_]{0,15}$")], float] = Field(
+        default_factory=dict,
+        description="Fake FC parameter overrides by ArduPilot name, e.g. FS_GCS_ENABLE = 5 "
+                    "(names and defaults: rqd.drivers.fake.fc.PARAMS)")
+    home_lat: float = Field(47.397742, ge=-90, le=90,
+                            description="Fake FC home latitude (fixed, no GPS) [deg]")
+    home_lon: float = Field(8.545594, ge=-180, le=180,
+                            description="Fake FC home longitude [deg]")
+    home_alt: float = Field(488.0, ge=-500, le=9000,
+                            description="Fake FC home altitude above mean sea level [m]")

@@ -119,6 +119,9 @@ class Wheel(Model):
                                                   "(Coulomb part) [N m]")
     turning_damping: float = Field(0.01, ge=0, le=10,
                                    description="Yaw resistance, viscous part [N m/(rad/s)]")
+    wheel_bearing_friction: float = Field(0.0, ge=0, le=10,
+                                          description="Wheel bearing friction torque "
+                                                      "(Coulomb, on the wheel) [N m]")
 
 
 class Battery(Model):
@@ -165,6 +168,9 @@ class Power(Model):
                                 description="Per-rotor electrical draw spinning at idle [W]")
     prop_diameter: float = Field(0.127, gt=0, le=1, description="Propeller diameter [m]")
     air_density: float = Field(1.225, gt=0, le=2, description="Air density [kg/m^3]")
+    rotor_idle_speed: float = Field(50.0, ge=0, le=1000,
+                                    description="Rotor speed below which a rotor counts as "
+                                                "stopped and draws no idle power [rad/s]")
 
 
 class Contact(Model):
@@ -173,6 +179,28 @@ class Contact(Model):
     friction: float = Field(0.8, gt=0, le=3, description="Rim/floor friction coefficient [-]")
     stiffness: float = Field(2.0e4, gt=0, le=1e7, description="Floor penalty stiffness [N/m]")
     damping: float = Field(150.0, ge=0, le=1e5, description="Floor penalty damping [N s/m]")
+    support_stiffness: float = Field(300.0, gt=0, le=1e6,
+                                     description="Horn-gimbal support holding the upright "
+                                                 "pose, angular stiffness [N m/rad]")
+    support_damping: float = Field(4.0, ge=0, le=1e4,
+                                   description="Horn-gimbal support, angular damping "
+                                               "[N m s/rad]")
+    support_engage_angle: float = Field(0.01, gt=0, le=0.5,
+                                        description="The gimbals touch down this close to "
+                                                    "upright [rad]")
+    stick_speed: float = Field(0.002, gt=0, le=1,
+                               description="Slip speed below which a sliding contact "
+                                           "sticks again [m/s]")
+    flat_touchdown_angle: float = Field(0.02, gt=0, le=1.0,
+                                        description="Touching down tilted less than this lands "
+                                                    "flat at once (no edge pivot) [rad]")
+    restitution: float = Field(0.0, ge=0, le=1,
+                               description="Coefficient of restitution against boxes [-]")
+    disturbance_force: float = Field(0.0, ge=0, le=100,
+                                     description="1-sigma random horizontal force on the "
+                                                 "rolling vehicle (floor irregularity) [N]")
+    disturbance_period: float = Field(0.05, gt=0, le=10,
+                                      description="How long each disturbance sample holds [s]")
 
 
 class Vehicle(Model):

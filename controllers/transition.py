@@ -1,0 +1,280 @@
+"""Computed-torque transition between lying flat (theta = 0) and upright (theta = pi/2).
+
+Eqs. 6-8 with the full pivot inertia I_p = I_c + m l^2 (:mod:`rqd.controllers.pendulum`):
+    tau = I_p tau' + m g l cos(theta),
+    tau' = theta_d'' + k_v (theta_d' - theta') + k_p (theta_d - theta),
+along a minimum-jerk (quintic) reference from the starting angle to the target over
+``controllers.transition.duration``. tau becomes F1 = F4 = tau / (2 H) (allocation).
+
+Limits (each reported in Status.saturated when it binds):
+- rotor thrust: the pair's torque range, reversed spin for negative torque ("thrust");
+- contact: with the pendulum's own acceleration, the floor force at the rim is
+  R_z = m (l th'' cos th - l th'^2 sin th) - F cos th + m g and
+  R_x = -m (l th'' sin th + l th'^2 cos th) + F sin th, both affine in the total thrust F.
+  F is kept where R_z >= normal_force_min m g (the pivot does not lift; this also bounds the
+  vertical thrust F cos th below m g) and |R_x| <= mu R_z with mu = contact.friction *
+  friction_margin (the pivot does not slide) ("contact");
+- overshoot: when the stopping angle theta + |theta'| 2 T_m + theta'^2 / (2 |a_brake|) under
+  the strongest braking the limits allow (T_m the rotor time constant) passes the target, the
+  controller brakes at once ("brake").
+Completion: |theta - target| <= done_angle and |theta'| <= done_rate for done_time. Abort on
+timeout, on overshoot past overshoot_limit, or when the tracking error exceeds abort_error
+(or the thrust stays saturated for abort_saturated_time while the error grows): a new
+reference then heads back to the side the transition started from (given max(timeout,
+2 duration) to get there, else "failed"). Lying down, the rate on
+reaching flat is checked against touchdown_rate_max.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from rqd.config.controllers import Transition as TransitionConfig
+from rqd.config.vehicle import Vehicle
+from rqd.controllers import allocation, pendulum
+from rqd.controllers.base import Status, all_finite
+
+F64 = NDArray[np.float64]
+Target = Literal["upright", "flat"]
+Phase = Literal["idle", "running", "done", "aborting", "aborted", "failed"]
+UPRIGHT = math.pi / 2
+FLAT = 0.0
+
+
+@dataclass(frozen=True)
+class TransitionCommand:
+    """Rotor thrusts [N] (F1..F4, negative = reversed), the pivot torque [N m] they make,
+    the reference angle/rate [rad, rad/s] and the controller's phase."""
+
+    thrusts: F64
+    torque: float
+    theta_ref: float
+    rate_ref: float
+    phase: Phase
+
+
+def min_jerk(theta0: float, theta1: float, duration: float,
+             tau: float) -> tuple[float, float, float]:
+    """Quintic (minimum-jerk) profile: (theta, rate, accel) at tau [s] into ``duration``."""
+    s = min(max(tau / duration, 0.0), 1.0)
+    d = theta1 - theta0
+    pos = theta0 + d * (10 * s**3 - 15 * s**4 + 6 * s**5)
+    if tau <= 0 or tau >= duration:
+        return pos, 0.0, 0.0
+    vel = d * (30 * s**2 - 60 * s**3 + 30 * s**4) / duration
+    acc = d * (60 * s - 180 * s**2 + 120 * s**3) / duration**2
+    return pos, vel, acc
+
+
+def contact_force(vehicle: Vehicle, theta: float, rate: float, thrust: float) -> tuple[float,
+                                                                                       float]:
+    """Floor reaction at the rim (R_x horizontal, R_z vertical) [N] for total thrust [N] of
+    rotors 1 and 4, with theta'' from Eq. 6."""
+    m, g, l_ = vehicle.mass, vehicle.gravity, vehicle.geometry.pivot_to_cg
+    acc = pendulum.angular_acceleration(vehicle, theta,
+                                        thrust * vehicle.geometry.pivot_to_thrust)
+    c, s = math.cos(theta), math.sin(theta)
+    rz = m * (l_ * acc * c - l_ * rate * rate * s) - thrust * c + m * g
+    rx = -m * (l_ * acc * s + l_ * rate * rate * c) + thrust * s
+    return rx, rz
+
+
+def contact_ok(vehicle: Vehicle, theta: float, rate: float, thrust: float,
+               mu: float, normal_min: float = 0.0) -> bool:
+    """True when the pivot holds: R_z >= normal_min and |R_x| <= mu R_z."""
+    rx, rz = contact_force(vehicle, theta, rate, thrust)
+    return rz >= normal_min - 1e-9 and abs(rx) <= mu * rz + 1e-9
+
+
+class TransitionController:
+    """Stand up or lie down: ``start(target, theta, rate, t)``, then ``compute((theta, rate),
+    target, t)`` each loop. A target different from the last one requested starts a new
+    transition from the measured state; repeating the same target after an abort does not
+    retry (``reset`` or a different target first)."""
+
+    def __init__(self, cfg: TransitionConfig, vehicle: Vehicle) -> None:
+        self.cfg = cfg
+        self.vehicle = vehicle
+        self.mu = vehicle.contact.friction * cfg.friction_margin
+        self.normal_min = cfg.normal_force_min * vehicle.weight
+        self.inertia = pendulum.pivot_inertia(vehicle)
+        self.tau_min, self.tau_max = allocation.transition_torque_range(vehicle)
+        self.reset(None)
+
+    # --- interface ------------------------------------------------------------------------
+    def reset(self, state: tuple[float, float] | None) -> None:
+        """Back to idle; the next compute with a target starts a transition."""
+        self.phase: Phase = "idle"
+        self.target: Target | None = None
+        self.origin: Target | None = None
+        self.requested: Target | None = None
+        self.reason = "idle"
+        self.max_overshoot = 0.0
+        self.touchdown_rate: float | None = None
+
+    def start(self, target: Target, theta: float, rate: float, t: float) -> None:
+        """Begin a transition to ``target`` from the measured angle [rad] at time t [s]."""
+        self.origin = "flat" if target == "upright" else "upright"
+        self.requested = target
+        self._begin(target, theta, t, "running")
+        self.max_overshoot = 0.0
+        self.touchdown_rate = None
+
+    def _begin(self, target: Target, theta: float, t: float, phase: Phase) -> None:
+        self.target = target
+        self.phase = phase
+        self.t0 = t
+        self.theta0 = min(max(theta, FLAT), UPRIGHT)
+        self.goal = UPRIGHT if target == "upright" else FLAT
+        self.in_band_since: float | None = None
+        self.sat_since: float | None = None
+        self.reason = "ok"
+
+    def _abort(self, why: str, theta: float, t: float) -> None:
+        back: Target = self.origin if self.origin is not None else "flat"
+        self._begin(back, theta, t, "aborting")
+        self.reason = f"aborted: {why}; returning {back}"
+
+    def compute(self, measurement: tuple[float, float], reference: Target | None,
+                t: float) -> tuple[TransitionCommand, Status]:
+        """One step: measurement (theta [rad], theta' [rad/s]) at time t [s]; never raises."""
+        try:
+            theta, rate = float(measurement[0]), float(measurement[1])
+        except (TypeError, ValueError, IndexError):
+            return self._safe("bad input: measurement is not (theta, rate)")
+        if not all_finite(theta, rate, t):
+            return self._safe("bad input: theta, rate or time not finite")
+        if reference is not None and reference != self.requested:
+            self.start(reference, theta, rate, t)
+        if self.phase == "idle" or self.target is None:
+            return self._safe("idle: no transition requested", ok=True)
+        return self._step(theta, rate, t)
+
+    def _safe(self, reason: str, ok: bool = False) -> tuple[TransitionCommand, Status]:
+        return (TransitionCommand(np.zeros(4), 0.0, 0.0, 0.0, self.phase),
+                Status(ok=ok, reason=reason))
+
+    # --- the step -------------------------------------------------------------------------
+    def _thrust_bounds(self, theta: float, rate: float) -> tuple[float, float, list[str]]:
+        """Interval of total thrust F (rotors 1 + 4) that keeps the contact, and rotor limits."""
+        h = self.vehicle.geometry.pivot_to_thrust
+        lo, hi = self.tau_min / h, self.tau_max / h
+        # R_x, R_z affine in F: evaluate at two points
+        rx0, rz0 = contact_force(self.vehicle, theta, rate, 0.0)
+        rx1, rz1 = contact_force(self.vehicle, theta, rate, 1.0)
+        drx, drz = rx1 - rx0, rz1 - rz0
+        clo, chi = -math.inf, math.inf
+        # each constraint c0 + c1 F >= 0
+        for c0, c1 in ((rz0 - self.normal_min, drz),
+                       (self.mu * rz0 - rx0, self.mu * drz - drx),
+                       (self.mu * rz0 + rx0, self.mu * drz + drx)):
+            if abs(c1) < 1e-12:
+                if c0 < 0:
+                    clo, chi = math.inf, -math.inf
+                continue
+            root = -c0 / c1
+            if c1 > 0:
+                clo = max(clo, root)
+            else:
+                chi = min(chi, root)
+        return max(lo, clo), min(hi, chi), [] if clo <= chi else ["contact"]
+
+    def _step(self, theta: float, rate: float, t: float) -> tuple[TransitionCommand, Status]:
+        c, v = self.cfg, self.vehicle
+        tau_t = t - self.t0
+        th_d, w_d, a_d = min_jerk(self.theta0, self.goal, c.duration, tau_t)
+        # overshoot bookkeeping
+        if self.target == "upright":
+            self.max_overshoot = max(self.max_overshoot, theta - UPRIGHT)
+        sat: list[str] = []
+        tau_prime = a_d + c.kv * (w_d - rate) + c.kp * (th_d - theta)
+        tau = self.inertia * tau_prime + pendulum.gravity_torque(v, theta)
+        h = v.geometry.pivot_to_thrust
+        f = tau / h
+        f_lo, f_hi, flags = self._thrust_bounds(theta, rate)
+        sat += flags
+        # overshoot prevention: strongest braking toward the goal
+        direction = 1.0 if self.goal > self.theta0 else -1.0
+        if direction * rate > 0:
+            f_brake = f_lo if direction > 0 else f_hi
+            acc_brake = pendulum.angular_acceleration(v, theta, f_brake * h)
+            if direction * acc_brake < 0:
+                # the rotors need about two time constants to reach the braking thrust
+                lag = 2.0 * v.rotor.time_constant
+                stop = theta + direction * (abs(rate) * lag
+                                            + rate * rate / (2 * abs(acc_brake)))
+                if direction * (stop - self.goal) > c.done_angle:
+                    f = f_brake
+                    sat.append("brake")
+        if f_lo > f_hi:  # contact cannot be kept: choose the side nearest the rotor limits
+            f_lo = f_hi = min(max(f, self.tau_min / h), self.tau_max / h)
+        if f < f_lo or f > f_hi:
+            f_c = min(max(f, f_lo), f_hi)
+            rotor_lo, rotor_hi = self.tau_min / h, self.tau_max / h
+            if f_c in (rotor_lo, rotor_hi) and f_c != f:
+                sat.append("thrust")
+            elif f_c != f:
+                sat.append("contact")
+            f = f_c
+        cmd_thr = allocation.transition_thrusts(v, f * h)
+        sat += [s for s in cmd_thr.saturated if s not in sat]
+        torque = float(cmd_thr.thrusts[0] + cmd_thr.thrusts[3]) * h
+        status_reason = self._supervise(theta, rate, t, th_d, "thrust" in sat)
+        cmd = TransitionCommand(thrusts=cmd_thr.thrusts, torque=torque, theta_ref=th_d,
+                                rate_ref=w_d, phase=self.phase)
+        ok = self.phase in ("running", "done")
+        return cmd, Status(ok=ok, reason=status_reason, saturated=tuple(dict.fromkeys(sat)))
+
+    def _supervise(self, theta: float, rate: float, t: float, th_d: float,
+                   thrust_sat: bool) -> str:
+        c = self.cfg
+        if self.phase in ("done", "aborted", "failed"):
+            return self.reason
+        # touchdown rate when arriving flat
+        if self.goal == FLAT and theta <= c.done_angle and self.touchdown_rate is None:
+            self.touchdown_rate = abs(rate)
+        in_band = abs(theta - self.goal) <= c.done_angle and abs(rate) <= c.done_rate
+        if in_band:
+            if self.in_band_since is None:
+                self.in_band_since = t
+            if t - self.in_band_since >= c.done_time:
+                if self.phase == "running":
+                    self.phase = "done"
+                    self.reason = "done"
+                    if (self.goal == FLAT and self.touchdown_rate is not None
+                            and self.touchdown_rate > c.touchdown_rate_max):
+                        self.reason = (f"done; touchdown rate {self.touchdown_rate:.2f} rad/s "
+                                       f"above {c.touchdown_rate_max} rad/s")
+                else:
+                    self.phase = "aborted"
+                return self.reason
+        else:
+            self.in_band_since = None
+        err = th_d - theta
+        if thrust_sat and abs(err) > c.done_angle:
+            if self.sat_since is None:
+                self.sat_since = t
+        else:
+            self.sat_since = None
+        if self.phase == "aborting":
+            limit = max(c.timeout, 2.0 * c.duration)
+            if t - self.t0 > limit:
+                self.phase = "failed"
+                self.reason = f"failed: abort did not reach {self.target} within {limit} s"
+            return self.reason
+        if self.goal == UPRIGHT and theta - UPRIGHT > c.overshoot_limit:
+            self._abort(f"overshoot {math.degrees(theta - UPRIGHT):.1f} deg past upright",
+                        theta, t)
+        elif t - self.t0 > c.timeout:
+            self._abort(f"timeout after {c.timeout} s", theta, t)
+        elif abs(err) > c.abort_error:
+            self._abort(f"tracking error {abs(err):.2f} rad above {c.abort_error} rad"
+                        + (" with thrust saturated" if thrust_sat else ""), theta, t)
+        elif (self.sat_since is not None and t - self.sat_since >= c.abort_saturated_time):
+            self._abort(f"thrust saturated for {t - self.sat_since:.2f} s", theta, t)
+        return self.reason

@@ -1,0 +1,300 @@
+"""Rotor calibration from an ArduPilot DataFlash log: Eq. 2 (DShot -> speed) and k_f.
+
+Pure: reads a ``.bin`` with pymavlink's DFReader, pairs each motor output (``RCOU.Cn`` PWM,
+converted to the DShot value ArduPilot sends) with the matching ``ESC`` RPM (mechanical
+rev/min -> rad/s), keeps samples where the output has been steady long enough for the rotor
+to follow, and fits p1..p3 with :func:`rqd.controllers.dshot.fit_dshot`. k_f comes from hover
+segments (``CTUN`` climb rate near zero, ``ATT`` near level, in the air): four rotors carry
+m g, so k_f = m g / (cos(roll) cos(pitch) sum w_i^2).
+
+ArduPilot's PWM -> DShot mapping (../shared/spec/protocols.md) lives here, the one place that
+decodes logs; the fake flight controller uses the same functions to produce them.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from rqd.config.vehicle import DShot, Vehicle
+from rqd.controllers.dshot import BAND_HIGH, BAND_LOW, DSHOT_MAX, DSHOT_MIN, fit_dshot, from_3d
+
+F64 = NDArray[np.float64]
+I64 = NDArray[np.int64]
+
+PWM_MIN = 1000  # normal outputs: at or below -> DShot 0 (stop)
+PWM_3D_STOP = 1500  # 3D outputs (SERVO_BLH_3DMASK): stop; above/below: the two bands
+RPM_TO_RAD_S = 2.0 * math.pi / 60.0
+DATAFLASH_MAGIC = bytes([0xA3, 0x95, 0x80])
+
+
+# --- ArduPilot PWM <-> DShot ---------------------------------------------------------------
+
+def dshot_from_pwm(pwm: ArrayLike, reversible: ArrayLike = False) -> I64:
+    """DShot value ArduPilot sends for a PWM output [us].
+
+    Normal outputs: 0 if pwm <= 1000 else min(2 (pwm - 1000), 1999) + 48. Outputs in
+    SERVO_BLH_3DMASK (``reversible``): 1500 stops; 1501..2000 run up the high band 1048..2047,
+    1499..1000 up the low band 48..1047 (the band-to-direction choice is the ESC's, see
+    ``DShot.forward_band``).
+    """
+    p = np.asarray(pwm, dtype=np.int64)
+    rev = np.broadcast_to(np.asarray(reversible, dtype=bool), p.shape)
+    normal = np.where(p <= PWM_MIN, 0, np.minimum(2 * (p - PWM_MIN), 1999) + DSHOT_MIN)
+    hi = np.minimum(BAND_HIGH[0] + 2 * (p - PWM_3D_STOP - 1), BAND_HIGH[1])
+    lo = np.minimum(BAND_LOW[0] + 2 * (PWM_3D_STOP - 1 - p), BAND_LOW[1])
+    three_d = np.where(p > PWM_3D_STOP, hi, np.where(p < PWM_3D_STOP, lo, 0))
+    return np.where(rev, three_d, normal).astype(np.int64)
+
+
+def pwm_from_dshot(value: ArrayLike, reversible: ArrayLike = False) -> I64:
+    """The PWM [us] whose DShot value (:func:`dshot_from_pwm`) is nearest ``value``, inside
+    the band ``value`` is in (one PWM step is two DShot steps)."""
+    d = np.asarray(value, dtype=np.int64)
+    rev = np.broadcast_to(np.asarray(reversible, dtype=bool), d.shape)
+    normal = np.where(d < DSHOT_MIN, PWM_MIN, PWM_MIN + (np.clip(d, DSHOT_MIN, DSHOT_MAX)
+                                                         - DSHOT_MIN + 1) // 2)
+    normal = np.where(d < DSHOT_MIN, PWM_MIN, np.maximum(normal, PWM_MIN + 1))
+    hi = np.minimum(PWM_3D_STOP + 1 + (np.clip(d, BAND_HIGH[0], BAND_HIGH[1])
+                                       - BAND_HIGH[0] + 1) // 2, 2000)
+    lo = np.maximum(PWM_3D_STOP - 1 - (np.clip(d, BAND_LOW[0], BAND_LOW[1])
+                                       - BAND_LOW[0] + 1) // 2, PWM_MIN)
+    three_d = np.where(d >= BAND_HIGH[0], hi, np.where(d >= DSHOT_MIN, lo, PWM_3D_STOP))
+    return np.where(rev, three_d, normal).astype(np.int64)
+
+
+def throttle_from_pwm(cfg: DShot, pwm: ArrayLike, reversible: ArrayLike) -> tuple[F64, NDArray[
+        np.bool_]]:
+    """Normal-mode throttle U (48..2047, 0 = stop) and reversed flag for logged PWM values."""
+    d = dshot_from_pwm(pwm, reversible)
+    rev = np.broadcast_to(np.asarray(reversible, dtype=bool), d.shape)
+    u3, r3 = from_3d(cfg, d)
+    u = np.where(rev, u3, d.astype(float))
+    return u, np.where(rev, r3, False)
+
+
+# --- the calibration ----------------------------------------------------------------------
+
+class CalibrationError(ValueError):
+    """A log that cannot be calibrated from, with the reason."""
+
+
+@dataclass(frozen=True)
+class RotorCalibration:
+    """Result of :func:`calibrate_rotors`."""
+
+    p1: float
+    p2: float
+    p3: float
+    residual_rms: float
+    """RMS speed residual of the Eq. 2 fit [rad/s]."""
+    r_squared: float
+    samples: int
+    """(DShot, speed) pairs used by the fit."""
+    samples_per_rotor: tuple[int, ...]
+    samples_total: int
+    """Pairs seen before the steadiness filter."""
+    reversed_samples: int
+    """Pairs in reversed spin (left out of the forward fit)."""
+    k_f: float | None
+    """Thrust coefficient from hover [N/(rad/s)^2], None without a hover segment."""
+    hover_samples: int
+    hover_seconds: float
+    k_f_note: str
+    throttle_range: tuple[float, float]
+    residuals: tuple[float, ...] = field(repr=False, default=())
+
+    def toml(self, vehicle: Vehicle | None = None) -> str:
+        """The config sections to paste into the vehicle file."""
+        band = vehicle.dshot.forward_band if vehicle is not None else "high"
+        lines = ["[vehicle.dshot]",
+                 f"p1 = {self.p1:.6e}                # calibrated, rad/s per DShot^2",
+                 f"p2 = {self.p2:.6f}                # calibrated, rad/s per DShot",
+                 f"p3 = {self.p3:.4f}                # calibrated, rad/s",
+                 f'forward_band = "{band}"']
+        if self.k_f is not None:
+            lines += ["", "[vehicle.rotor]",
+                      f"k_f = {self.k_f:.4e}            # calibrated from "
+                      f"{self.hover_seconds:.1f} s of hover, N/(rad/s)^2"]
+        return "\n".join(lines) + "\n"
+
+
+def _check_dataflash(path: Path) -> None:
+    try:
+        with open(path, "rb") as f:
+            head = f.read(3)
+    except FileNotFoundError:
+        raise CalibrationError(f"{path}: file not found") from None
+    except OSError as e:
+        raise CalibrationError(f"{path}: cannot read: {e}") from None
+    if head != DATAFLASH_MAGIC:
+        raise CalibrationError(f"{path}: not a DataFlash .bin log (it does not start with an "
+                               "FMT record, 0xA3 0x95 0x80)")
+
+
+def _load(path: Path) -> dict[str, list[dict[str, float]]]:
+    """Read the message types calibration needs, as lists of column dicts."""
+    import contextlib
+    import io
+
+    from pymavlink import DFReader
+
+    want = ["RCOU", "ESC", "ATT", "CTUN", "PARM", "MODE"]
+    out: dict[str, list[dict[str, float]]] = {k: [] for k in want}
+    # DFReader reports bad bytes on stderr; keep them out of the CLI's output
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(err):
+            log = DFReader.DFReader_binary(str(path), zero_time_base=True)
+            while True:
+                m = log.recv_match(type=want)
+                if m is None:
+                    break
+                out[m.get_type()].append(m.to_dict())
+    except Exception as e:  # DFReader raises assorted errors on damaged files
+        raise CalibrationError(f"{path}: unreadable DataFlash log ({type(e).__name__}: {e})"
+                               ) from None
+    return out
+
+
+def _steady(t: F64, values: F64, settle: float, tol: float) -> NDArray[np.bool_]:
+    """True where ``values`` stayed within ``tol`` of the current value for ``settle`` s."""
+    n = t.size
+    ok = np.zeros(n, dtype=bool)
+    bad = np.zeros(n, dtype=bool)
+    for k in range(1, n):
+        dt = t[k:] - t[:-k]
+        within = np.abs(values[k:] - values[:-k]) <= tol
+        bad[k:] |= (dt < settle) & ~within
+        reach = dt >= settle
+        ok[k:] |= reach & within
+        bad[k:] |= reach & ~within & ~ok[k:]
+        if dt.min() >= settle:
+            break
+    return ok & ~bad
+
+
+def calibrate_rotors(path: str | Path, vehicle: Vehicle, *, rotors: int = 4,
+                     settle: float = 0.15, pwm_tol: int = 0) -> RotorCalibration:
+    """Fit Eq. 2 and estimate k_f from a DataFlash log (see the module docstring).
+
+    ``settle`` [s]: how long a motor output must have been steady (within ``pwm_tol`` us)
+    before its ESC RPM counts. Raises CalibrationError naming what is missing or wrong.
+    """
+    p = Path(path)
+    _check_dataflash(p)
+    data = _load(p)
+    missing = [k for k in ("RCOU", "ESC") if not data[k]]
+    if missing:
+        raise CalibrationError(f"{p}: the log has no {' and no '.join(missing)} messages; "
+                               "calibration needs motor outputs (RCOU) and ESC telemetry "
+                               "(ESC) logged together")
+    params = {str(m["Name"]): float(m["Value"]) for m in data["PARM"]}
+    mask = int(params.get("SERVO_BLH_3DMASK", 0))
+    rc = data["RCOU"]
+    t_rc = np.array([m["TimeUS"] for m in rc], dtype=float) * 1e-6
+    order = np.argsort(t_rc, kind="stable")
+    t_rc = t_rc[order]
+    pwm = np.array([[m.get(f"C{i + 1}", 0) for i in range(rotors)] for m in rc],
+                   dtype=np.int64)[order]
+    us: list[F64] = []
+    ws: list[F64] = []
+    per_rotor: list[int] = []
+    total = 0
+    reversed_n = 0
+    lo_u, hi_u = math.inf, -math.inf
+    for i in range(rotors):
+        esc = [m for m in data["ESC"] if int(m.get("Instance", -1)) == i]
+        if not esc:
+            per_rotor.append(0)
+            continue
+        t_e = np.array([m["TimeUS"] for m in esc], dtype=float) * 1e-6
+        rpm = np.array([m["RPM"] for m in esc], dtype=float)
+        idx = np.searchsorted(t_rc, t_e, side="right") - 1
+        valid = idx >= 0
+        t_e, rpm, idx = t_e[valid], rpm[valid], idx[valid]
+        total += int(t_e.size)
+        steady_rc = _steady(t_rc, pwm[:, i].astype(float), settle, pwm_tol)
+        keep = steady_rc[idx]
+        u, rev = throttle_from_pwm(vehicle.dshot, pwm[idx, i], bool(mask >> i & 1))
+        reversed_n += int(np.sum(keep & rev & (u >= DSHOT_MIN)))
+        keep &= ~rev & (u >= DSHOT_MIN) & np.isfinite(rpm) & (rpm > 0)
+        per_rotor.append(int(keep.sum()))
+        if keep.any():
+            us.append(u[keep])
+            ws.append(rpm[keep] * RPM_TO_RAD_S)
+            lo_u = min(lo_u, float(u[keep].min()))
+            hi_u = max(hi_u, float(u[keep].max()))
+    if not us:
+        raise CalibrationError(f"{p}: no steady forward-spinning samples: every RCOU output "
+                               f"changed within {settle} s or the rotors never ran")
+    u_all = np.concatenate(us)
+    w_all = np.concatenate(ws)
+    try:
+        fit = fit_dshot(u_all, w_all)
+    except ValueError as e:
+        raise CalibrationError(f"{p}: {e}") from None
+    pred = fit.p1 * u_all**2 + fit.p2 * u_all + fit.p3
+    k_f, n_h, sec_h, note = _hover_k_f(data, vehicle, rotors)
+    return RotorCalibration(p1=fit.p1, p2=fit.p2, p3=fit.p3, residual_rms=fit.residual_rms,
+                            r_squared=fit.r_squared, samples=fit.samples,
+                            samples_per_rotor=tuple(per_rotor), samples_total=total,
+                            reversed_samples=reversed_n, k_f=k_f, hover_samples=n_h,
+                            hover_seconds=sec_h, k_f_note=note,
+                            throttle_range=(lo_u, hi_u),
+                            residuals=tuple(float(x) for x in (w_all - pred)))
+
+
+def _hover_k_f(data: dict[str, list[dict[str, float]]], vehicle: Vehicle,
+               rotors: int) -> tuple[float | None, int, float, str]:
+    ctun, att = data["CTUN"], data["ATT"]
+    if not ctun or not att:
+        return None, 0, 0.0, "no CTUN/ATT messages: k_f not estimated"
+    t_c = np.array([m["TimeUS"] for m in ctun], dtype=float) * 1e-6
+    alt = np.array([m["Alt"] for m in ctun], dtype=float)
+    crt = np.array([m["CRt"] for m in ctun], dtype=float)
+    t_a = np.array([m["TimeUS"] for m in att], dtype=float) * 1e-6
+    roll = np.radians([m["Roll"] for m in att])
+    pitch = np.radians([m["Pitch"] for m in att])
+    esc = data["ESC"]
+    t_e = np.array([m["TimeUS"] for m in esc], dtype=float) * 1e-6
+    inst = np.array([m["Instance"] for m in esc], dtype=int)
+    rpm = np.array([m["RPM"] for m in esc], dtype=float)
+    # one row per ESC time stamp with all rotors
+    times = np.unique(t_e)
+    w2 = np.zeros(times.size)
+    count = np.zeros(times.size, dtype=int)
+    pos = np.searchsorted(times, t_e)
+    for k in range(rotors):
+        sel = inst == k
+        w2[pos[sel]] += (rpm[sel] * RPM_TO_RAD_S) ** 2
+        count[pos[sel]] += 1
+    full = count == rotors
+    ic = np.clip(np.searchsorted(t_c, times, side="right") - 1, 0, t_c.size - 1)
+    ia = np.clip(np.searchsorted(t_a, times, side="right") - 1, 0, t_a.size - 1)
+    level = (np.abs(roll[ia]) < math.radians(5)) & (np.abs(pitch[ia]) < math.radians(5))
+    calm = (np.abs(crt[ic]) < 0.05) & (alt[ic] > 0.3)
+    ok = full & level & calm
+    # require 1 s of continuous hover
+    good = np.zeros_like(ok)
+    start = None
+    for i in range(ok.size + 1):
+        if i < ok.size and ok[i]:
+            if start is None:
+                start = i
+            continue
+        if start is not None and times[i - 1] - times[start] >= 1.0:
+            good[start:i] = True
+        start = None
+    n = int(good.sum())
+    if n == 0:
+        return None, 0, 0.0, "no hover segment (1 s level, climb rate < 0.05 m/s, above " \
+                             "0.3 m): k_f not estimated"
+    tilt = np.cos(roll[ia[good]]) * np.cos(pitch[ia[good]])
+    k_f = vehicle.weight / float(np.mean(w2[good] * tilt))
+    secs = float(np.sum(np.diff(times)[good[:-1]])) if times.size > 1 else 0.0
+    return k_f, n, secs, f"from {n} samples of hover, thrust = m g / 4 per rotor"

@@ -1,0 +1,263 @@
+"""drivers/ardupilot/rqd_rotors.lua run by Lua 5.3 (lupa) against a mock of ArduPilot's bindings.
+
+The mock records what the script does with ``mavlink``, ``SRV_Channels``, ``param``, ``gcs`` and
+``arming``; ``MAVLink/mavlink_msgs`` is replaced by a module whose decode returns the table the
+test queued (ArduPilot's own module does the byte decoding on the flight controller).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from lupa import lua53
+
+from rqd.config.vehicle import DShot
+from rqd.drivers.rotors import pwm_from_actuator
+
+SCRIPT = Path(__file__).resolve().parent.parent / "drivers" / "ardupilot" / "rqd_rotors.lua"
+
+MOCK = r"""
+mock = { rx = {}, tx = {}, pwm = {}, texts = {}, armed = true, params = {},
+         channels = { [33] = 0, [34] = 1, [35] = 2, [36] = 3 },
+         registered = {}, blocked = {}, init = nil, prefix = nil }
+package.preload["MAVLink/mavlink_msgs"] = function()
+  local M = {}
+  local ids = { COMMAND_LONG = 76, COMMAND_ACK = 77 }
+  function M.get_msgid(name) return ids[name] end
+  function M.decode(msg, map)
+    if msg.corrupt then error("corrupt message") end
+    if map[msg.msgid] == nil then return nil end
+    return msg
+  end
+  function M.encode(name, t) return ids[name], t end
+  return M
+end
+mavlink = {}
+function mavlink:init(n, depth) mock.init = { n, depth } return true end
+function mavlink:register_rx_msgid(id) mock.registered[#mock.registered + 1] = id return true end
+function mavlink:block_command(c) mock.blocked[#mock.blocked + 1] = c return true end
+function mavlink:receive_chan()
+  local m = table.remove(mock.rx, 1)
+  if m == nil then return nil end
+  return m.msg, m.chan
+end
+function mavlink:send_chan(chan, id, payload)
+  mock.tx[#mock.tx + 1] = { chan = chan, id = id, msg = payload }
+  return true
+end
+SRV_Channels = {}
+function SRV_Channels:find_channel(fn) return mock.channels[fn] end
+function SRV_Channels:set_output_pwm_chan_timeout(ch, pwm, t)
+  mock.pwm[#mock.pwm + 1] = { ch, pwm, t }
+end
+param = {}
+function param:add_table(key, prefix, n) mock.prefix = prefix return true end
+function param:add_param(key, idx, name, default)
+  local full = mock.prefix .. name
+  if mock.params[full] == nil then mock.params[full] = default end
+  return true
+end
+function Parameter(name) return { get = function(self) return mock.params[name] end } end
+gcs = {}
+function gcs:send_text(sev, text) mock.texts[#mock.texts + 1] = text end
+arming = {}
+function arming:is_armed() return mock.armed end
+"""
+
+ACCEPTED, TEMP_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
+
+
+class Script:
+    """The script loaded into a fresh Lua state with the mock bindings."""
+
+    def __init__(self, params: dict[str, float] | None = None) -> None:
+        self.lua = lua53.LuaRuntime(unpack_returned_tuples=True)
+        self.lua.execute(MOCK)
+        self.mock: Any = self.lua.globals().mock
+        for k, v in (params or {}).items():
+            self.mock.params[k] = v
+        chunk = self.lua.eval("load")(SCRIPT.read_text(), "@rqd_rotors.lua")
+        assert chunk is not None, "script does not compile"
+        self.update, self.period = chunk()
+
+    def send(self, *values: float, command: int = 187, set_: float = 0.0, chan: int = 1,
+             sysid: int = 245, compid: int = 191, **extra: Any) -> None:
+        p = (list(values) + [0.0] * 6)[:6]
+        fields = {"msgid": 76, "command": command, "sysid": sysid, "compid": compid,
+                  "param5": p[4], "param6": p[5], "param7": set_, **extra}
+        for i in range(4):
+            if i < len(values):
+                fields[f"param{i + 1}"] = values[i]
+        self.mock.rx[len(self.mock.rx) + 1] = self.lua.table_from(
+            {"msg": self.lua.table_from(fields), "chan": chan})
+
+    def step(self) -> None:
+        fn, period = self.update()
+        assert period == self.period
+        self.update = fn
+
+    def acks(self) -> list[dict[str, Any]]:
+        out = []
+        for i in range(1, len(self.mock.tx) + 1):
+            t = self.mock.tx[i]
+            assert t.id == 77
+            out.append({"chan": t.chan, **dict(t.msg)})
+        return out
+
+    def pwms(self) -> list[tuple[int, int, int]]:
+        return [tuple(self.mock.pwm[i].values()) for i in range(1, len(self.mock.pwm) + 1)]
+
+    def texts(self) -> list[str]:
+        return [self.mock.texts[i] for i in range(1, len(self.mock.texts) + 1)]
+
+    def clear(self) -> None:
+        self.lua.execute("mock.tx = {}; mock.pwm = {}")
+
+
+def test_startup_registers_command_long_and_blocks_187() -> None:
+    s = Script()
+    assert list(s.mock.registered.values()) == [76]
+    assert list(s.mock.blocked.values()) == [187]
+    assert list(s.mock.init.values()) == [1, 10]
+    assert s.period == 5
+    assert s.texts() == ["rqd_rotors: ready"]
+    s.step()  # nothing queued: nothing sent
+    assert s.acks() == [] and s.pwms() == []
+
+
+def test_values_map_to_pwm_with_timeout_and_are_acked_to_sender() -> None:
+    s = Script()  # RQD_FWD_BAND = 1: forward below 1500
+    s.send(1.0, -1.0, 0.0, 0.5, chan=2, sysid=245, compid=191)
+    s.step()
+    # paper rotor 1..4 -> Motor3, Motor1, Motor4, Motor2 -> channels 2, 0, 3, 1 (0-based)
+    assert s.pwms() == [(2, 1000, 250), (0, 2000, 250), (3, 1500, 250), (1, 1250, 250)]
+    assert s.acks() == [{"chan": 2, "command": 187, "result": ACCEPTED, "progress": 0,
+                         "result_param2": 0, "target_system": 245, "target_component": 191}]
+
+
+def test_forward_band_low_puts_forward_above_1500() -> None:
+    s = Script({"RQD_FWD_BAND": 0, "RQD_TIMEOUT": 400})
+    s.send(1.0, -1.0, 0.002, -0.25)
+    s.step()
+    assert s.pwms() == [(2, 2000, 400), (0, 1000, 400), (3, 1501, 400), (1, 1375, 400)]
+
+
+@settings(max_examples=150, deadline=None)
+@given(values=st.lists(st.floats(-1.0, 1.0, allow_nan=False, width=32), min_size=4,
+                       max_size=4),
+       band=st.sampled_from(["low", "high"]))
+def test_lua_mapping_equals_python_definition(values: list[float], band: str) -> None:
+    s = _scripts[band]
+    s.clear()
+    s.send(*values)
+    s.step()
+    want = pwm_from_actuator(DShot(forward_band=band), np.float32(values)).tolist()
+    got = {ch: pwm for ch, pwm, _ in s.pwms()}
+    assert [got[2], got[0], got[3], got[1]] == want
+    assert s.acks()[-1]["result"] == ACCEPTED
+
+
+_scripts = {"low": Script({"RQD_FWD_BAND": 0}), "high": Script({"RQD_FWD_BAND": 1})}
+
+
+def test_nan_leaves_that_rotor_alone() -> None:
+    s = Script()
+    s.send(math.nan, 0.2, math.nan, -0.2)
+    s.step()
+    assert [ch for ch, _, _ in s.pwms()] == [0, 1]
+    assert s.acks()[0]["result"] == ACCEPTED
+
+
+@pytest.mark.parametrize("bad", [1.5, -1.01, math.inf, -math.inf])
+def test_out_of_range_is_denied_and_nothing_applied(bad: float) -> None:
+    s = Script()
+    s.send(0.1, 0.1, bad, 0.1)
+    s.step()
+    assert s.pwms() == []
+    assert s.acks()[0]["result"] == DENIED
+
+
+def test_float32_rounding_of_one_is_accepted() -> None:
+    s = Script()
+    s.send(1.0000001, -1.0000001, 0.0, 0.0)
+    s.step()
+    assert s.acks()[0]["result"] == ACCEPTED
+    assert sorted(p for _, p, _ in s.pwms()) == [1000, 1500, 1500, 2000]
+
+
+def test_other_commands_are_left_to_ardupilot() -> None:
+    s = Script()
+    s.send(1.0, command=400)  # arm: ArduPilot answers, not the script
+    s.send(command=22)
+    s.step()
+    assert s.acks() == [] and s.pwms() == []
+
+
+def test_other_actuator_set_is_unsupported() -> None:
+    s = Script()
+    s.send(0.3, 0.3, 0.3, 0.3, set_=1.0)
+    s.step()
+    assert s.pwms() == []
+    assert s.acks()[0]["result"] == UNSUPPORTED
+    assert any("actuator set" in t for t in s.texts())
+
+
+def test_disabled_script_is_unsupported() -> None:
+    s = Script({"RQD_ENABLE": 0})
+    s.send(0.3, 0.3, 0.3, 0.3)
+    s.step()
+    assert s.pwms() == [] and s.acks()[0]["result"] == UNSUPPORTED
+
+
+def test_disarmed_refuses_spinning_but_accepts_stop() -> None:
+    s = Script()
+    s.mock.armed = False
+    s.send(0.3, 0.0, 0.0, 0.0)
+    s.send(0.0, 0.0, 0.0, 0.0)
+    s.step()
+    assert [a["result"] for a in s.acks()] == [TEMP_REJECTED, ACCEPTED]
+    assert [p for _, p, _ in s.pwms()] == [1500] * 4
+
+
+def test_missing_output_fails_with_a_warning() -> None:
+    s = Script({"RQD_FN3": 70})  # no output has function 70
+    s.send(0.1, 0.1, 0.1, 0.1)
+    s.step()
+    assert s.pwms() == [] and s.acks()[0]["result"] == FAILED
+    assert any("no output for rotor 3" in t for t in s.texts())
+
+
+@pytest.mark.parametrize(("param", "passed"), [(1, 10), (100, 100), (60000, 5000)])
+def test_timeout_parameter_is_clamped(param: int, passed: int) -> None:
+    s = Script({"RQD_TIMEOUT": param})
+    s.send(0.1, 0.1, 0.1, 0.1)
+    s.step()
+    assert {t for _, _, t in s.pwms()} == {passed}
+
+
+def test_malformed_and_corrupt_messages_do_not_kill_the_script() -> None:
+    s = Script()
+    s.send(0.1, 0.1, 0.1, corrupt=True)       # decode raises
+    s.send(0.1, 0.1, 0.1)                     # param4 missing: not a number
+    s.send(0.2, 0.2, 0.2, 0.2)
+    s.step()
+    results = [a["result"] for a in s.acks()]
+    assert results == [DENIED, ACCEPTED]
+    assert any("bad message" in t for t in s.texts())
+    assert len(s.pwms()) == 4
+
+
+def test_burst_is_drained_eight_per_update() -> None:
+    s = Script()
+    for k in range(10):
+        s.send(k / 10, 0.0, 0.0, 0.0)
+    s.step()
+    assert len(s.acks()) == 8
+    s.step()
+    assert len(s.acks()) == 10

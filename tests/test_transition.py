@@ -1,0 +1,154 @@
+"""The computed-torque transition against a pivoting pendulum with motor lag written here."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+
+from rqd.config import Config
+from rqd.config.vehicle import Vehicle
+from rqd.controllers import pendulum
+from rqd.controllers.transition import (
+    TransitionController,
+    contact_force,
+    contact_ok,
+    min_jerk,
+)
+
+DT = 0.005  # 200 Hz, the daemon's transition rate
+
+
+@dataclass
+class Run:
+    theta: list[float] = field(default_factory=list)
+    phase: str = ""
+    reason: str = ""
+    t: float = 0.0
+    contact_violations: int = 0
+    touchdown_rate: float | None = None
+    saturated: set[str] = field(default_factory=set)
+
+
+def simulate(vehicle: Vehicle, ctl: TransitionController, target: str, theta: float,
+             rate: float = 0.0, seconds: float = 10.0, seed: int = 0) -> Run:
+    """Eq. 6 pendulum on the rim, floor at theta = 0, 30 ms rotor lag, sensor noise."""
+    rng = np.random.default_rng(seed)
+    thrust = np.zeros(4)
+    out = Run()
+    ctl.start(target, theta, rate, 0.0)  # type: ignore[arg-type]
+    mu = vehicle.contact.friction
+    for i in range(round(seconds / DT)):
+        t = i * DT
+        meas = (theta + rng.normal(0, 0.002), rate + rng.normal(0, 0.005))
+        cmd, st = ctl.compute(meas, target, t)  # type: ignore[arg-type]
+        out.saturated |= set(st.saturated)
+        for _ in range(5):
+            h = DT / 5
+            thrust += (cmd.thrusts - thrust) * h / vehicle.rotor.time_constant
+            f = float(thrust[0] + thrust[3])
+            if theta > 1e-6 and not contact_ok(vehicle, theta, rate, f, mu):
+                out.contact_violations += 1
+            rate += pendulum.angular_acceleration(vehicle, theta, f *
+                                                  vehicle.geometry.pivot_to_thrust) * h
+            theta += rate * h
+            if theta <= 0.0:
+                if out.touchdown_rate is None and rate < 0:
+                    out.touchdown_rate = -rate
+                theta, rate = 0.0, max(rate, 0.0)
+        out.theta.append(theta)
+        out.phase, out.reason, out.t = cmd.phase, st.reason, t
+        if cmd.phase in ("done", "aborted", "failed"):
+            break
+    return out
+
+
+def test_min_jerk_profile() -> None:
+    assert min_jerk(0.0, 1.0, 2.0, 0.0) == (0.0, 0.0, 0.0)
+    assert min_jerk(0.0, 1.0, 2.0, 2.0) == (1.0, 0.0, 0.0)
+    p, v, a = min_jerk(0.0, 1.0, 2.0, 1.0)
+    assert p == pytest.approx(0.5) and v == pytest.approx(15 / 16) and a == pytest.approx(0.0)
+
+
+def test_contact_force_at_rest_is_weight(vehicle: Vehicle) -> None:
+    """Held still by exactly the gravity torque, the rim carries the rest of the weight."""
+    theta = 0.7
+    f = pendulum.gravity_torque(vehicle, theta) / vehicle.geometry.pivot_to_thrust
+    rx, rz = contact_force(vehicle, theta, 0.0, f)
+    # with theta'' = 0 the floor's force balances thrust and weight
+    assert rz == pytest.approx(vehicle.weight - f * math.cos(theta))
+    assert rx == pytest.approx(f * math.sin(theta))
+
+
+def test_stands_up_without_overshoot_or_slip(sim_config: Config) -> None:
+    v = sim_config.vehicle
+    ctl = TransitionController(sim_config.controllers.transition, v)
+    run = simulate(v, ctl, "upright", 0.0)
+    assert run.phase == "done", run.reason
+    assert math.degrees(max(run.theta) - math.pi / 2) <= 3.0
+    assert run.theta[-1] == pytest.approx(math.pi / 2, abs=0.03)
+    assert run.contact_violations == 0
+    assert run.t < sim_config.controllers.transition.timeout
+
+
+def test_lies_down_softly(sim_config: Config) -> None:
+    v = sim_config.vehicle
+    tc = sim_config.controllers.transition
+    ctl = TransitionController(tc, v)
+    run = simulate(v, ctl, "flat", math.pi / 2, seconds=8.0)
+    assert run.phase == "done", run.reason
+    assert run.theta[-1] <= tc.done_angle
+    assert run.contact_violations == 0
+    assert min(run.theta) >= 0.0
+    rate = run.touchdown_rate if run.touchdown_rate is not None else 0.0
+    assert rate <= tc.touchdown_rate_max
+
+
+def test_overshoot_is_braked(sim_config: Config) -> None:
+    """Starting near upright and still rising fast, the brake (reversed 1 and 4) holds it."""
+    v = sim_config.vehicle
+    ctl = TransitionController(sim_config.controllers.transition, v)
+    run = simulate(v, ctl, "upright", 1.25, rate=3.5)
+    assert "brake" in run.saturated
+    assert math.degrees(max(run.theta) - math.pi / 2) <= 3.0
+    assert run.phase == "done", run.reason
+
+
+def test_capped_thrust_aborts_back_to_flat(sim_config: Config) -> None:
+    """Rotors too weak to lift (3.8 N each, 10.2 N needed by the pair): abort, lie back."""
+    base = sim_config.vehicle
+    weak = base.model_copy(update={"rotor": base.rotor.model_copy(update={"thrust_max": 3.8})})
+    ctl = TransitionController(sim_config.controllers.transition, weak)
+    run = simulate(weak, ctl, "upright", 0.0)
+    assert run.phase == "aborted"
+    assert "aborted" in run.reason and "returning flat" in run.reason
+    assert "thrust" in run.reason
+    assert run.theta[-1] <= sim_config.controllers.transition.done_angle
+    assert run.contact_violations == 0
+    # asking again for the same target does not retry by itself
+    cmd, st = ctl.compute((0.0, 0.0), "upright", 20.0)
+    assert cmd.phase == "aborted" and not st.ok
+
+
+def test_abort_from_upright_heads_back_upright(sim_config: Config) -> None:
+    """A timeout while lying down goes back to upright, the side it came from."""
+    v = sim_config.vehicle
+    tc = sim_config.controllers.transition.model_copy(update={"timeout": 0.5})
+    ctl = TransitionController(tc, v)
+    run = simulate(v, ctl, "flat", math.pi / 2, seconds=6.0)
+    assert run.phase == "aborted", run.reason
+    assert "returning upright" in run.reason
+    assert run.theta[-1] == pytest.approx(math.pi / 2, abs=0.05)
+
+
+def test_bad_input_is_safe(sim_config: Config) -> None:
+    ctl = TransitionController(sim_config.controllers.transition, sim_config.vehicle)
+    cmd, st = ctl.compute((float("nan"), 0.0), "upright", 0.0)
+    assert not st.ok and "not finite" in st.reason
+    assert np.all(cmd.thrusts == 0.0)
+    cmd, st = ctl.compute((0.0,), "upright", 0.0)  # type: ignore[arg-type]
+    assert not st.ok and "measurement" in st.reason
+    cmd, st = ctl.compute((0.0, 0.0), None, 0.0)
+    assert st.ok and cmd.phase == "idle"
