@@ -22,12 +22,13 @@ from numpy.typing import ArrayLike, NDArray
 
 from rqd.config.vehicle import DShot, Vehicle
 from rqd.controllers.dshot import BAND_HIGH, BAND_LOW, DSHOT_MAX, DSHOT_MIN, fit_dshot, from_3d
+from rqd.drivers.rotors import dshot3d_from_pwm
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
 
 PWM_MIN = 1000  # normal outputs: at or below -> DShot 0 (stop)
-PWM_3D_STOP = 1500  # 3D outputs (SERVO_BLH_3DMASK): stop; above/below: the two bands
+PWM_3D_STOP = 1500  # 3D outputs (SERVO_BLH_3DMASK): stop; above: low band, below: high
 RPM_TO_RAD_S = 2.0 * math.pi / 60.0
 DATAFLASH_MAGIC = bytes([0xA3, 0x95, 0x80])
 
@@ -38,32 +39,31 @@ def dshot_from_pwm(pwm: ArrayLike, reversible: ArrayLike = False) -> I64:
     """DShot value ArduPilot sends for a PWM output [us].
 
     Normal outputs: 0 if pwm <= 1000 else min(2 (pwm - 1000), 1999) + 48. Outputs in
-    SERVO_BLH_3DMASK (``reversible``): 1500 stops; 1501..2000 run up the high band 1048..2047,
-    1499..1000 up the low band 48..1047 (the band-to-direction choice is the ESC's, see
-    ``DShot.forward_band``).
+    SERVO_BLH_3DMASK (``reversible``): ArduPilot's 3D rule, kept in one place,
+    :func:`rqd.drivers.rotors.dshot3d_from_pwm`: 1500 stops, above 1500 the low band
+    (1501 -> 50 .. 2000 -> 1047), below 1500 the high band (1499 -> 1049 .. 1000 -> 2047).
+    Which band spins forward is the ESC's setting (``DShot.forward_band``).
     """
     p = np.asarray(pwm, dtype=np.int64)
     rev = np.broadcast_to(np.asarray(reversible, dtype=bool), p.shape)
     normal = np.where(p <= PWM_MIN, 0, np.minimum(2 * (p - PWM_MIN), 1999) + DSHOT_MIN)
-    hi = np.minimum(BAND_HIGH[0] + 2 * (p - PWM_3D_STOP - 1), BAND_HIGH[1])
-    lo = np.minimum(BAND_LOW[0] + 2 * (PWM_3D_STOP - 1 - p), BAND_LOW[1])
-    three_d = np.where(p > PWM_3D_STOP, hi, np.where(p < PWM_3D_STOP, lo, 0))
-    return np.where(rev, three_d, normal).astype(np.int64)
+    return np.where(rev, dshot3d_from_pwm(p), normal).astype(np.int64)
 
 
 def pwm_from_dshot(value: ArrayLike, reversible: ArrayLike = False) -> I64:
     """The PWM [us] whose DShot value (:func:`dshot_from_pwm`) is nearest ``value``, inside
-    the band ``value`` is in (one PWM step is two DShot steps)."""
+    the band ``value`` is in (one PWM step is two DShot steps); stop for values below 48."""
     d = np.asarray(value, dtype=np.int64)
     rev = np.broadcast_to(np.asarray(reversible, dtype=bool), d.shape)
-    normal = np.where(d < DSHOT_MIN, PWM_MIN, PWM_MIN + (np.clip(d, DSHOT_MIN, DSHOT_MAX)
-                                                         - DSHOT_MIN + 1) // 2)
-    normal = np.where(d < DSHOT_MIN, PWM_MIN, np.maximum(normal, PWM_MIN + 1))
-    hi = np.minimum(PWM_3D_STOP + 1 + (np.clip(d, BAND_HIGH[0], BAND_HIGH[1])
-                                       - BAND_HIGH[0] + 1) // 2, 2000)
-    lo = np.maximum(PWM_3D_STOP - 1 - (np.clip(d, BAND_LOW[0], BAND_LOW[1])
-                                       - BAND_LOW[0] + 1) // 2, PWM_MIN)
-    three_d = np.where(d >= BAND_HIGH[0], hi, np.where(d >= DSHOT_MIN, lo, PWM_3D_STOP))
+    dn = np.clip(d, DSHOT_MIN, DSHOT_MAX)
+    normal = np.where(d < DSHOT_MIN, PWM_MIN, np.maximum(PWM_MIN + (dn - DSHOT_MIN + 1) // 2,
+                                                         PWM_MIN + 1))
+    # low band v = 2 (pwm - 1000) - 1000 + 48 above 1500; high band v = 2047 - 2 (pwm - 1000)
+    low = np.clip((np.clip(d, BAND_LOW[0], BAND_LOW[1]) + 952 + 1) // 2 + PWM_MIN,
+                  PWM_3D_STOP + 1, 2000)
+    high = np.clip(PWM_MIN + (DSHOT_MAX - np.clip(d, BAND_HIGH[0], BAND_HIGH[1]) + 1) // 2,
+                   PWM_MIN, PWM_3D_STOP - 1)
+    three_d = np.where(d >= BAND_HIGH[0], high, np.where(d >= DSHOT_MIN, low, PWM_3D_STOP))
     return np.where(rev, three_d, normal).astype(np.int64)
 
 

@@ -15,6 +15,7 @@ from rqd import __version__
 
 # sub-command name -> module that registers it (a module may register several)
 COMMANDS: dict[str, str] = {
+    "run": "rqd.cli_run",
     "config": "rqd.cli_config",
     "sim": "rqd.cli_sim",
     "cmd": "rqd.cli_remote",

@@ -126,6 +126,23 @@ class MonotonicClock:
             self._tfd = None
 
 
+class RelativeClock:
+    """Another clock shifted so that it reads 0 when made: the daemon's time since start,
+    which stamps every measurement, event and state message alike."""
+
+    def __init__(self, base: Clock) -> None:
+        self.base = base
+        self.origin = base.now()
+
+    def now(self) -> float:
+        """Seconds since this clock was made."""
+        return self.base.now() - self.origin
+
+    async def sleep_until(self, deadline: float) -> None:
+        """Sleep until ``deadline`` on this clock."""
+        await self.base.sleep_until(deadline + self.origin)
+
+
 class VirtualClock:
     """Virtual time for fast runs and tests: sleeping moves time forward at once."""
 

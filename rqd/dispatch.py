@@ -146,7 +146,8 @@ class Dispatcher:
         cmd, st = self.mpc.compute([est.x, est.y, est.speed, est.heading], hz, now)
         self._mpc_failures = 0 if st.ok else self._mpc_failures + 1
         wc = allocation.wheel_command(self.vehicle, cmd.accel, est.speed, cmd.speed)
-        tau, yst = self.yaw.compute(est.yaw_rate, YawRateReference(cmd.yaw_rate), now)
+        tau, yst = self.yaw.compute(est.yaw_rate, YawRateReference(cmd.yaw_rate, cmd.yaw_accel),
+                                    now)
         rt = allocation.yaw_thrusts(self.vehicle, tau)
         lim = wheel.servo_torque_limit(self.vehicle.wheel)
         demand = abs(wc.servo_torque) / lim if lim > 0 else 0.0
