@@ -1,10 +1,28 @@
 """Computed-torque transition between lying flat (theta = 0) and upright (theta = pi/2).
 
 Eqs. 6-8 with the full pivot inertia I_p = I_c + m l^2 (:mod:`rqd.controllers.pendulum`):
-    tau = I_p tau' + m g l cos(theta),
+    tau = I_p tau' + m g l cos(theta) - M_s(theta_d, theta_d', engaged),
     tau' = theta_d'' + k_v (theta_d' - theta') + k_p (theta_d - theta),
 along a minimum-jerk (quintic) reference from the starting angle to the target over
 ``controllers.transition.duration``. tau becomes F1 = F4 = tau / (2 H) (allocation).
+
+The upright support M_s (pendulum.Support, the same model as the plant's): standing, the horn
+gimbals hold the vehicle at pi/2 with up to m g w/2 (0.88 N m here) until the tilt passes the
+footprint window atan(w/2 / l) (about 18 deg). Lying down, a real vehicle has to push
+deliberately past that moment (1.7 N reversed on each of rotors 1 and 4, well within their
+reverse limit) and, inside the window, keep pushing against it, or the vehicle stays propped
+up while the reference runs away (the abort this model fixes). So the support is part of the
+computed-torque model: M_s is *evaluated along the reference* (desired compensation), not at
+the measured angle, because the support is a stiff constraint (k_s = 300 N m/rad: the
+attitude noise of 0.002 rad alone would make 0.6 N m of torque noise); whether it is engaged
+follows the measured angle through the plant's own rule (Support.engaged_after: engaged at
+the start of a lie-down that begins inside the window, let go beyond it, taken again at
+upright). The result is a push-off without a separate phase: once the reference leaves
+upright by k_s^-1 m g w/2 (3 mrad) the feedforward is the full support moment and the vehicle
+breaks out and follows the reference; past the window the feedforward drops with the support.
+Standing up, the support only engages in the last few mrad, where the reference-evaluated
+spring is consistent with the gimbals catching the vehicle. The floor-force limits below use
+the same M_s in theta''.
 
 Limits (each reported in Status.saturated when it binds):
 - rotor thrust: the pair's torque range, reversed spin for negative torque ("thrust");
@@ -71,13 +89,13 @@ def min_jerk(theta0: float, theta1: float, duration: float,
     return pos, vel, acc
 
 
-def contact_force(vehicle: Vehicle, theta: float, rate: float, thrust: float) -> tuple[float,
-                                                                                       float]:
+def contact_force(vehicle: Vehicle, theta: float, rate: float, thrust: float,
+                  support: float = 0.0) -> tuple[float, float]:
     """Floor reaction at the rim (R_x horizontal, R_z vertical) [N] for total thrust [N] of
-    rotors 1 and 4, with theta'' from Eq. 6."""
+    rotors 1 and 4, with theta'' from Eq. 6 under the support moment [N m]."""
     m, g, l_ = vehicle.mass, vehicle.gravity, vehicle.geometry.pivot_to_cg
     acc = pendulum.angular_acceleration(vehicle, theta,
-                                        thrust * vehicle.geometry.pivot_to_thrust)
+                                        thrust * vehicle.geometry.pivot_to_thrust, support)
     c, s = math.cos(theta), math.sin(theta)
     rz = m * (l_ * acc * c - l_ * rate * rate * s) - thrust * c + m * g
     rx = -m * (l_ * acc * s + l_ * rate * rate * c) + thrust * s
@@ -85,9 +103,9 @@ def contact_force(vehicle: Vehicle, theta: float, rate: float, thrust: float) ->
 
 
 def contact_ok(vehicle: Vehicle, theta: float, rate: float, thrust: float,
-               mu: float, normal_min: float = 0.0) -> bool:
+               mu: float, normal_min: float = 0.0, support: float = 0.0) -> bool:
     """True when the pivot holds: R_z >= normal_min and |R_x| <= mu R_z."""
-    rx, rz = contact_force(vehicle, theta, rate, thrust)
+    rx, rz = contact_force(vehicle, theta, rate, thrust, support)
     return rz >= normal_min - 1e-9 and abs(rx) <= mu * rz + 1e-9
 
 
@@ -103,6 +121,7 @@ class TransitionController:
         self.mu = vehicle.contact.friction * cfg.friction_margin
         self.normal_min = cfg.normal_force_min * vehicle.weight
         self.inertia = pendulum.pivot_inertia(vehicle)
+        self.support = pendulum.Support.of(vehicle)
         self.tau_min, self.tau_max = allocation.transition_torque_range(vehicle)
         self.reset(None)
 
@@ -116,11 +135,18 @@ class TransitionController:
         self.reason = "idle"
         self.max_overshoot = 0.0
         self.touchdown_rate: float | None = None
+        self.engaged = False
+        self.theta_last: float | None = None
 
     def start(self, target: Target, theta: float, rate: float, t: float) -> None:
         """Begin a transition to ``target`` from the measured angle [rad] at time t [s]."""
         self.origin = "flat" if target == "upright" else "upright"
         self.requested = target
+        # lying down from inside the footprint starts on the support; standing up starts free
+        d = abs(theta - UPRIGHT)
+        sup = self.support
+        self.engaged = d <= sup.window if target == "flat" else d < sup.engage
+        self.theta_last = theta
         self._begin(target, theta, t, "running")
         self.max_overshoot = 0.0
         self.touchdown_rate = None
@@ -132,6 +158,7 @@ class TransitionController:
         self.theta0 = min(max(theta, FLAT), UPRIGHT)
         self.goal = UPRIGHT if target == "upright" else FLAT
         self.in_band_since: float | None = None
+        self.floor_since: float | None = None
         self.sat_since: float | None = None
         self.reason = "ok"
 
@@ -160,13 +187,15 @@ class TransitionController:
                 Status(ok=ok, reason=reason))
 
     # --- the step -------------------------------------------------------------------------
-    def _thrust_bounds(self, theta: float, rate: float) -> tuple[float, float, list[str]]:
-        """Interval of total thrust F (rotors 1 + 4) that keeps the contact, and rotor limits."""
+    def _thrust_bounds(self, theta: float, rate: float,
+                       support: float = 0.0) -> tuple[float, float, list[str]]:
+        """Interval of total thrust F (rotors 1 + 4) that keeps the contact, and rotor limits,
+        under the support moment [N m]."""
         h = self.vehicle.geometry.pivot_to_thrust
         lo, hi = self.tau_min / h, self.tau_max / h
         # R_x, R_z affine in F: evaluate at two points
-        rx0, rz0 = contact_force(self.vehicle, theta, rate, 0.0)
-        rx1, rz1 = contact_force(self.vehicle, theta, rate, 1.0)
+        rx0, rz0 = contact_force(self.vehicle, theta, rate, 0.0, support)
+        rx1, rz1 = contact_force(self.vehicle, theta, rate, 1.0, support)
         drx, drz = rx1 - rx0, rz1 - rz0
         clo, chi = -math.inf, math.inf
         # each constraint c0 + c1 F >= 0
@@ -188,15 +217,22 @@ class TransitionController:
         c, v = self.cfg, self.vehicle
         tau_t = t - self.t0
         th_d, w_d, a_d = min_jerk(self.theta0, self.goal, c.duration, tau_t)
+        last = theta if self.theta_last is None else self.theta_last
+        self.engaged = self.support.engaged_after(self.engaged, last, theta)
+        self.theta_last = theta
+        # the support lets go at the window; the rotors need release_lead to follow
+        sup_on = self.engaged and self.support.engaged_after(True, theta,
+                                                             theta + rate * c.release_lead)
+        ms = self.support.torque(th_d, w_d, sup_on)
         # overshoot bookkeeping
         if self.target == "upright":
             self.max_overshoot = max(self.max_overshoot, theta - UPRIGHT)
         sat: list[str] = []
         tau_prime = a_d + c.kv * (w_d - rate) + c.kp * (th_d - theta)
-        tau = self.inertia * tau_prime + pendulum.gravity_torque(v, theta)
+        tau = self.inertia * tau_prime + pendulum.gravity_torque(v, theta) - ms
         h = v.geometry.pivot_to_thrust
         f = tau / h
-        f_lo, f_hi, flags = self._thrust_bounds(theta, rate)
+        f_lo, f_hi, flags = self._thrust_bounds(theta, rate, ms)
         sat += flags
         # overshoot prevention: strongest braking toward the goal
         direction = 1.0 if self.goal > self.theta0 else -1.0
@@ -211,6 +247,12 @@ class TransitionController:
                 if direction * (stop - self.goal) > c.done_angle:
                     f = f_brake
                     sat.append("brake")
+        if self.goal == FLAT and (self.floor_since is not None or theta <= c.floor_angle):
+            # on the floor: never lift it again; hand the weight to the floor over done_time
+            if self.floor_since is None:
+                self.floor_since = t
+            ramp = max(0.0, 1.0 - (t - self.floor_since) / max(c.done_time, 1e-3))
+            f = min(max(f, 0.0), ramp * max(pendulum.gravity_torque(v, theta), 0.0) / h)
         if f_lo > f_hi:  # contact cannot be kept: choose the side nearest the rotor limits
             f_lo = f_hi = min(max(f, self.tau_min / h), self.tau_max / h)
         if f < f_lo or f > f_hi:
@@ -236,7 +278,7 @@ class TransitionController:
         if self.phase in ("done", "aborted", "failed"):
             return self.reason
         # touchdown rate when arriving flat
-        if self.goal == FLAT and theta <= c.done_angle and self.touchdown_rate is None:
+        if self.goal == FLAT and theta <= c.floor_angle and self.touchdown_rate is None:
             self.touchdown_rate = abs(rate)
         in_band = abs(theta - self.goal) <= c.done_angle and abs(rate) <= c.done_rate
         if in_band:

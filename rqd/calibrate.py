@@ -14,6 +14,7 @@ decodes logs; the fake flight controller uses the same functions to produce them
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -21,7 +22,14 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from rqd.config.vehicle import DShot, Vehicle
-from rqd.controllers.dshot import BAND_HIGH, BAND_LOW, DSHOT_MAX, DSHOT_MIN, fit_dshot, from_3d
+from rqd.controllers.dshot import (
+    BAND_HIGH,
+    BAND_LOW,
+    DSHOT_MAX,
+    DSHOT_MIN,
+    fit_dshot,
+    from_3d,
+)
 from rqd.drivers.rotors import dshot3d_from_pwm
 
 F64 = NDArray[np.float64]
@@ -31,6 +39,8 @@ PWM_MIN = 1000  # normal outputs: at or below -> DShot 0 (stop)
 PWM_3D_STOP = 1500  # 3D outputs (SERVO_BLH_3DMASK): stop; above: low band, below: high
 RPM_TO_RAD_S = 2.0 * math.pi / 60.0
 DATAFLASH_MAGIC = bytes([0xA3, 0x95, 0x80])
+AIRBORNE_ALT = 0.1  # m above home (CTUN.Alt): above it a sample counts as in the air
+MIN_LEVELS = 3
 
 
 # --- ArduPilot PWM <-> DShot ---------------------------------------------------------------
@@ -100,6 +110,8 @@ class RotorCalibration:
     """Pairs seen before the steadiness filter."""
     reversed_samples: int
     """Pairs in reversed spin (left out of the forward fit)."""
+    ground_only: bool
+    """True when the fit used only samples on the ground (see calibrate_rotors)."""
     k_f: float | None
     """Thrust coefficient from hover [N/(rad/s)^2], None without a hover segment."""
     hover_samples: int
@@ -201,16 +213,18 @@ def calibrate_rotors(path: str | Path, vehicle: Vehicle, *, rotors: int = 4,
     t_rc = t_rc[order]
     pwm = np.array([[m.get(f"C{i + 1}", 0) for i in range(rotors)] for m in rc],
                    dtype=np.int64)[order]
+    airborne_at = _airborne(data)
     us: list[F64] = []
     ws: list[F64] = []
-    per_rotor: list[int] = []
+    airs: list[NDArray[np.bool_]] = []
     total = 0
     reversed_n = 0
-    lo_u, hi_u = math.inf, -math.inf
     for i in range(rotors):
         esc = [m for m in data["ESC"] if int(m.get("Instance", -1)) == i]
         if not esc:
-            per_rotor.append(0)
+            us.append(np.zeros(0))
+            ws.append(np.zeros(0))
+            airs.append(np.zeros(0, dtype=bool))
             continue
         t_e = np.array([m["TimeUS"] for m in esc], dtype=float) * 1e-6
         rpm = np.array([m["RPM"] for m in esc], dtype=float)
@@ -223,17 +237,24 @@ def calibrate_rotors(path: str | Path, vehicle: Vehicle, *, rotors: int = 4,
         u, rev = throttle_from_pwm(vehicle.dshot, pwm[idx, i], bool(mask >> i & 1))
         reversed_n += int(np.sum(keep & rev & (u >= DSHOT_MIN)))
         keep &= ~rev & (u >= DSHOT_MIN) & np.isfinite(rpm) & (rpm > 0)
-        per_rotor.append(int(keep.sum()))
-        if keep.any():
-            us.append(u[keep])
-            ws.append(rpm[keep] * RPM_TO_RAD_S)
-            lo_u = min(lo_u, float(u[keep].min()))
-            hi_u = max(hi_u, float(u[keep].max()))
-    if not us:
+        us.append(u[keep])
+        ws.append(rpm[keep] * RPM_TO_RAD_S)
+        airs.append(airborne_at(t_e[keep]))
+    if not any(x.size for x in us):
         raise CalibrationError(f"{p}: no steady forward-spinning samples: every RCOU output "
                                f"changed within {settle} s or the rotors never ran")
-    u_all = np.concatenate(us)
-    w_all = np.concatenate(ws)
+    # In the air the loops dither the outputs faster than RCOU is logged, so a logged PWM is
+    # one sample of an output whose average differs by up to one PWM step; samples on the
+    # ground (a motor sweep) do not have that bias. Fit the ground samples when they cover
+    # enough of the range, else everything.
+    ground = [~a for a in airs]
+    g_u = np.concatenate([u[g] for u, g in zip(us, ground, strict=True)])
+    use_ground = np.unique(g_u).size >= MIN_LEVELS and (
+        np.ptp(g_u) >= 0.25 * (DSHOT_MAX - DSHOT_MIN))
+    sel = ground if use_ground else [np.ones(u.size, dtype=bool) for u in us]
+    per_rotor = [int(m.sum()) for m in sel]
+    u_all = np.concatenate([u[m] for u, m in zip(us, sel, strict=True)])
+    w_all = np.concatenate([w[m] for w, m in zip(ws, sel, strict=True)])
     try:
         fit = fit_dshot(u_all, w_all)
     except ValueError as e:
@@ -243,10 +264,28 @@ def calibrate_rotors(path: str | Path, vehicle: Vehicle, *, rotors: int = 4,
     return RotorCalibration(p1=fit.p1, p2=fit.p2, p3=fit.p3, residual_rms=fit.residual_rms,
                             r_squared=fit.r_squared, samples=fit.samples,
                             samples_per_rotor=tuple(per_rotor), samples_total=total,
-                            reversed_samples=reversed_n, k_f=k_f, hover_samples=n_h,
-                            hover_seconds=sec_h, k_f_note=note,
-                            throttle_range=(lo_u, hi_u),
+                            reversed_samples=reversed_n, ground_only=bool(use_ground),
+                            k_f=k_f, hover_samples=n_h, hover_seconds=sec_h, k_f_note=note,
+                            throttle_range=(float(u_all.min()), float(u_all.max())),
                             residuals=tuple(float(x) for x in (w_all - pred)))
+
+
+def _airborne(data: dict[str, list[dict[str, float]]]) -> Callable[[F64], NDArray[np.bool_]]:
+    """A test "was the vehicle in the air at these times" from CTUN.Alt (> 0.1 m above home);
+    without CTUN everything counts as on the ground."""
+    ctun = data["CTUN"]
+    if not ctun:
+        return lambda t: np.zeros(np.asarray(t).size, dtype=bool)
+    t_c = np.array([m["TimeUS"] for m in ctun], dtype=float) * 1e-6
+    alt = np.array([m.get("Alt", 0.0) for m in ctun], dtype=float)
+    order = np.argsort(t_c, kind="stable")
+    t_c, alt = t_c[order], alt[order]
+
+    def at(t: F64) -> NDArray[np.bool_]:
+        k = np.clip(np.searchsorted(t_c, np.asarray(t), side="right") - 1, 0, t_c.size - 1)
+        return np.asarray(alt[k] > AIRBORNE_ALT)
+
+    return at
 
 
 def _hover_k_f(data: dict[str, list[dict[str, float]]], vehicle: Vehicle,

@@ -21,6 +21,7 @@ COMMANDS: dict[str, str] = {
     "cmd": "rqd.cli_remote",
     "watch": "rqd.cli_remote",
     "bench": "rqd.cli_bench",
+    "calibrate": "rqd.cli_calibrate",
 }
 
 

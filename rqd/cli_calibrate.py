@@ -64,6 +64,7 @@ def rotor(args: argparse.Namespace) -> int:
             "k_f": res.k_f, "k_f_note": res.k_f_note,
             "samples": res.samples, "samples_per_rotor": list(res.samples_per_rotor),
             "samples_total": res.samples_total, "reversed_samples": res.reversed_samples,
+            "ground_only": res.ground_only,
             "hover_samples": res.hover_samples, "hover_seconds": res.hover_seconds,
             "residual_rms": res.residual_rms, "r_squared": res.r_squared,
             "abs_residual_percentiles": pct, "throttle_range": list(res.throttle_range),
@@ -72,7 +73,8 @@ def rotor(args: argparse.Namespace) -> int:
     print(f"# rqd calibrate rotor --log {args.log}")
     print(res.toml(cfg.vehicle))
     print(f"# fit: {res.samples} samples (per rotor {list(res.samples_per_rotor)}) of "
-          f"{res.samples_total} paired; {res.reversed_samples} reversed-spin samples left out")
+          f"{res.samples_total} paired ({'on the ground only' if res.ground_only else 'ground and air'}"
+          f"); {res.reversed_samples} reversed-spin samples left out")
     print(f"# DShot throttle range {res.throttle_range[0]:.0f}..{res.throttle_range[1]:.0f}")
     print(f"# residuals: RMS {res.residual_rms:.2f} rad/s, R^2 {res.r_squared:.6f}, |r| "
           f"median {pct['p50']:.2f}, 95% {pct['p95']:.2f}, max {pct['p100']:.2f} rad/s")

@@ -32,6 +32,7 @@ LANDED = {0: "unknown", 1: "on_ground", 2: "in_air", 3: "taking_off", 4: "landin
 COPTER_MODES = {0: "STABILIZE", 2: "ALT_HOLD", 4: "GUIDED", 5: "LOITER", 6: "RTL", 9: "LAND",
                 16: "POSHOLD", 17: "BRAKE"}
 GUIDED = 4
+BRAKE = 17
 
 
 def _health(age: float, timeout: float) -> LinkHealth:
@@ -85,6 +86,8 @@ class InProcessFc:
     def action(self, a: FlightAction, now: float) -> None:
         """Arm, disarm, take off or land, as the MAVSDK driver sends them."""
         if a.kind == "arm":
+            if self.mode in ("AUTO", "RTL", "LAND"):  # MAVSDK switches to BRAKE first
+                self._command(now, mav.MAV_CMD_DO_SET_MODE, 1.0, float(BRAKE))
             self._command(now, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
         elif a.kind == "disarm":
             self._command(now, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0.0)

@@ -51,6 +51,7 @@ class Metrics:
         self._last_xy: tuple[float, float] | None = None
         self.max_alt = 0.0
         self._mode = ""
+        self._theta_rate = 0.0
         self.ready_at: float | None = None
         """When the links came up; failsafes before that are the start-up's, not the run's."""
 
@@ -120,12 +121,14 @@ class Metrics:
         for ev in plant.drain_events():
             if ev.kind in (EventKind.LIFT_OFF, EventKind.SLIDE) and self._dir is not None:
                 self.pivot_violations += 1
-            elif ev.kind == EventKind.TIP_OVER:
+            elif ev.kind == EventKind.TIP_OVER and self._dir != "down":
+                # leaving upright on purpose (lying down) is the plant's "back to the face"
                 self.tip_overs += 1
             elif ev.kind == EventKind.COLLISION:
                 self.collisions += 1
             elif ev.kind == EventKind.TOUCH_DOWN and self._dir == "down":
-                self.touchdown_rates.append(abs(plant.theta_rate()))
+                self.touchdown_rates.append(abs(self._theta_rate))
+        self._theta_rate = plant.theta_rate()
 
     def figures(self, runner: ScriptRunner, events: list[dict[str, Any]]) -> dict[str, Any]:
         """Every figure of the run."""

@@ -3,20 +3,20 @@
 Point mass plus attitude dynamics from four rotor thrusts (Eq. 1 via controllers.rotor, the X
 geometry via controllers.mixer), first-order motor lag, linear drag, a flat floor at which the
 vehicle rests level on its wheel face, and a battery with a linear voltage drop. World ENU,
-body FLU, like the real plant (drivers/fake/plant.py), which replaces it through
-:func:`make_plant` once it lands.
+body FLU, like the real plant (drivers/fake/plant.py), which :func:`make_plant` prefers.
 """
 
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 
 from rqd.config import Config
 from rqd.controllers.mixer import rotor_positions
 from rqd.controllers.rotor import drag_torque, thrust
-from rqd.drivers.fake.ports import F64
+from rqd.drivers.fake.ports import F64, PlantPort
 
 
 def _qmul(a: F64, b: F64) -> F64:
@@ -164,6 +164,15 @@ class StubPlant:
         self._t += h
 
 
-def make_plant(cfg: Config, **kw: float) -> StubPlant:
-    """The plant the FC tests run against (swap in drivers.fake.plant.Plant here)."""
+def make_plant(cfg: Config, **kw: float) -> PlantPort:
+    """The plant the FC tests run against: the real one (drivers/fake/plant.py) when it
+    imports, this stub when it does not or when RQD_TEST_PLANT=stub."""
+    if os.environ.get("RQD_TEST_PLANT", "real") != "stub":
+        try:
+            from rqd.drivers.fake.plant import Plant
+        except ImportError:
+            pass
+        else:
+            if not kw:
+                return Plant(cfg.vehicle, rate=cfg.fakes.plant_rate, seed=cfg.fakes.seed)
     return StubPlant(cfg, **kw)  # type: ignore[arg-type, unused-ignore]

@@ -56,8 +56,9 @@ def true_config(tmp_path: Path) -> tuple[Config, Path]:
 
 
 def fly_calibration(cfg: Config, log_path: Path) -> None:
-    """On the ground: a DO_SET_ACTUATOR sweep of all four rotors (paired so the sum of thrusts
-    stays below the weight); then a GUIDED take-off, 4 s of hover and a landing."""
+    """On the ground: a DO_SET_ACTUATOR sweep of all four rotors, diagonal pairs equal (no
+    roll or pitch moment, so the vehicle stays flat) and the two pairs crossing so the sum of
+    thrusts stays below the weight; then a GUIDED take-off, 4 s of hover and a landing."""
     plant = make_plant(cfg)
     fc = FakeFC(cfg, plant, log=DataFlashWriter(log_path))
     link = InProcessLink(fc)
@@ -70,15 +71,16 @@ def fly_calibration(cfg: Config, log_path: Path) -> None:
         return int(acks[-1].result)
 
     assert cmd(400, 1) == 0
-    levels = np.linspace(0.05, 1.0, 16)
+    levels = np.linspace(0.05, 0.85, 16)
     n = levels.size
     for k in range(n):
-        v = [levels[k], levels[(k + n // 2) % n], levels[n - 1 - k],
-             levels[(n - 1 - k + n // 2) % n]]
+        a, b = levels[k], levels[n - 1 - k]
+        v = [a, b, a, b]  # rotors 1 and 3, 2 and 4 sit diagonally opposite
         for _ in range(20):  # 0.4 s per level, commands at 50 Hz
             assert cmd(187, *v, 0, 0, 0) == 0
             run.run_for(0.02)
         assert plant.on_ground()
+    assert abs(plant.position()[2] - fc.origin_enu[2]) < 0.01  # still lying flat
     run.run_for(0.5)
     assert cmd(176, 1, 4) == 0
     assert cmd(22, 0, 0, 0, 0, 0, 0, 1.0) == 0
@@ -106,6 +108,7 @@ def test_recovers_known_coefficients(cal_log: tuple[Config, Path, Path]) -> None
     assert res.k_f is not None
     assert res.k_f == pytest.approx(TRUE_KF, rel=0.02)
     assert res.r_squared > 0.999
+    assert res.ground_only  # the sweep on the ground covers the range; flight data is biased
     assert all(n > 50 for n in res.samples_per_rotor)
     assert res.samples <= res.samples_total
     # the fit predicts the true curve within 1 % over the swept range
@@ -198,26 +201,27 @@ def test_pwm_dshot_round_trip(d: int, rev: bool) -> None:
     back = int(dshot_from_pwm(pwm, rev))
     if d < 48:
         assert back == 0
-    elif rev:
-        # one PWM step is two DShot steps, inside the band d lies in
-        band = (1048, 2047) if d >= 1048 else (48, 1047)
-        assert band[0] <= back <= band[1]
-        assert abs(back - min(d, 2047)) <= 1
     else:
-        assert abs(back - min(d, 2047)) <= 1
+        # one PWM step is two DShot steps (ArduPilot reaches neither 48 nor 1048 in 3D)
+        assert abs(back - min(d, 2047)) <= 2
+        if rev:
+            band = (1048, 2047) if d >= 1048 else (48, 1047)
+            assert band[0] <= back <= band[1]
 
 
 def test_ardupilot_normal_mapping() -> None:
     # protocols.md: 0 if pwm <= 1000 else min(2 (pwm - 1000), 1999) + 48
     assert list(dshot_from_pwm([900, 1000, 1001, 1500, 2000, 2100])) == [0, 0, 50, 1048, 2047,
                                                                          2047]
-    assert list(dshot_from_pwm([1500, 1501, 2000, 1499, 1000], True)) == [0, 1048, 2046, 48,
-                                                                          1046]
+    # 3D outputs (the rule of drivers/rotors.py): above 1500 the low band, below the high one
+    assert list(dshot_from_pwm([1500, 1501, 2000, 1499, 1000], True)) == [0, 50, 1047, 1049,
+                                                                          2047]
 
 
 def test_throttle_from_pwm_reverse_band() -> None:
-    cfg = load_config("configs/sim.toml").vehicle.dshot  # forward band "high"
-    u, rev = throttle_from_pwm(cfg, [1750, 1250, 1500], True)
+    cfg = load_config("configs/sim.toml").vehicle.dshot.model_copy(
+        update={"forward_band": "high"})
+    u, rev = throttle_from_pwm(cfg, [1250, 1750, 1500], True)  # forward below 1500
     assert not rev[0] and rev[1] and not rev[2]
     assert u[0] == pytest.approx(u[1], abs=3) and u[2] == 0
     assert struct.calcsize("<H") == 2

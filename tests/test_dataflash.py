@@ -110,9 +110,10 @@ def test_fake_fc_log_reads_with_dfreader(tmp_path: Path) -> None:
     assert {m["Instance"] for m in d["ESC"]} == {0, 1, 2, 3}
     hover = [m for m in d["CTUN"] if abs(m["Alt"] - 1.0) < 0.05]
     assert hover
-    # in the hover: 3D outputs above 1500 (forward band), ESC RPM mechanical near hover speed
+    # in the hover: 3D outputs below 1500 (forward band "high" lies below 1500 us), ESC RPM
+    # mechanical near hover speed
     mid = d["RCOU"][len(d["RCOU"]) // 3]
-    assert all(1500 < mid[f"C{i}"] <= 2000 for i in range(1, 5))
+    assert all(1000 <= mid[f"C{i}"] < 1500 for i in range(1, 5))
     w_hover = math.sqrt(cfg.vehicle.weight / 4 / cfg.vehicle.rotor.k_f)
     rpm = [m["RPM"] for m in d["ESC"] if m["TimeUS"] == mid["TimeUS"]]
     assert all(r * 2 * math.pi / 60 == pytest.approx(w_hover, rel=0.1) for r in rpm)

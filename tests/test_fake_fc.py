@@ -59,10 +59,10 @@ def config(**fc_params: float) -> Config:
 class Rig:
     """Plant stub + fake FC + in-process link, stepped in virtual time."""
 
-    def __init__(self, cfg: Config | None = None, sysid: int = 245, faults: Faults | None = None,
-                 **plant_kw: float) -> None:
+    def __init__(self, cfg: Config | None = None, sysid: int = 245,
+                 faults: Faults | None = None) -> None:
         self.cfg = cfg or config()
-        self.plant = make_plant(self.cfg, **plant_kw)
+        self.plant = make_plant(self.cfg)
         self.fc = FakeFC(self.cfg, self.plant)
         self.link = InProcessLink(self.fc, sysid=sysid, compid=190, faults=faults)
         self.auto_heartbeat = False
@@ -423,7 +423,13 @@ def test_do_set_actuator_spins_rotors_and_they_stop_after_timeout() -> None:
     assert w[1] == pytest.approx(-w_half, rel=0.03)  # reversed spin in the other band
     assert w[2] == pytest.approx(float(speed_from_dshot(d, 48 + 0.3 * 1999)), rel=0.03)
     assert w[3] == pytest.approx(0.0, abs=1.0)  # NaN: unchanged (never set)
-    assert rig.fc.pwm[0] > 1500 > rig.fc.pwm[1]
+    # ArduPilot sends PWM above 1500 us as the low band: forward there when the forward
+    # band is "low" (the vehicle's config), below 1500 when it is "high"
+    if d.forward_band == "low":
+        assert rig.fc.pwm[1] < 1500 < rig.fc.pwm[0]
+    else:
+        assert rig.fc.pwm[0] < 1500 < rig.fc.pwm[1]
+    assert rig.cmd(187, 0.5, 0, 0, 0, 0, 0, 1) == mav.MAV_RESULT_UNSUPPORTED  # another set
     # commands stop: outputs fall back after links.rotors.actuator_timeout
     timeout = rig.cfg.links.rotors.actuator_timeout
     rig.run.run_for(timeout - 0.05)
@@ -500,12 +506,20 @@ def test_battery_low_and_critical_failsafes() -> None:
     rig = Rig(config(BATT_FS_LOW_ACT=2, BATT_FS_CRT_ACT=1, BATT_LOW_TIMER=1, RTL_ALT=200))
     rig.takeoff(1.0)
     low, crt = rig.cfg.vehicle.battery.low_voltage, rig.cfg.vehicle.battery.critical_voltage
-    v = rig.plant.battery_voltage()
-    rig.run.drain_battery((v - (low + crt) / 2) / 0.002)  # the stub sags 2 mV per mAh
+
+    def drain_to(volts: float) -> None:
+        for _ in range(400):
+            if rig.plant.battery_voltage() < volts:
+                return
+            rig.run.drain_battery(5.0)
+            rig.run.run_for(0.002)
+        raise AssertionError(f"could not drain to {volts} V")
+
+    drain_to((low + crt) / 2)
     rig.run.run_for(1.5)
     assert rig.fc.failsafe_batt == 1 and rig.fc.mode == Mode.RTL
     assert rig.take("BATTERY_STATUS")[-1].charge_state == mav.MAV_BATTERY_CHARGE_STATE_LOW
-    rig.run.drain_battery((rig.plant.battery_voltage() - crt + 0.3) / 0.002)
+    drain_to(crt - 0.3)
     rig.run.run_for(1.5)
     assert rig.fc.failsafe_batt == 2 and Mode(int(rig.fc.mode)) == Mode.LAND
     assert any("critical" in m.text for m in rig.take("STATUSTEXT"))

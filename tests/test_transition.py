@@ -1,4 +1,6 @@
-"""The computed-torque transition against a pivoting pendulum with motor lag written here."""
+"""The computed-torque transition against a pivoting pendulum written here: Eq. 6, 30 ms rotor
+lag, sensor noise, the floor at theta = 0 and the horn gimbals' upright support (written out
+here from the vehicle's description, independently of controllers.pendulum.Support)."""
 
 from __future__ import annotations
 
@@ -30,29 +32,56 @@ class Run:
     contact_violations: int = 0
     touchdown_rate: float | None = None
     saturated: set[str] = field(default_factory=set)
+    min_torque: float = 0.0
+    min_thrust: float = 0.0
+    released_at: float | None = None
+
+
+def gimbals(vehicle: Vehicle, theta: float, rate: float, engaged: bool) -> tuple[float, bool]:
+    """(support moment [N m], still engaged): standing on the footprint of width w the gimbals
+    push back like a 300 N m/rad spring, at most m g w/2; past atan(w/2 / l) they let go."""
+    half_w, l_ = vehicle.geometry.width_rolling / 2, vehicle.geometry.pivot_to_cg
+    c = vehicle.contact
+    d = theta - math.pi / 2
+    if engaged and abs(d) > math.atan(half_w / l_):
+        engaged = False
+    if not engaged and abs(d) < c.support_engage_angle:
+        engaged = True
+    if not engaged:
+        return 0.0, False
+    cap = vehicle.mass * vehicle.gravity * half_w
+    return float(np.clip(-c.support_stiffness * d - c.support_damping * rate, -cap, cap)), True
 
 
 def simulate(vehicle: Vehicle, ctl: TransitionController, target: str, theta: float,
              rate: float = 0.0, seconds: float = 10.0, seed: int = 0) -> Run:
-    """Eq. 6 pendulum on the rim, floor at theta = 0, 30 ms rotor lag, sensor noise."""
+    """Eq. 6 pendulum on the rim with the upright support, floor at theta = 0, 30 ms rotor
+    lag, sensor noise; a vehicle starting upright stands on its gimbals."""
     rng = np.random.default_rng(seed)
     thrust = np.zeros(4)
     out = Run()
     ctl.start(target, theta, rate, 0.0)  # type: ignore[arg-type]
     mu = vehicle.contact.friction
+    engaged = abs(theta - math.pi / 2) < 1e-9
     for i in range(round(seconds / DT)):
         t = i * DT
         meas = (theta + rng.normal(0, 0.002), rate + rng.normal(0, 0.005))
         cmd, st = ctl.compute(meas, target, t)  # type: ignore[arg-type]
         out.saturated |= set(st.saturated)
+        out.min_torque = min(out.min_torque, cmd.torque)
         for _ in range(5):
             h = DT / 5
             thrust += (cmd.thrusts - thrust) * h / vehicle.rotor.time_constant
             f = float(thrust[0] + thrust[3])
-            if theta > 1e-6 and not contact_ok(vehicle, theta, rate, f, mu):
+            out.min_thrust = min(out.min_thrust, f)
+            was = engaged
+            ms, engaged = gimbals(vehicle, theta, rate, engaged)
+            if was and not engaged and out.released_at is None:
+                out.released_at = t
+            if theta > 1e-6 and not contact_ok(vehicle, theta, rate, f, mu, support=ms):
                 out.contact_violations += 1
             rate += pendulum.angular_acceleration(vehicle, theta, f *
-                                                  vehicle.geometry.pivot_to_thrust) * h
+                                                  vehicle.geometry.pivot_to_thrust, ms) * h
             theta += rate * h
             if theta <= 0.0:
                 if out.touchdown_rate is None and rate < 0:
@@ -94,6 +123,8 @@ def test_stands_up_without_overshoot_or_slip(sim_config: Config) -> None:
 
 
 def test_lies_down_softly(sim_config: Config) -> None:
+    """From upright on the gimbals: push past their m g w/2, follow the reference down, touch
+    down slowly."""
     v = sim_config.vehicle
     tc = sim_config.controllers.transition
     ctl = TransitionController(tc, v)
@@ -102,16 +133,37 @@ def test_lies_down_softly(sim_config: Config) -> None:
     assert run.theta[-1] <= tc.done_angle
     assert run.contact_violations == 0
     assert min(run.theta) >= 0.0
-    rate = run.touchdown_rate if run.touchdown_rate is not None else 0.0
-    assert rate <= tc.touchdown_rate_max
+    assert run.touchdown_rate is not None and run.touchdown_rate <= tc.touchdown_rate_max
+    # it had to break out of the support: a tipping torque beyond the footprint's moment
+    cap = v.mass * v.gravity * v.geometry.width_rolling / 2
+    assert run.min_torque < -cap
+    assert run.released_at is not None and run.released_at < tc.duration
+
+
+def test_lie_down_with_support_unknown_to_the_plant_still_tracks(sim_config: Config) -> None:
+    """Started from inside the window but off the gimbals (theta = 80 deg, nothing holds it),
+    the controller does not count on a support and lies down all the same."""
+    v = sim_config.vehicle
+    tc = sim_config.controllers.transition
+    ctl = TransitionController(tc, v)
+    run = simulate(v, ctl, "flat", math.radians(80.0), seconds=8.0)
+    assert run.phase == "done", run.reason
+    assert run.contact_violations == 0
+    assert run.touchdown_rate is not None and run.touchdown_rate <= tc.touchdown_rate_max
 
 
 def test_overshoot_is_braked(sim_config: Config) -> None:
-    """Starting near upright and still rising fast, the brake (reversed 1 and 4) holds it."""
+    """Near upright and rising so fast that, unpowered, it would pass upright with energy to
+    spare: the brake reverses rotors 1 and 4 at once and the gimbals catch it."""
     v = sim_config.vehicle
+    theta0, rate0 = 1.25, 4.5
+    kinetic = 0.5 * pendulum.pivot_inertia(v) * rate0**2
+    climb = v.weight * v.geometry.pivot_to_cg * (1.0 - math.sin(theta0))
+    assert kinetic > 3.0 * climb  # coasting, it would tip over the far side
     ctl = TransitionController(sim_config.controllers.transition, v)
-    run = simulate(v, ctl, "upright", 1.25, rate=3.5)
+    run = simulate(v, ctl, "upright", theta0, rate=rate0)
     assert "brake" in run.saturated
+    assert run.min_thrust < 0.0  # reversed spin
     assert math.degrees(max(run.theta) - math.pi / 2) <= 3.0
     assert run.phase == "done", run.reason
 

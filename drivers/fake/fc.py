@@ -23,13 +23,14 @@ pitch, then yaw. Failsafes: GCS heartbeat loss (FS_GCS_*; only heartbeats from S
 count), battery low / critical (BATT_*), pilot input loss in STABILIZE / ALT_HOLD (lands).
 
 Direct rotor control (MAV_CMD_DO_SET_ACTUATOR, 187), mirroring rqd's Lua script on a real
-ArduPilot: params 1..4 in -1..1 (0 stop, +1 full forward, -1 full reverse, NaN unchanged)
-for rotors 1..4; value v -> normal-mode throttle U = 48 + |v| 1999 -> 3D band value
-(:func:`rqd.controllers.dshot.to_3d`, direction from the sign) -> PWM (1500 stop, the
-forward band's side per ``vehicle.dshot.forward_band``) held for ``links.rotors
-.actuator_timeout``, after which the output falls back to the flight code's (stopped while
-landed with throttle zero, MOT_SPIN_ARM = 0). Accepted only while armed: ArduPilot sends DShot
-0 to every motor while disarmed.
+ArduPilot (drivers/ardupilot/rqd_rotors.lua): params 1..4 in -1..1 (0 stop, +1 full forward,
+-1 full reverse, NaN unchanged) for rotors 1..4, param 7 the actuator set (0). Value a ->
+PWM by the script's rule (:func:`rqd.drivers.rotors.pwm_from_actuator`: 1500 +- 500 |a|, the
+forward side per ``vehicle.dshot.forward_band``), held for ``links.rotors.actuator_timeout``,
+after which the output falls back to the flight code's (stopped while landed with throttle
+zero, MOT_SPIN_ARM = 0). Results as the script's: DENIED out of -1..1, UNSUPPORTED for another
+set, TEMPORARILY_REJECTED for non-zero values while disarmed (ArduPilot sends DShot 0 to
+every motor while disarmed).
 
 Motor outputs: rotor i of the paper is output i (SERVOi_FUNCTION = motor i; a real vehicle
 maps its outputs to this order). Each output is a PWM value decoded as ArduPilot does
@@ -60,6 +61,7 @@ from rqd.controllers.mixer import unmix
 from rqd.controllers.rotor import speed_for_thrust
 from rqd.drivers.fake.dataflash import DataFlashWriter
 from rqd.drivers.fake.ports import PlantPort
+from rqd.drivers.rotors import pwm_from_actuator
 
 Msg = Any  # a pymavlink MAVLink_message
 Vec3 = tuple[float, float, float]
@@ -440,6 +442,7 @@ class FakeFC:
         self.manual_time: float | None = None
         self.actuator = [0.0] * ROTORS  # last DO_SET_ACTUATOR values
         self.actuator_until = [-math.inf] * ROTORS
+        self.actuator_pwm = [1500] * ROTORS
         self.pwm = [self._stop_pwm(i) for i in range(ROTORS)]
         self.rotor_cmd = [0.0] * ROTORS
         self._reset_controllers()
@@ -891,9 +894,7 @@ class FakeFC:
         for i in range(ROTORS):
             if now < self.actuator_until[i]:
                 overridden = True
-                v = self.actuator[i]
-                ua = 0.0 if v == 0 else DSHOT_MIN + abs(v) * (DSHOT_MAX - DSHOT_MIN)
-                pwms[i] = self._pwm_for_throttle(i, ua, v < 0)
+                pwms[i] = self.actuator_pwm[i]
         if overridden:
             self._rate_i = [0.0, 0.0, 0.0]
             self._vel_i = [0.0, 0.0, 0.0]
@@ -1206,16 +1207,19 @@ class FakeFC:
 
     def _set_actuator(self, now: float, p: tuple[float, ...]) -> int:
         vals = p[:ROTORS]
-        if any(_finite(v) and not -1.0 <= v <= 1.0 for v in vals):
+        if any(not math.isnan(v) and not -1.0 <= v <= 1.0 for v in vals):
             return RES_DENIED
-        if _finite(p[6]) and int(p[6]) != 0:
-            return RES_DENIED  # only actuator set 0 (motors 1..4)
-        if not self.armed:
+        if not _finite(p[6]) or int(p[6]) != 0:
+            return RES_UNSUPPORTED  # only actuator set 0 (motors 1..4), as the script
+        if not self.armed and any(_finite(v) and v != 0 for v in vals):
             return RES_TEMPORARILY_REJECTED
         until = now + self.cfg.links.rotors.actuator_timeout
+        pwm = pwm_from_actuator(self.cfg.vehicle.dshot, [0.0 if not _finite(v) else v
+                                                        for v in vals])
         for i, v in enumerate(vals):
             if _finite(v):
                 self.actuator[i] = float(v)
+                self.actuator_pwm[i] = int(pwm[i])
                 self.actuator_until[i] = until
         return RES_ACCEPTED
 

@@ -32,7 +32,9 @@ One contact model, three sets of coordinates of the same rigid body:
   Upright, the horn gimbals hold theta at pi/2 with a stiff support whose moment is limited
   to the weight's moment about the footprint edge (m g w/2); when the tipping moment (thrust,
   centrifugal, gyroscopic) wins, theta leaves the footprint (atan(w/2 / R_w)) and the
-  vehicle tips over. Arriving at upright too fast overshoots and tips over the far side.
+  vehicle tips over (controllers.pendulum.Support: the same model the transition controller
+  uses; a deliberate lie-down leaves the footprint the same way and reports ``tip_over``
+  "back to the face"). Arriving at upright too fast overshoots and tips over the far side.
   Reaching theta = 0 or pi again lands flat.
 
 Integration: fixed step (``rate`` Hz, >= 1 kHz); positions by velocity Verlet with the
@@ -61,7 +63,7 @@ from numpy.typing import ArrayLike
 
 from rqd.config import Config
 from rqd.config.vehicle import Vehicle
-from rqd.controllers import mixer, rotor, wheel
+from rqd.controllers import mixer, pendulum, rotor, wheel
 from rqd.drivers.fake.battery import Battery, PowerModel
 from rqd.drivers.fake.ports import F64, PlantPort
 from rqd.drivers.fake.world import Collider, Hit, World
@@ -211,11 +213,9 @@ class Plant:
         self._ttr = wc.turning_resistance
         self._tdamp = wc.turning_damping
         self._tbear = wc.wheel_bearing_friction
-        self._ks = cc.support_stiffness
-        self._cs = cc.support_damping
-        self._sup_max = self._W * self._hw
-        self._sup_win = math.atan2(self._hw, self._R)
-        self._sup_engage = cc.support_engage_angle
+        # the horn gimbals' upright support: controllers.pendulum.Support (one model for the
+        # plant and the transition controller), with the plant's CG height R_w
+        self._sup = pendulum.Support.of(v, cg_height=self._R)
         self._stick = cc.stick_speed
         self._flat_sin = math.sin(cc.flat_touchdown_angle)
         self._rest = cc.restitution
@@ -257,6 +257,7 @@ class Plant:
         self._crossed = False
         # diagnostics
         self._normal = self._W
+        self._td_rate: float | None = None
         self._friction = 0.0
         self._events: list[ContactEvent] = []
         self._touching: set[int] = set()
@@ -439,6 +440,12 @@ class Plant:
             return 0.0 if self._face > 0 else math.pi
         r = _rot(self._q)
         return math.acos(max(-1.0, min(1.0, r[2][2])))
+
+    @property
+    def touchdown_rate(self) -> float | None:
+        """|theta'| [rad/s] at the last touchdown from the rim onto a face (lying down, or
+        tipping over), None before any."""
+        return self._td_rate
 
     def theta_rate(self) -> float:
         """Rate of the transition angle [rad/s]."""
@@ -824,12 +831,8 @@ class Plant:
         fz = u * c
         dx_, dy_ = self._dist if self._dist_sigma > 0.0 else (0.0, 0.0)
         # support of the horn gimbals while upright
-        ms = 0.0
-        d = th - _HALF_PI
-        if self._engaged:
-            ms = -self._ks * d - self._cs * thd
-            lim = self._sup_max
-            ms = lim if ms > lim else (-lim if ms < -lim else ms)
+        ms = self._sup.torque(th, thd, True) if self._engaged else 0.0
+        th_before = th
         mg = self._iw * self._ww * r * s                       # gyroscopic tip of the wheel
         fy = fy_thr - m * vf * r + m * r * r * l_ * c + dy_   # lateral, with pseudo-forces
         ip = self._ixc + m * l_ * l_
@@ -918,14 +921,11 @@ class Plant:
         self._phi += h * ww_new
         self._th, self._thd = th, thd
         # support engagement and tip-over
-        dn = th - _HALF_PI
-        if self._engaged:
-            if abs(dn) > self._sup_win:
-                self._engaged = False
-                side = "far side" if dn > 0 else "back to the face"
-                self._event(EventKind.TIP_OVER, (self._cx, self._cy, 0.0), side)
-        elif abs(dn) < self._sup_engage or (d <= 0.0 <= dn) or (dn <= 0.0 <= d):
-            self._engaged = True
+        engaged = self._sup.engaged_after(self._engaged, th_before, th)
+        if self._engaged and not engaged:
+            side = "far side" if th > _HALF_PI else "back to the face"
+            self._event(EventKind.TIP_OVER, (self._cx, self._cy, 0.0), side)
+        self._engaged = engaged
         if th <= 0.0 or th >= math.pi:
             self._land_flat(th)
             return
@@ -967,6 +967,7 @@ class Plant:
         self._event(EventKind.LIFT_OFF, (self._cx, self._cy, 0.0), f"from {was}")
 
     def _land_flat(self, th: float) -> None:
+        self._td_rate = abs(self._thd)
         st = self._rim_full()
         rm = _rot((st[6], st[7], st[8], st[9]))
         self._mode = _FLAT

@@ -71,6 +71,10 @@ class PlantPort(Protocol):
         """Charge drawn since start [mAh]."""
         ...
 
+    def drain_battery(self, mah: float) -> None:
+        """Fault hook: take ``mah`` [mAh] out of the battery at once."""
+        ...
+
     def on_ground(self) -> bool:
         """True while any part touches the floor."""
         ...

@@ -97,9 +97,21 @@ class Transition(Model):
     timeout: float = Field(6.0, gt=0, le=120, description="Abort after this long [s]")
     overshoot_limit: float = Field(0.0524, gt=0, le=0.5,
                                    description="Overshoot past the target that aborts (3 deg) [rad]")
-    friction_margin: float = Field(0.7, gt=0, le=1,
+    friction_margin: float = Field(0.85, gt=0, le=1,
                                    description="Fraction of the friction cone the controller "
-                                               "may use [-]")
+                                               "may use [-]; holding still at about 29 deg "
+                                               "needs mu >= 0.62 (l/H = 0.69), so lying down "
+                                               "needs friction x margin above that")
+    floor_angle: float = Field(0.005, gt=0, le=0.1,
+                               description="Lying down, theta this close to flat is on the "
+                                           "floor: the touchdown rate is taken there and the "
+                                           "lift is capped at the gravity hold, ramped to zero "
+                                           "over done_time [rad]")
+    release_lead: float = Field(0.06, ge=0, le=0.5,
+                                description="Lying down, the support is dropped from the "
+                                            "model when theta + theta' release_lead leaves "
+                                            "the footprint window: the rotors' lag plus the "
+                                            "attitude delay [s]")
     touchdown_rate_max: float = Field(0.5, gt=0, le=10,
                                       description="Allowed theta rate on reaching flat [rad/s]")
     normal_force_min: float = Field(0.1, ge=0, le=1,

@@ -86,7 +86,7 @@ class DShot(Model):
     p2: float = Field(2.3, ge=-100.0, le=100.0, description="Linear coefficient [rad/s]")
     p3: float = Field(0.0, ge=-5000.0, le=5000.0, description="Offset [rad/s]")
     forward_band: Literal["low", "high"] = Field(
-        "high", description="3D mode: which throttle band (48..1047 low, 1048..2047 high) "
+        "low", description="3D mode: which throttle band (48..1047 low, 1048..2047 high) "
                             "spins the rotor forward; depends on the ESC's direction setting")
 
     @model_validator(mode="after")

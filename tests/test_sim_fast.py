@@ -1,0 +1,78 @@
+"""The whole stack in virtual time: the hybrid mission flies end to end, and scenarios load
+with clear errors for bad files."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from rqd.cli import main
+from rqd.config import Config, ConfigError
+from rqd.recorder import read_log
+from rqd.scenario import ScriptRunner, list_scenarios, load_scenario
+from rqd.sim_fast import run_fast
+
+
+@pytest.mark.slow
+def test_hybrid_mission_passes(sim_config: Config, tmp_path: Path) -> None:
+    sc = load_scenario("hybrid")
+    r = run_fast(sim_config, sc, tmp_path)
+    assert r.passed, (r.failure, r.criteria)
+    f = r.figures
+    assert f["steps_completed_fraction"] == 1.0
+    assert f["transitions"] == 3
+    assert f["transition_overshoot_deg"] <= 3.0
+    assert f["touchdown_rate"] is not None and f["touchdown_rate"] <= 0.5
+    assert f["pivot_violations"] == 0 and f["tip_overs"] == 0 and f["failsafes"] == 0
+    assert f["roll_rms_error_cm"] < 1.0
+    assert 0.9 < f["max_altitude_m"] < 1.15
+    # rolling costs a small fraction of flying (the paper: about 1/40)
+    assert f["rolling_power_w"] * 10 < f["flight_power_w"]
+    modes = {m.data["mode"] for m in read_log(tmp_path / "log.mcap") if m.topic == "/state"}
+    assert {"landed", "transitioning", "rolling", "taking_off", "flying", "landing",
+            "disarmed"} <= modes
+
+
+def test_scenarios_listed_and_valid() -> None:
+    names = list_scenarios()
+    assert "hybrid" in names
+    for n in names:
+        assert load_scenario(n).steps
+
+
+def test_bad_scenario_names_the_problem(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="no scenario 'nope'"):
+        load_scenario("nope")
+    p = tmp_path / "bad.toml"
+    p.write_text('name = "x"\n[[steps]]\nverb = "arm"\nwait = { timeout = -1 }\n')
+    with pytest.raises(ConfigError) as e:
+        load_scenario(str(p))
+    assert any("steps.0.wait.timeout" in str(x) for x in e.value.problems)
+    p.write_text("name = \n")
+    with pytest.raises(ConfigError, match="line 1"):
+        load_scenario(str(p))
+
+
+def test_runner_refusal_fails_the_step() -> None:
+    sc = load_scenario("hybrid")
+    r = ScriptRunner(sc)
+    step = r.poll(0.0, {"mode": "disarmed"})
+    assert step is not None and step.verb == "arm"
+    r.on_reply(0.1, {"ok": False, "error": {"code": "refused", "message": "not flat"}})
+    assert r.failed and "not flat" in r.failed and r.finished
+
+
+def test_runner_wait_timeout() -> None:
+    sc = load_scenario("hybrid")
+    r = ScriptRunner(sc)
+    r.poll(0.0, None)
+    r.on_reply(0.0, {"ok": True})
+    assert r.poll(1.0, {"mode": "disarmed", "substate": ""}) is None and not r.failed
+    assert r.poll(11.0, {"mode": "disarmed", "substate": ""}) is None
+    assert "waited 10 s for mode=landed" in r.failed
+
+
+def test_cli_list(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["sim", "--list"]) == 0
+    assert "hybrid" in capsys.readouterr().out
