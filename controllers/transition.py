@@ -6,23 +6,35 @@ Eqs. 6-8 with the full pivot inertia I_p = I_c + m l^2 (:mod:`rqd.controllers.pe
 along a minimum-jerk (quintic) reference from the starting angle to the target over
 ``controllers.transition.duration``. tau becomes F1 = F4 = tau / (2 H) (allocation).
 
-The upright support M_s (pendulum.Support, the same model as the plant's): standing, the horn
-gimbals hold the vehicle at pi/2 with up to m g w/2 (0.88 N m here) until the tilt passes the
-footprint window atan(w/2 / l) (about 18 deg). Lying down, a real vehicle has to push
-deliberately past that moment (1.7 N reversed on each of rotors 1 and 4, well within their
-reverse limit) and, inside the window, keep pushing against it, or the vehicle stays propped
-up while the reference runs away (the abort this model fixes). So the support is part of the
-computed-torque model: M_s is *evaluated along the reference* (desired compensation), not at
-the measured angle, because the support is a stiff constraint (k_s = 300 N m/rad: the
-attitude noise of 0.002 rad alone would make 0.6 N m of torque noise); whether it is engaged
-follows the measured angle through the plant's own rule (Support.engaged_after: engaged at
-the start of a lie-down that begins inside the window, let go beyond it, taken again at
-upright). The result is a push-off without a separate phase: once the reference leaves
-upright by k_s^-1 m g w/2 (3 mrad) the feedforward is the full support moment and the vehicle
-breaks out and follows the reference; past the window the feedforward drops with the support.
-Standing up, the support only engages in the last few mrad, where the reference-evaluated
-spring is consistent with the gimbals catching the vehicle. The floor-force limits below use
-the same M_s in theta''.
+The upright support M_s (pendulum.Support, the same function the plant integrates): standing,
+the horn gimbals hold the vehicle at pi/2 with up to m g w/2 (0.88 N m here) until the tilt
+passes the footprint window atan(w/2 / l) (about 18 deg). Lying down, a real vehicle has to
+push deliberately past that moment (about 1.7 N reversed on each of rotors 1 and 4, well
+within their reverse limit) and keep pushing against it inside the window; a controller that
+ignores it stays propped up while its reference runs away and aborts on the tracking error.
+So M_s is part of the computed-torque model, *evaluated along the reference* (desired
+compensation), not at the measured angle: the support is a stiff constraint (k_s = 300 N m/rad;
+the attitude noise of 0.002 rad alone would make 0.6 N m of torque noise). Whether it is
+engaged follows the measured angle through the plant's own rule (Support.engaged_after):
+engaged at the start of a lie-down that begins inside the window, let go beyond it, taken
+again at upright. This is the push-off, with no separate phase: once the reference has left
+upright by m g w / (2 k_s) (3 mrad) the feedforward is the whole support moment, the vehicle
+breaks out and follows the reference. Leaving the window the support drops at once and the
+needed torque jumps by m g w/2, from reversed to forward thrust; the rotors need about
+``release_lead`` (their lag through the reversal plus the attitude delay) to follow, so the
+feedforward lets go when theta + theta' release_lead leaves the window. Standing up, the
+support only engages in the last few mrad, where the reference-evaluated spring agrees with
+the gimbals catching the vehicle. The floor-force limits below use the same M_s in theta''.
+
+Friction: holding still at theta near 29 deg needs mu >= 0.62 with l/H = 0.69 (thrust tilted
+with the body), so lying down (which has to slow down and, after a disturbance, hold there)
+is only feasible when contact.friction * friction_margin exceeds that; the default margin is
+0.85 (mu 0.68 used of 0.8).
+
+Touchdown: lying down, once theta <= floor_angle the vehicle is on the floor: the rate there
+is the touchdown rate (checked against touchdown_rate_max), and from then on the lift is kept
+between 0 and the gravity hold m g l cos(theta), ramped to zero over done_time, so the rotors
+hand the weight to the floor instead of lifting the vehicle back onto its rim.
 
 Limits (each reported in Status.saturated when it binds):
 - rotor thrust: the pair's torque range, reversed spin for negative torque ("thrust");
@@ -39,8 +51,7 @@ Completion: |theta - target| <= done_angle and |theta'| <= done_rate for done_ti
 timeout, on overshoot past overshoot_limit, or when the tracking error exceeds abort_error
 (or the thrust stays saturated for abort_saturated_time while the error grows): a new
 reference then heads back to the side the transition started from (given max(timeout,
-2 duration) to get there, else "failed"). Lying down, the rate on
-reaching flat is checked against touchdown_rate_max.
+2 duration) to get there, else "failed").
 """
 
 from __future__ import annotations

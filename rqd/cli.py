@@ -22,6 +22,7 @@ COMMANDS: dict[str, str] = {
     "watch": "rqd.cli_remote",
     "bench": "rqd.cli_bench",
     "calibrate": "rqd.cli_calibrate",
+    "fakes": "rqd.cli_fakes",
 }
 
 

@@ -1,11 +1,14 @@
-"""What a scenario run measures, from state messages and the plant's ground truth.
+"""What a scenario run measures, from the daemon's state messages and the plant's ground
+truth (:func:`rqd.fakes.truth_sample`), both sampled at the state rate. The same code serves
+fast runs (truth read off the plant in-process) and real-time runs (truth over Zenoh).
 
 Figures (keys of :meth:`Metrics.figures`): steps_completed_fraction, failsafes, transitions,
 transition_overshoot_deg (largest angle past the target, any transition), touchdown_rate
-(pivot rate on reaching flat when lying down [rad/s]), pivot_violations (the pivot lifted or
-slid during a transition), tip_overs, collisions, roll_rms_error_cm and roll_max_error_cm
-(plant position vs the rolling reference while tracking, after 2 s of tracking), rolling_power_w
-(mean electrical power while rolling), rolling_j_per_m, flight_power_w, max_altitude_m.
+(pivot rate just before reaching flat when lying down [rad/s]), pivot_violations (the pivot
+lifted or slid during a transition), tip_overs, collisions, roll_rms_error_cm and
+roll_max_error_cm (true position vs the rolling reference while tracking, after 2 s of
+tracking), rolling_power_w (mean electrical power while rolling), rolling_j_per_m,
+flight_power_w, max_altitude_m.
 """
 
 from __future__ import annotations
@@ -14,9 +17,7 @@ import math
 from typing import Any
 
 from rqd.config import Config
-from rqd.drivers.fake.plant import EventKind, Plant
 from rqd.scenario import Scenario, ScriptRunner
-from rqd.tick import TickResult
 
 HALF_PI = math.pi / 2
 SETTLE = 2.0  # s of tracking before the error counts
@@ -42,22 +43,20 @@ class Metrics:
         self.pivot_violations = 0
         self.tip_overs = 0
         self.collisions = 0
-        self._roll_e = 0.0
-        self._roll_t = 0.0
+        self._energy: dict[str, float] = {"rolling": 0.0, "flying": 0.0}
+        self._time: dict[str, float] = {"rolling": 0.0, "flying": 0.0}
         self._roll_d = 0.0
-        self._fly_e = 0.0
-        self._fly_t = 0.0
         self._last_t: float | None = None
         self._last_xy: tuple[float, float] | None = None
-        self.max_alt = 0.0
-        self._mode = ""
         self._theta_rate = 0.0
+        self.max_alt = 0.0
         self.ready_at: float | None = None
         """When the links came up; failsafes before that are the start-up's, not the run's."""
 
-    def on_state(self, t: float, s: dict[str, Any], plant: Plant) -> None:
-        """One state message (at the state rate)."""
-        p = plant.position()
+    def on_sample(self, t: float, s: dict[str, Any], truth: dict[str, Any]) -> None:
+        """One state message with the ground truth of the same moment."""
+        p = truth["position"]
+        mode, sub = str(s.get("mode")), str(s.get("substate"))
         ref = s.get("reference") or {}
         rp = ref.get("position") if ref.get("kind") == "path" else None
         tr = self.trace
@@ -67,14 +66,14 @@ class Metrics:
         tr["z"].append(float(p[2]))
         tr["ref_x"].append(float(rp[0]) if rp else math.nan)
         tr["ref_y"].append(float(rp[1]) if rp else math.nan)
-        tr["theta"].append(plant.theta())
+        tr["theta"].append(float(truth["theta"]))
         att = s.get("attitude") or [math.nan] * 3
         tr["roll"].append(att[0])
         tr["pitch"].append(att[1])
-        tr["power"].append(plant.electrical_power())
-        self.modes.append(f"{s.get('mode')}/{s.get('substate')}")
+        tr["power"].append(float(truth["power"]))
+        self.modes.append(f"{mode}/{sub}")
         self.max_alt = max(self.max_alt, float(p[2]))
-        mode, sub = s.get("mode"), s.get("substate")
+        # rolling tracking error
         if mode == "rolling" and sub == "tracking" and rp:
             if self._track_since is None:
                 self._track_since = t
@@ -85,59 +84,49 @@ class Metrics:
                 self._errmax = max(self._errmax, e)
         else:
             self._track_since = None
-
-    def on_tick(self, t: float, res: TickResult, plant: Plant) -> None:
-        """Every control tick: transitions and power bookkeeping."""
-        mode = str(res.output.mode)
-        sub = str(res.output.substate)
+        # transitions
+        th = float(truth["theta"])
         if mode == "transitioning":
             d = "up" if sub.startswith("to_roll") else "down"
             if self._dir != d:
                 self._dir = d
                 self.transitions += 1
-            th = plant.theta()
             self._overshoot = max(self._overshoot, th - HALF_PI if d == "up" else -th)
-        else:
+        for ev in truth.get("events", ()):
+            k = ev["kind"]
+            if k in ("lift_off", "slide") and self._dir is not None:
+                self.pivot_violations += 1
+            elif k == "tip_over" and self._dir != "down":
+                # leaving upright on purpose (lying down) is the plant's "back to the face"
+                self.tip_overs += 1
+            elif k == "collision":
+                self.collisions += 1
+            elif k == "touch_down" and self._dir == "down":
+                self.touchdown_rates.append(abs(self._theta_rate))
+        if mode != "transitioning":
             self._dir = None
+        self._theta_rate = float(truth["theta_rate"])
+        # energy per mode
         dt = 0.0 if self._last_t is None else t - self._last_t
         self._last_t = t
-        pw = plant.electrical_power()
-        p = plant.position()
         xy = (float(p[0]), float(p[1]))
         step = math.hypot(xy[0] - self._last_xy[0], xy[1] - self._last_xy[1]) \
             if self._last_xy is not None else 0.0
         self._last_xy = xy
-        if mode == "rolling":
-            self._roll_e += pw * dt
-            self._roll_t += dt
-            self._roll_d += step
-        elif mode == "flying":
-            self._fly_e += pw * dt
-            self._fly_t += dt
-        self._mode = mode
-
-    def on_plant(self, t: float, plant: Plant) -> None:
-        """Every plant step: contact events."""
-        for ev in plant.drain_events():
-            if ev.kind in (EventKind.LIFT_OFF, EventKind.SLIDE) and self._dir is not None:
-                self.pivot_violations += 1
-            elif ev.kind == EventKind.TIP_OVER and self._dir != "down":
-                # leaving upright on purpose (lying down) is the plant's "back to the face"
-                self.tip_overs += 1
-            elif ev.kind == EventKind.COLLISION:
-                self.collisions += 1
-            elif ev.kind == EventKind.TOUCH_DOWN and self._dir == "down":
-                self.touchdown_rates.append(abs(self._theta_rate))
-        self._theta_rate = plant.theta_rate()
+        if mode in self._energy:
+            self._energy[mode] += float(truth["power"]) * dt
+            self._time[mode] += dt
+            if mode == "rolling":
+                self._roll_d += step
 
     def figures(self, runner: ScriptRunner, events: list[dict[str, Any]]) -> dict[str, Any]:
         """Every figure of the run."""
         n = len(self.sc.steps)
-        done = sum(1 for r in runner.records if r.reached_at is not None or (
-            r.reply is not None and r is runner.records[-1] and runner.done))
+        done = sum(1 for r in runner.records if r.reached_at is not None)
         t0 = self.ready_at if self.ready_at is not None else math.inf
         fs = [e for e in events if e.get("kind") == "failsafe" and e.get("level") != "info"
               and e.get("what") != "cleared" and float(e.get("t", 0.0)) >= t0]
+        er, tr = self._energy, self._time
         return {
             "steps_completed_fraction": done / n if n else 1.0,
             "failsafes": len(fs),
@@ -150,9 +139,9 @@ class Metrics:
             "collisions": self.collisions,
             "roll_rms_error_cm": 100 * math.sqrt(self._err2 / self._errn) if self._errn else None,
             "roll_max_error_cm": 100 * self._errmax if self._errn else None,
-            "rolling_power_w": self._roll_e / self._roll_t if self._roll_t > 0 else None,
-            "rolling_j_per_m": self._roll_e / self._roll_d if self._roll_d > 0.05 else None,
-            "flight_power_w": self._fly_e / self._fly_t if self._fly_t > 0 else None,
+            "rolling_power_w": er["rolling"] / tr["rolling"] if tr["rolling"] > 0 else None,
+            "rolling_j_per_m": er["rolling"] / self._roll_d if self._roll_d > 0.05 else None,
+            "flight_power_w": er["flying"] / tr["flying"] if tr["flying"] > 0 else None,
             "max_altitude_m": self.max_alt,
         }
 

@@ -141,8 +141,9 @@ class ScriptRunner:
 
     @property
     def done(self) -> bool:
-        """All steps sent and waited for."""
-        return self.index >= len(self.scenario.steps) and not self._waiting_reply
+        """All steps sent, answered and waited for."""
+        return (self.index >= len(self.scenario.steps) and not self._waiting_reply
+                and self._reply_at is None)
 
     @property
     def finished(self) -> bool:

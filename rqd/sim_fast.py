@@ -20,6 +20,7 @@ from rqd.config import Config
 from rqd.drivers.fake.fc import FakeFC
 from rqd.drivers.fake.plant import Plant
 from rqd.drivers.fake.servo import FakeRmdx
+from rqd.fakes import place, truth_sample
 from rqd.inproc import InProcessFc, InProcessServo, apply, snapshot
 from rqd.metrics import Metrics
 from rqd.recorder import Recorder, pose_message
@@ -63,11 +64,7 @@ def _ready(state: dict[str, Any] | None) -> bool:
 def build_plant(cfg: Config, sc: Scenario) -> Plant:
     """The plant for a scenario, placed at its start."""
     plant = Plant(cfg.vehicle, rate=cfg.fakes.plant_rate, world=sc.world, seed=cfg.fakes.seed)
-    x, y = sc.start.position
-    if sc.start.posture == "upright":
-        plant.place_upright(x, y, sc.start.yaw)
-    else:
-        plant.place_flat(x, y, sc.start.yaw)
+    place(plant, sc.start)
     return plant
 
 
@@ -98,6 +95,7 @@ def run_fast(cfg: Config, sc: Scenario, out: Path | None = None,
     pending: dict[int, Any] = {}
     n = 0
     ready_at: float | None = None
+    plant_events: list[dict[str, Any]] = []
     try:
         while t < sc.time_limit and not runner.finished:
             if ready_at is None and t > READY_TIMEOUT:
@@ -142,19 +140,20 @@ def run_fast(cfg: Config, sc: Scenario, out: Path | None = None,
                                                {"period_s": tick.period(),
                                                 "late_p99_s": rep.late_p99_s,
                                                 "missed": rep.missed})
-                    metrics.on_state(t, last_state, plant)
+                    metrics.on_sample(t, last_state, truth_sample(plant, plant_events))
+                    plant_events = []
                     if rec:
                         rec.write("/state", t, last_state)
                         rec.write("/pose", t, pose_message(t, plant.position(), plant.attitude()))
                         rec.write("/controller", t, res.dispatch.controller)
                     if progress is not None:
                         progress(t, last_state)
-                metrics.on_tick(t, res, plant)
                 next_ctrl += tick.period()
             fc.on_tick(fake_fc.tick(t), t)
             servo.tick(t)
             plant.step(h)
-            metrics.on_plant(t, plant)
+            for e in plant.drain_events():
+                plant_events.append({"kind": str(e.kind), "t": e.t, "detail": e.detail})
             n += 1
             t = n * h
     finally:

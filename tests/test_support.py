@@ -85,6 +85,9 @@ def test_plant_support_limit(vehicle: Vehicle, fraction: float, holds: bool) -> 
         kinds = [e.kind for e in p.events]
         assert kinds[0] is EventKind.TIP_OVER and "face" in p.events[0].detail
         assert kinds[-1] is EventKind.TOUCH_DOWN and p.mode is Mode.FLAT
+        # falling from the window edge unbraked it lands hard, and the event says how hard
+        assert p.events[-1].rate == p.touchdown_rate
+        assert p.touchdown_rate is not None and p.touchdown_rate > 2.0
 
 
 # -- closed loop: the transition controller on the full plant --------------------------------
@@ -126,7 +129,8 @@ def close_loop(cfg: Config, target: str, upright: bool, seconds: float = 8.0,
         if cmd.phase in ("done", "aborted", "failed"):
             break
     out.events = [e.kind for e in plant.events]
-    out.touchdown_rate = plant.touchdown_rate
+    rates = [e.rate for e in plant.events if e.kind is EventKind.TOUCH_DOWN and e.rate is not None]
+    out.touchdown_rate = max(rates) if rates else None
     return out
 
 
@@ -137,8 +141,8 @@ def test_full_plant_lies_down_from_the_gimbals(sim_config: Config) -> None:
     run = close_loop(sim_config, "flat", upright=True)
     assert run.phase == "done", run.reason
     assert EventKind.SLIDE not in run.events and EventKind.LIFT_OFF not in run.events
-    assert run.events[-1] is EventKind.TOUCH_DOWN
-    assert run.touchdown_rate is not None and run.touchdown_rate <= tc.touchdown_rate_max
+    assert run.events[0] is EventKind.TIP_OVER and run.events[-1] is EventKind.TOUCH_DOWN
+    assert run.touchdown_rate is not None and 0.0 < run.touchdown_rate <= tc.touchdown_rate_max
     assert run.max_error < tc.abort_error / 2
 
 

@@ -204,3 +204,24 @@ def test_bad_input_is_safe(sim_config: Config) -> None:
     assert not st.ok and "measurement" in st.reason
     cmd, st = ctl.compute((0.0, 0.0), None, 0.0)
     assert st.ok and cmd.phase == "idle"
+
+
+def test_on_the_floor_the_rotors_hand_over_the_weight(sim_config: Config) -> None:
+    """Lying down and already on the floor while the reference is still above it: the lift
+    never exceeds the gravity hold (it would pivot the vehicle back up) and reaches zero
+    within done_time."""
+    v = sim_config.vehicle
+    tc = sim_config.controllers.transition
+    ctl = TransitionController(tc, v)
+    ctl.start("flat", 0.3, -0.5, 0.0)
+    hold = pendulum.gravity_torque(v, 0.0)
+    torques = []
+    for i in range(200):
+        t = 1.6 + i * DT  # reference still about 0.05 rad up, vehicle on the floor
+        cmd, st = ctl.compute((0.0, 0.0), "flat", t)
+        torques.append(cmd.torque)
+        assert st.ok, st.reason
+    assert max(torques) <= hold + 1e-9
+    n_ramp = round(tc.done_time / DT) + 1
+    assert all(tq == pytest.approx(0.0, abs=1e-9) for tq in torques[n_ramp:])
+    assert ctl.phase == "done" and ctl.touchdown_rate == 0.0

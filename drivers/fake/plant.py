@@ -109,6 +109,8 @@ class ContactEvent:
     mode: Mode
     """Contact mode after the event."""
     detail: str = ""
+    rate: float | None = None
+    """|theta'| [rad/s] when a rim touchdown lands on a face (None for other events)."""
 
 
 @dataclass(frozen=True)
@@ -216,6 +218,8 @@ class Plant:
         # the horn gimbals' upright support: controllers.pendulum.Support (one model for the
         # plant and the transition controller), with the plant's CG height R_w
         self._sup = pendulum.Support.of(v, cg_height=self._R)
+        self._sup_torque = self._sup.torque          # bound once: the step calls them
+        self._sup_after = self._sup.engaged_after
         self._stick = cc.stick_speed
         self._flat_sin = math.sin(cc.flat_touchdown_angle)
         self._rest = cc.restitution
@@ -831,7 +835,7 @@ class Plant:
         fz = u * c
         dx_, dy_ = self._dist if self._dist_sigma > 0.0 else (0.0, 0.0)
         # support of the horn gimbals while upright
-        ms = self._sup.torque(th, thd, True) if self._engaged else 0.0
+        ms = self._sup_torque(th, thd, True) if self._engaged else 0.0
         th_before = th
         mg = self._iw * self._ww * r * s                       # gyroscopic tip of the wheel
         fy = fy_thr - m * vf * r + m * r * r * l_ * c + dy_   # lateral, with pseudo-forces
@@ -921,7 +925,7 @@ class Plant:
         self._phi += h * ww_new
         self._th, self._thd = th, thd
         # support engagement and tip-over
-        engaged = self._sup.engaged_after(self._engaged, th_before, th)
+        engaged = self._sup_after(self._engaged, th_before, th)
         if self._engaged and not engaged:
             side = "far side" if th > _HALF_PI else "back to the face"
             self._event(EventKind.TIP_OVER, (self._cx, self._cy, 0.0), side)
@@ -978,7 +982,7 @@ class Plant:
         self._engaged = False
         self._sliding = False
         self._event(EventKind.TOUCH_DOWN, (self._cx, self._cy, 0.0),
-                    "flat" if th <= 0.0 else "flat, upside down")
+                    "flat" if th <= 0.0 else "flat, upside down", self._td_rate)
 
     def _respond_rim(self) -> None:
         th, psi, l_ = self._th, self._psi, self._R
@@ -1014,10 +1018,12 @@ class Plant:
         self._touching = now
 
     # -- bookkeeping ----------------------------------------------------------------------------------
-    def _event(self, kind: EventKind, point: tuple[float, float, float], detail: str) -> None:
+    def _event(self, kind: EventKind, point: tuple[float, float, float], detail: str,
+               rate: float | None = None) -> None:
         if len(self._events) >= _EVENT_CAP:
             del self._events[0]
-        self._events.append(ContactEvent(kind, self._n * self.h, point, self.mode, detail))
+        self._events.append(ContactEvent(kind, self._n * self.h, point, self.mode, detail,
+                                         rate))
         self._cache_n = -1
 
     def _full(self) -> tuple[float, ...]:

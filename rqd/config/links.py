@@ -54,10 +54,10 @@ class ServoLink(Model):
     host: str = Field("127.0.0.1", description="socketcand server host (socketcand only)")
     port: int = Field(29536, ge=1, le=65535, description="socketcand server port")
     motor_id: int = Field(1, ge=1, le=32, description="Motor CAN id (RMD-X 1..32, ODrive node)")
-    comm_loss_timeout_ms: int = Field(200, ge=0, le=60000,
+    comm_loss_timeout_ms: int = Field(300, ge=0, le=60000,
                                       description="0xB3 comm-loss protection [ms], 0 = off")
     telemetry_rate: float = Field(100.0, gt=0, le=1000, description="Status poll rate [Hz]")
-    timeout: float = Field(0.1, gt=0, le=10, description="Silence that declares link lost [s]")
+    timeout: float = Field(0.25, gt=0, le=10, description="Silence that declares link lost [s]")
     direction: Literal[1, -1] = Field(1, description="+1 if positive servo speed rolls forward")
 
 

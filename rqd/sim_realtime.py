@@ -1,0 +1,218 @@
+"""``rqd sim --realtime``: the daemon against the fakes over the real protocols on loopback.
+
+Three processes, as on the vehicle plus a ground station: ``rqd fakes`` (plant, fake flight
+controller on UDP, fake servo behind socketcand), ``rqd run`` (the daemon: MAVSDK to the fake
+FC, python-can to the fake servo, Zenoh for commands), and this one, which plays the
+scenario's script over Zenoh exactly as ``rqd cmd`` would and measures. Free ports are picked
+for every link; both children are stopped (SIGTERM, then SIGKILL) whatever happens.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from rqd.client import Client, StateWaiter
+from rqd.config import Config
+from rqd.fakes import truth_key
+from rqd.metrics import Metrics
+from rqd.scenario import Scenario, ScriptRunner
+from rqd.sim_fast import SimResult, _ready
+
+READY_TIMEOUT = 45.0  # s for fakes + daemon to come up and the links to be ok
+COMMAND_TIMEOUT = 5.0  # s per command round trip
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    """A loopback port free a moment ago (TCP or UDP)."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def write_run_config(cfg: Config, out: Path, fc_port: int, servo_port: int,
+                     zenoh_port: int) -> Path:
+    """A config for this run: the given config with fresh loopback ports and logs in ``out``."""
+    data = cfg.model_dump(mode="json", exclude_none=True)
+    data["links"]["fc"]["url"] = f"udpout://127.0.0.1:{fc_port}"
+    data["links"]["servo"].update(interface="socketcand", host="127.0.0.1", port=servo_port)
+    data["fakes"].update(fc_port=fc_port, servo_port=servo_port)
+    data["zenoh"].update(listen=[f"tcp/127.0.0.1:{zenoh_port}"], connect=[], mode="peer")
+    data["logging"]["directory"] = str(out)
+    lines: list[str] = []
+
+    def emit(prefix: str, d: dict[str, Any]) -> None:
+        scalars = {k: v for k, v in d.items() if not isinstance(v, dict)}
+        tables = {k: v for k, v in d.items() if isinstance(v, dict)}
+        if scalars:
+            lines.append(f"[{prefix}]")
+            lines.extend(f"{k} = {_toml_value(v)}" for k, v in scalars.items())
+            lines.append("")
+        for k, v in tables.items():
+            emit(f"{prefix}.{k}" if prefix else k, v)
+
+    for section, body in data.items():
+        emit(section, body)
+    p = out / "run-config.toml"
+    p.write_text("# written by rqd sim --realtime for one run\n" + "\n".join(lines))
+    return p
+
+
+def _spawn(args: list[str], log: Path) -> subprocess.Popen[str]:
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.Popen([sys.executable, "-m", "rqd", *args], stdout=subprocess.PIPE,
+                            stderr=open(log, "w"), text=True, env=env,  # noqa: SIM115
+                            start_new_session=True)
+
+
+def _stop(p: subprocess.Popen[str] | None, timeout: float = 10.0) -> int | None:
+    if p is None:
+        return None
+    if p.poll() is None:
+        p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait(5)
+    return p.returncode
+
+
+def _first_line(p: subprocess.Popen[str], timeout: float) -> str:
+    box: list[str] = []
+    th = threading.Thread(target=lambda: box.append(p.stdout.readline() if p.stdout else ""),
+                          daemon=True)
+    th.start()
+    th.join(timeout)
+    return box[0] if box else ""
+
+
+class _Truth:
+    def __init__(self) -> None:
+        self.latest: dict[str, Any] | None = None
+        self.events: list[dict[str, Any]] = []
+        self.lock = threading.Lock()
+
+    def __call__(self, sample: Any) -> None:
+        msg = json.loads(sample.payload.to_bytes())
+        with self.lock:
+            self.events += msg.get("events", [])
+            self.latest = msg
+
+    def take(self) -> dict[str, Any] | None:
+        with self.lock:
+            if self.latest is None:
+                return None
+            out = dict(self.latest, events=self.events)
+            self.events = []
+            return out
+
+
+def run_realtime(cfg: Config, sc: Scenario, out: Path,
+                 progress: Callable[[float, dict[str, Any]], None] | None = None) -> SimResult:
+    """Run ``sc`` in real time against the fakes; the flight log lands in ``out/log.mcap``."""
+    wall0 = time.monotonic()
+    out.mkdir(parents=True, exist_ok=True)
+    fc_port, servo_port = free_port(socket.SOCK_DGRAM), free_port()
+    z_port, truth_port = free_port(), free_port()
+    run_cfg = write_run_config(cfg, out, fc_port, servo_port, z_port)
+    fakes = daemon = None
+    client: Client | None = None
+    runner = ScriptRunner(sc)
+    metrics = Metrics(cfg, sc)
+    events: list[dict[str, Any]] = []
+    failure = ""
+    t_sim = 0.0
+    loop_stats: dict[str, Any] = {}
+    try:
+        fakes = _spawn(["fakes", "--config", str(run_cfg), "--scenario", sc.name,
+                        "--truth", f"tcp/127.0.0.1:{truth_port}"],
+                       out / "fakes.log")
+        line = _first_line(fakes, 20.0)
+        if not line.startswith("{"):
+            raise RuntimeError(f"rqd fakes did not start: {line!r}; see {out / 'fakes.log'}")
+        daemon = _spawn(["run", "--config", str(run_cfg), "--log", str(out / "log.mcap")],
+                        out / "daemon.log")
+        z = cfg.zenoh.model_copy(update={"listen": (f"tcp/127.0.0.1:{z_port}",),
+                                         "connect": ()})
+        client = Client(z, connect=(f"tcp/127.0.0.1:{z_port}", f"tcp/127.0.0.1:{truth_port}"))
+        states = StateWaiter()
+        client.on_state(states)
+        client.on_event(events.append)
+        truth = _Truth()
+        sub = client.session.declare_subscriber(truth_key(z.vehicle_id), truth)
+        first = states.wait(lambda s: _ready(s), READY_TIMEOUT)
+        if first is None:
+            raise RuntimeError(f"the daemon's links did not come up within {READY_TIMEOUT:g} s"
+                               f"; see {out / 'daemon.log'} and {out / 'fakes.log'}")
+        metrics.ready_at = float(first["t"])
+        t_start = float(first["t"])
+        seen = states.count
+        while not runner.finished:
+            if daemon.poll() is not None:
+                raise RuntimeError(f"the daemon exited with {daemon.returncode}; see "
+                                   f"{out / 'daemon.log'}")
+            if fakes.poll() is not None:
+                raise RuntimeError(f"the fakes exited with {fakes.returncode}")
+            s = states.wait(lambda _s: states.count > seen, 1.0)
+            if s is None:
+                continue
+            seen = states.count
+            t_sim = float(s["t"])
+            if t_sim - t_start > sc.time_limit:
+                runner.failed = f"time limit {sc.time_limit:g} s reached at step {runner.index}"
+                break
+            tr = truth.take()
+            if tr is not None:
+                metrics.on_sample(t_sim, s, tr)
+            if progress is not None:
+                progress(t_sim, s)
+            step = runner.poll(t_sim, s)
+            if step is not None:
+                reply = client.command(step.verb, step.args, timeout=COMMAND_TIMEOUT)
+                runner.on_reply(float(states.latest["t"]) if states.latest else t_sim, reply)
+        sub.undeclare()
+        if states.latest is not None:
+            loop_stats = states.latest.get("loop", {})
+    except RuntimeError as e:
+        failure = str(e)
+    finally:
+        if client is not None:
+            client.close()
+        rc_daemon = _stop(daemon)
+        rc_fakes = _stop(fakes)
+    if not failure and rc_daemon not in (0, None):
+        failure = f"the daemon did not stop cleanly (exit {rc_daemon}); see {out / 'daemon.log'}"
+    failure = failure or runner.failed
+    figures = metrics.figures(runner, events)
+    figures["daemon_exit"] = rc_daemon
+    figures["fakes_exit"] = rc_fakes
+    figures["daemon_loop"] = loop_stats
+    crit = metrics.judge(figures)
+    passed = not failure and all(c["pass"] for c in crit)
+    return SimResult(sc.name, passed, t_sim, time.monotonic() - wall0, figures, crit,
+                     runner.summary(), failure, events, metrics.trace)
+
+
