@@ -84,13 +84,20 @@ class DriverTimeout(DriverError, TimeoutError):
 
 
 async def deadline(aw: Awaitable[T], seconds: float, what: str) -> T:
-    """Await ``aw`` for at most ``seconds`` [s]; raise :class:`DriverTimeout` naming ``what``."""
+    """Await ``aw`` for at most ``seconds`` [s]; raise :class:`DriverTimeout` naming ``what``.
+
+    Built on ``asyncio.timeout`` rather than ``asyncio.wait_for``: on Python 3.11 wait_for
+    swallows a cancellation that arrives as the inner await completes, which would let a
+    cancelled driver task run on. A timeout raised inside ``aw`` passes through unchanged.
+    """
+    cm = asyncio.timeout(seconds)
     try:
-        return await asyncio.wait_for(aw, seconds)
-    except DriverTimeout:
-        raise  # an inner deadline: keep its name
+        async with cm:
+            return await aw
     except TimeoutError:
-        raise DriverTimeout(what, seconds) from None
+        if cm.expired():
+            raise DriverTimeout(what, seconds) from None
+        raise
 
 
 @dataclass(frozen=True, slots=True)
@@ -170,6 +177,7 @@ class Driver(abc.ABC):
         self._generation = 0
         self._task: asyncio.Task[None] | None = None
         self._unlock = asyncio.Event()
+        self._stopping = False
 
     # ---- what the core reads -------------------------------------------------------------
     @property
@@ -218,6 +226,7 @@ class Driver(abc.ABC):
         """Start the supervision task (returns at once; watch :attr:`state`)."""
         if self._task is not None:
             return
+        self._stopping = False
         self._started_at = self.clock()
         self._task = asyncio.get_running_loop().create_task(self._supervise(),
                                                             name=f"{self.name}-supervisor")
@@ -225,10 +234,12 @@ class Driver(abc.ABC):
     async def stop(self) -> None:
         """Stop supervision and close the transport."""
         task, self._task = self._task, None
-        if task is not None:
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+        self._stopping = True
+        while task is not None and not task.done():
+            task.cancel()  # again if a cancellation got lost in a library's await
+            await asyncio.wait({task}, timeout=0.1)
+        if task is not None and not task.cancelled() and task.exception() is not None:
+            self.log.error("%s: supervisor failed: %r", self.name, task.exception())
         await self._safe_close()
 
     def reset_lockout(self) -> None:
@@ -283,7 +294,7 @@ class Driver(abc.ABC):
 
     async def _supervise(self) -> None:
         first = True
-        while True:
+        while not self._stopping:
             if not first:
                 self._reconnects += 1
             first = False

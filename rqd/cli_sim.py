@@ -37,6 +37,8 @@ def register(sub: Any) -> None:
                    help="config (default: the bundled sim.toml)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.add_argument("--free-ports", action="store_true",
+                   help="realtime: pick free loopback ports instead of the config's")
     p.set_defaults(func=run)
 
 
@@ -107,7 +109,8 @@ def run(args: argparse.Namespace) -> int:
             res = run_fast(cfg, sc, out, progress=prog)
         else:
             from rqd.sim_realtime import run_realtime
-            res = run_realtime(cfg, sc, out, progress=prog)
+            res = run_realtime(cfg, sc, out, progress=prog, free_ports=args.free_ports,
+                               announce=lambda m: print(m, file=sys.stderr, flush=True))
         prog.done()
         rep = report_dict(res, mode, cfg_path, cfg.fakes.seed)
         write_report(out, rep)

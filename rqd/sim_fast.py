@@ -43,6 +43,8 @@ class SimResult:
     failure: str = ""
     events: list[dict[str, Any]] = field(default_factory=list)
     trace: dict[str, list[float]] = field(default_factory=dict)
+    modes: list[str] = field(default_factory=list)
+    """mode/substate at each state sample."""
 
     @property
     def speedup(self) -> float:
@@ -167,4 +169,4 @@ def run_fast(cfg: Config, sc: Scenario, out: Path | None = None,
     crit = metrics.judge(figures)
     passed = not runner.failed and all(c["pass"] for c in crit)
     return SimResult(sc.name, passed, t, time.perf_counter() - wall0, figures, crit,
-                     runner.summary(), runner.failed, events, metrics.trace)
+                     runner.summary(), runner.failed, events, metrics.trace, metrics.modes)

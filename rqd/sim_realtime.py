@@ -130,13 +130,47 @@ class _Truth:
             return out
 
 
+def port_free(port: int, kind: int = socket.SOCK_STREAM) -> bool:
+    """Whether ``port`` on 127.0.0.1 can be bound now."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def _zenoh_port(cfg: Config) -> int:
+    for e in cfg.zenoh.listen:
+        if e.startswith("tcp/") and e.rsplit(":", 1)[-1].isdigit():
+            return int(e.rsplit(":", 1)[-1])
+    return 0
+
+
+def choose_ports(cfg: Config, free: bool) -> tuple[int, int, int]:
+    """(fc UDP, servo TCP, Zenoh TCP): the config's own, so that ``rqd cmd`` and ``rqd watch``
+    find the run with their defaults, unless ``free`` or one is taken (then fresh ones)."""
+    want = (cfg.fakes.fc_port, cfg.fakes.servo_port, _zenoh_port(cfg))
+    kinds = (socket.SOCK_DGRAM, socket.SOCK_STREAM, socket.SOCK_STREAM)
+    out = []
+    for port, kind in zip(want, kinds, strict=True):
+        out.append(port if not free and port and port_free(port, kind) else free_port(kind))
+    return out[0], out[1], out[2]
+
+
 def run_realtime(cfg: Config, sc: Scenario, out: Path,
-                 progress: Callable[[float, dict[str, Any]], None] | None = None) -> SimResult:
+                 progress: Callable[[float, dict[str, Any]], None] | None = None,
+                 free_ports: bool = False,
+                 announce: Callable[[str], None] | None = None) -> SimResult:
     """Run ``sc`` in real time against the fakes; the flight log lands in ``out/log.mcap``."""
     wall0 = time.monotonic()
     out.mkdir(parents=True, exist_ok=True)
-    fc_port, servo_port = free_port(socket.SOCK_DGRAM), free_port()
-    z_port, truth_port = free_port(), free_port()
+    fc_port, servo_port, z_port = choose_ports(cfg, free_ports)
+    truth_port = free_port()
+    if announce is not None:
+        announce(f"rqd sim: zenoh tcp/127.0.0.1:{z_port} (rqd cmd status --connect "
+                 f"tcp/127.0.0.1:{z_port}), fc udpout://127.0.0.1:{fc_port}, servo "
+                 f"socketcand 127.0.0.1:{servo_port}")
     run_cfg = write_run_config(cfg, out, fc_port, servo_port, z_port)
     fakes = daemon = None
     client: Client | None = None
@@ -213,6 +247,6 @@ def run_realtime(cfg: Config, sc: Scenario, out: Path,
     crit = metrics.judge(figures)
     passed = not failure and all(c["pass"] for c in crit)
     return SimResult(sc.name, passed, t_sim, time.monotonic() - wall0, figures, crit,
-                     runner.summary(), failure, events, metrics.trace)
+                     runner.summary(), failure, events, metrics.trace, metrics.modes)
 
 

@@ -465,30 +465,19 @@ async def test_bus_off_error_frame_drops_and_recovers(sim_config: Config) -> Non
     inject = can.Bus(interface="virtual", channel=r.link.channel)
     try:
         await r.driver.wait_state(LinkState.OK, timeout=3.0)
+        g = r.driver.generation
         inject.send(can.Message(arbitration_id=0x040, is_error_frame=True, data=bytes(8)))
-        for _ in range(400):
-            if r.driver.health().reconnects:
-                break
-            await asyncio.sleep(0.005)
-        print("DBG", r.driver.health(), r.driver.bus_errors, r.driver.bad_frames)
-        assert r.driver.bus_errors == 1
-        await r.driver.wait_state(LinkState.OK, LinkState.DEGRADED, timeout=3.0)
+
+        async def recovered() -> None:
+            while r.driver.generation == g or not r.driver.connected:
+                await asyncio.sleep(0.005)
+        await deadline(recovered(), 3.0, "recovery after bus off")
+        assert r.driver.bus_errors == 1 and r.driver.health().reconnects >= 1
         assert "bus off" in (r.driver.health().last_error or "")
+        await r.driver.wait_state(LinkState.OK, timeout=3.0)
     finally:
         inject.shutdown()
-        print("DBG stopping")
-        try:
-            await deadline(asyncio.shield(r.driver.stop()), 3.0, "stop")
-        except Exception:
-            for t in asyncio.all_tasks():
-                c = t.get_coro()
-                print("TASK", t.get_name(), t)
-                while c is not None:
-                    fr = getattr(c, "cr_frame", None) or getattr(c, "gi_frame", None)
-                    print("   ", c, fr and fr.f_lineno)
-                    c = getattr(c, "cr_await", None) or getattr(c, "gi_yieldfrom", None)
-            raise
-        print("DBG stopped")
+        await r.driver.stop()
         transport.stop()
 
 

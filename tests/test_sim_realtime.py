@@ -1,0 +1,91 @@
+"""The daemon against the fakes over the real protocols (MAVSDK/UDP, python-can/socketcand,
+Zenoh), three processes on loopback; `rqd cmd` and `rqd watch` from a second "terminal"; and
+the same scenario run fast and real-time giving the same flight."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from rqd.config import Config
+from rqd.recorder import read_log
+from rqd.scenario import load_scenario
+from rqd.sim_fast import run_fast
+from rqd.sim_realtime import run_realtime
+
+
+def _modes(trace_modes: list[str]) -> list[str]:
+    out: list[str] = []
+    for m in trace_modes:
+        top = m.split("/")[0]
+        if not out or out[-1] != top:
+            out.append(top)
+    return out
+
+
+@pytest.mark.slow
+def test_realtime_smoke_with_remote_cli(sim_config: Config, tmp_path: Path) -> None:
+    sc = load_scenario("smoke")
+    box: dict[str, Any] = {}
+    endpoint: list[str] = []
+
+    def announce(msg: str) -> None:
+        endpoint.append(msg.split("--connect ")[1].split(")")[0])
+
+    def run() -> None:
+        box["rt"] = run_realtime(sim_config, sc, tmp_path / "rt", free_ports=True,
+                                 announce=announce)
+
+    th = threading.Thread(target=run)
+    th.start()
+    try:
+        for _ in range(300):
+            if endpoint:
+                break
+            time.sleep(0.05)
+        assert endpoint, "the run never said where its Zenoh endpoint is"
+        cli = [sys.executable, "-m", "rqd"]
+        deadline = time.monotonic() + 40
+        status: dict[str, Any] = {}
+        while time.monotonic() < deadline:
+            r = subprocess.run([*cli, "cmd", "status", "--connect", endpoint[0], "--timeout",
+                                "2"], capture_output=True, text=True, timeout=30)
+            if r.returncode == 0:
+                status = json.loads(r.stdout)
+                break
+            time.sleep(0.5)
+        assert status.get("ok") is True, status
+        assert "mode" in status
+        w = subprocess.run([*cli, "watch", "--json", "--duration", "1.5", "--connect",
+                            endpoint[0]], capture_output=True, text=True, timeout=30)
+        assert w.returncode == 0, w.stderr
+        lines = [json.loads(x) for x in w.stdout.splitlines() if x.startswith("{")]
+        assert len(lines) > 20  # >= 50 Hz state
+        assert {"t", "mode", "position", "battery", "health", "loop"} <= set(lines[-1])
+        bad = subprocess.run([*cli, "cmd", "takeoff", "altitude=-1", "--connect", endpoint[0]],
+                             capture_output=True, text=True, timeout=30)
+        assert bad.returncode == 1 and '"invalid"' in bad.stdout
+    finally:
+        th.join(120)
+    rt = box["rt"]
+    assert rt.passed, (rt.failure, rt.criteria)
+    assert rt.figures["daemon_exit"] == 0 and rt.figures["fakes_exit"] == 0
+    topics = {m.topic for m in read_log(tmp_path / "rt" / "log.mcap")}
+    assert {"/state", "/pose", "/event", "/request", "/command"} <= topics
+
+    # the same scenario in virtual time flies the same way
+    fast = run_fast(sim_config, sc, tmp_path / "fast")
+    assert fast.passed, fast.failure
+    assert _modes(fast.modes) == _modes(rt.modes), (fast.modes, rt.modes)
+    for key in ("x", "y"):
+        assert abs(fast.trace[key][-1] - rt.trace[key][-1]) < 0.05, key
+    assert abs(fast.figures["max_altitude_m"] - rt.figures["max_altitude_m"]) < 0.05
+    assert abs(fast.figures["transition_overshoot_deg"]
+               - rt.figures["transition_overshoot_deg"]) < 1.0
