@@ -23,6 +23,7 @@ from typing import Any, Protocol
 from rqd.api import CommandRequest, ZenohApi, error_reply
 from rqd.clock import Clock, LoopTiming, MonotonicClock, RelativeClock
 from rqd.config import Config
+from rqd.core import Envelope
 from rqd.recorder import Recorder, pose_message
 from rqd.requests import VERBS, RequestError, parse_request
 from rqd.sdnotify import Notifier
@@ -124,8 +125,8 @@ class Daemon:
         return await sup.run()
 
     # -- the loop ------------------------------------------------------------------------
-    def _requests(self, now: float) -> list[Any]:
-        envs = []
+    def _requests(self, now: float) -> list[Envelope]:
+        envs: list[Envelope] = []
         if self.api is None:
             return envs
         for req in self.api.take_commands():

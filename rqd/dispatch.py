@@ -19,7 +19,7 @@ from rqd.controllers import allocation, wheel
 from rqd.controllers.base import Status
 from rqd.controllers.mpc import RollingMpc
 from rqd.controllers.paths import Path, build_path
-from rqd.controllers.transition import TransitionController
+from rqd.controllers.transition import Target, TransitionController
 from rqd.controllers.yaw_loop import YawRateLoop, YawRateReference
 from rqd.core import (Command, Disarm, FlightAction, FlightSetpoint, RollReference, RollStatus,
                       RotorsStop, TransitionGoal, TransitionStatus, WheelStop)
@@ -122,9 +122,9 @@ class Dispatcher:
             WheelMode, float, tuple[float, float, float, float], RollStatus, dict[str, Any],
             dict[str, Any], list[str]]:
         if est is None:
-            st = RollStatus(started_at=c.started_at, mpc_failures=self._mpc_failures + 1)
             self._mpc_failures += 1
-            return "hold", 0.0, ZERO4, st, {"mpc": {"ok": False, "reason": "no pose"}}, {}, []
+            rs = RollStatus(started_at=c.started_at, mpc_failures=self._mpc_failures)
+            return "hold", 0.0, ZERO4, rs, {"mpc": {"ok": False, "reason": "no pose"}}, {}, []
         if self._path_key != c.started_at:
             self._path_key = c.started_at
             self._path_error = ""
@@ -138,8 +138,8 @@ class Dispatcher:
             self.yaw.reset(None)
         if self._path is None:
             self._mpc_failures += 1
-            st = RollStatus(started_at=c.started_at, mpc_failures=self._mpc_failures)
-            return "hold", 0.0, ZERO4, st, {"mpc": {"ok": False,
+            rs = RollStatus(started_at=c.started_at, mpc_failures=self._mpc_failures)
+            return "hold", 0.0, ZERO4, rs, {"mpc": {"ok": False,
                                                     "reason": f"path: {self._path_error}"}}, {}, []
         mcfg = self.cfg.controllers.mpc
         hz = self._path.horizon(now, mcfg.horizon, mcfg.dt)
@@ -168,7 +168,7 @@ class Dispatcher:
     def _transition(self, now: float, est: Estimate | None, c: TransitionGoal) -> tuple[
             tuple[float, float, float, float], TransitionStatus, dict[str, Any], dict[str, Any],
             list[str]]:
-        target = "upright" if c.to == "rolling" else "flat"
+        target: Target = "upright" if c.to == "rolling" else "flat"
         if est is None:
             return (ZERO4, TransitionStatus(started_at=c.started_at),
                     {"transition": {"ok": False, "reason": "no attitude"}}, {}, [])

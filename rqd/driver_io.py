@@ -28,7 +28,7 @@ log = logging.getLogger(__name__)
 
 
 def _health(state: LinkState, age: float | None) -> LinkHealth:
-    return LinkHealth(state.value, math.inf if age is None else age)  # type: ignore[arg-type]
+    return LinkHealth(state.value, math.inf if age is None else age)
 
 
 class DriverIO:

@@ -26,7 +26,7 @@ from enum import IntEnum, StrEnum
 from typing import Any
 
 from rqd.config import Config
-from rqd.modes import Mode
+from rqd.modes import Mode, secs
 
 __all__ = ["SPECS", "Action", "Change", "Clear", "Decision", "FailsafeState", "Inputs", "Spec",
            "Thresholds", "Track", "battery_problems", "blocking", "catalogue", "initial",
@@ -154,13 +154,13 @@ def battery_problems(i: Inputs, th: Thresholds) -> tuple[str | None, str | None]
 def _fc_lost(i: Inputs, th: Thresholds) -> str | None:
     if i.fc_ok:
         return None
-    return f"flight-controller link lost (age {i.fc_age_s:.1f} s > {i.fc_limit_s:.1f} s)"
+    return f"flight-controller link lost (age {secs(i.fc_age_s)} s > {secs(i.fc_limit_s)} s)"
 
 
 def _servo_lost(i: Inputs, th: Thresholds) -> str | None:
     if i.servo_ok:
         return None
-    return f"servo link lost (age {i.servo_age_s:.1f} s > {i.servo_limit_s:.1f} s)"
+    return f"servo link lost (age {secs(i.servo_age_s)} s > {secs(i.servo_limit_s)} s)"
 
 
 def _pose_stale(i: Inputs, th: Thresholds) -> str | None:

@@ -130,6 +130,13 @@ class Cond(StrEnum):
     HELD_FLAT = "held_flat"
 
 
+def secs(x: float) -> str:
+    """A duration [s] for a message: one decimal when that is exact, else two (0.25, 1.2)."""
+    if not math.isfinite(x):
+        return str(x)
+    return f"{x:.1f}" if abs(x * 10 - round(x * 10)) < 1e-6 else f"{x:.2f}"
+
+
 @dataclass(frozen=True)
 class LinkFact:
     """A link's health as the driver reports it, with the limit used in messages [s]."""
@@ -182,7 +189,7 @@ class Facts:
 def _link(name: str, f: LinkFact) -> str | None:
     if f.ok:
         return None
-    return f"{name} link lost (age {f.age_s:.1f} s > {f.limit_s:.1f} s)"
+    return f"{name} link lost (age {secs(f.age_s)} s > {secs(f.limit_s)} s)"
 
 
 def _theta(f: Facts) -> str:
@@ -200,7 +207,7 @@ def check(cond: Cond, f: Facts) -> str | None:
             if f.pose_age_s is None:
                 return "no pose received yet"
             if f.pose_age_s > f.pose_limit_s:
-                return f"pose stale (age {f.pose_age_s:.1f} s > {f.pose_limit_s:.1f} s)"
+                return f"pose stale (age {secs(f.pose_age_s)} s > {secs(f.pose_limit_s)} s)"
             return None
         case Cond.UPRIGHT:
             if f.posture is Posture.UPRIGHT:

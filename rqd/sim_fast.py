@@ -154,8 +154,8 @@ def run_fast(cfg: Config, sc: Scenario, out: Path | None = None,
             fc.on_tick(fake_fc.tick(t), t)
             servo.tick(t)
             plant.step(h)
-            for e in plant.drain_events():
-                plant_events.append({"kind": str(e.kind), "t": e.t, "detail": e.detail})
+            for ce in plant.drain_events():
+                plant_events.append({"kind": str(ce.kind), "t": ce.t, "detail": ce.detail})
             n += 1
             t = n * h
     finally:

@@ -284,7 +284,7 @@ def test_refusal_names_the_missing_requirement_with_figures() -> None:
     assert d.s.mode == "failsafe"
     r, _ = d.req("roll", {"path": {"kind": "circle", "radius": 0.25, "speed": 0.1}})
     assert r.reply.error is not None
-    assert r.reply.error.message == "cannot roll: servo link lost (age 1.2 s > 0.1 s)"
+    assert r.reply.error.message == "cannot roll: servo link lost (age 1.2 s > 0.25 s)"
 
 
 def test_arm_refused_when_neither_flat_nor_upright() -> None:

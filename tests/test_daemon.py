@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import asyncio
 import socket
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -17,8 +16,15 @@ from rqd.config import Config
 from rqd.daemon import Daemon
 from rqd.recorder import read_log
 from rqd.sdnotify import Notifier
-from rqd.vehicle_io import (Actuation, AttitudeSample, BatterySample, LinkHealth, PoseSample,
-                            Snapshot, WheelSample)
+from rqd.vehicle_io import (
+    Actuation,
+    AttitudeSample,
+    BatterySample,
+    LinkHealth,
+    PoseSample,
+    Snapshot,
+    WheelSample,
+)
 
 
 class StandInIO:

@@ -110,10 +110,14 @@ def test_fake_fc_log_reads_with_dfreader(tmp_path: Path) -> None:
     assert {m["Instance"] for m in d["ESC"]} == {0, 1, 2, 3}
     hover = [m for m in d["CTUN"] if abs(m["Alt"] - 1.0) < 0.05]
     assert hover
-    # in the hover: 3D outputs below 1500 (forward band "high" lies below 1500 us), ESC RPM
+    # in the hover: 3D outputs on the forward side of 1500 us (ArduPilot sends above 1500 as
+    # the low band: forward with forward_band "low", below 1500 with "high"), ESC RPM
     # mechanical near hover speed
     mid = d["RCOU"][len(d["RCOU"]) // 3]
-    assert all(1000 <= mid[f"C{i}"] < 1500 for i in range(1, 5))
+    if cfg_dshot_band() == "low":
+        assert all(1500 < mid[f"C{i}"] <= 2000 for i in range(1, 5))
+    else:
+        assert all(1000 <= mid[f"C{i}"] < 1500 for i in range(1, 5))
     w_hover = math.sqrt(cfg.vehicle.weight / 4 / cfg.vehicle.rotor.k_f)
     rpm = [m["RPM"] for m in d["ESC"] if m["TimeUS"] == mid["TimeUS"]]
     assert all(r * 2 * math.pi / 60 == pytest.approx(w_hover, rel=0.1) for r in rpm)
@@ -131,3 +135,10 @@ def test_formats_table_is_what_the_writer_declares(tmp_path: Path) -> None:
     fmts = {m["Name"]: m for m in read_all(p)["FMT"]}
     for name, (fmt, cols) in ARDUPILOT_FORMATS.items():
         assert fmts[name]["Format"] == fmt and fmts[name]["Columns"] == cols
+
+
+def cfg_dshot_band() -> str:
+    """The forward band of the bundled vehicle config."""
+    from rqd.config import load_config
+    return load_config(Path(__file__).resolve().parent.parent / "configs" / "sim.toml"
+                       ).vehicle.dshot.forward_band
