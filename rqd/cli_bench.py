@@ -19,8 +19,11 @@ from typing import Any
 SECTIONS: dict[str, str] = {
     "mpc": "rqd.bench.mpc",
     "plant": "rqd.bench.plant",
+    "tick": "rqd.bench.tick",
+    "sim": "rqd.bench.sim",
     "loop": "rqd.bench.loop",
     "zenoh": "rqd.bench.zenoh",
+    "footprint": "rqd.bench.footprint",
 }
 
 

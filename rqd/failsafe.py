@@ -426,18 +426,21 @@ def update(now: float, inp: Inputs, th: Thresholds, state: FailsafeState, mode: 
         watched = spec.action_for(effective, now - t.since if t.active else 0.0, th) > A.NONE
         msg = spec.condition(inp, th) if watched else None
         conds[spec.kind] = msg
+        # (replace only what changes: this runs for every failsafe on every tick)
         if msg is not None:
             pending = t.pending_since if t.pending_since is not None else now
-            t = replace(t, pending_since=pending)
+            if t.pending_since is None:
+                t = replace(t, pending_since=pending)
             if not t.active and now - pending >= spec.delay(th) - 1e-9:
                 t = replace(t, active=True, since=now, message=msg, applied=Action.NONE,
                             mode_at_apply=None)
                 changes.append(Change(spec.kind, "triggered",
                                       spec.action_for(effective, 0.0, th), msg, spec.way_out))
-            elif t.active:
+            elif t.active and t.message != msg:
                 t = replace(t, message=msg)
         else:
-            t = replace(t, pending_since=None)
+            if t.pending_since is not None:
+                t = replace(t, pending_since=None)
             if t.active and _cleared(spec, t, mode):
                 changes.append(Change(spec.kind, "cleared", Action.NONE,
                                       f"{spec.kind} cleared", spec.way_out))

@@ -1,0 +1,83 @@
+"""Footprint of the daemon: start-up time to READY and resident memory after start-up and
+after a while, running ``rqd run`` against ``rqd fakes`` on free loopback ports.
+
+``python -m rqd.bench.footprint`` prints the table; :func:`run` returns the figures.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from rqd.bench.stats import table
+from rqd.config import bundled_config_dir, load_config
+from rqd.sim_realtime import choose_ports, write_run_config
+
+
+def _rss_mib(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def run(quick: bool = False) -> dict[str, Any]:
+    """Start-up to READY [s] and RSS [MiB] at READY and after ``hold`` seconds."""
+    hold = 20.0 if quick else 600.0
+    cfg = load_config(bundled_config_dir() / "sim.toml")
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp)
+        fc, servo, z = choose_ports(cfg, free=True)
+        conf = write_run_config(cfg, out, fc, servo, z)
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        fakes = subprocess.Popen([sys.executable, "-m", "rqd", "fakes", "--config", str(conf)],
+                                 stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                                 env=env)
+        daemon = None
+        try:
+            assert fakes.stdout is not None
+            fakes.stdout.readline()
+            t0 = time.monotonic()
+            daemon = subprocess.Popen([sys.executable, "-m", "rqd", "run", "--config",
+                                       str(conf)], stderr=subprocess.PIPE, text=True, env=env)
+            ready = None
+            assert daemon.stderr is not None
+            for line in daemon.stderr:
+                if "READY" in line:
+                    ready = time.monotonic() - t0
+                    break
+                if time.monotonic() - t0 > 60:
+                    break
+            rss0 = _rss_mib(daemon.pid)
+            time.sleep(hold)
+            rss1 = _rss_mib(daemon.pid)
+        finally:
+            for p in (daemon, fakes):
+                if p is not None and p.poll() is None:
+                    p.send_signal(signal.SIGTERM)
+                    try:
+                        p.wait(15)
+                    except subprocess.TimeoutExpired:
+                        p.kill()
+    return {"startup_to_ready_s": ready, "rss_at_ready_mib": rss0,
+            "rss_after_mib": rss1, "after_s": hold}
+
+
+def render(res: dict[str, Any]) -> str:
+    """The figures as a table."""
+    rows = [["what", "value"],
+            ["start-up to READY", f"{res['startup_to_ready_s']:.2f} s"
+             if res["startup_to_ready_s"] is not None else "never"],
+            ["RSS at READY", f"{res['rss_at_ready_mib']:.0f} MiB"],
+            [f"RSS after {res['after_s']:.0f} s", f"{res['rss_after_mib']:.0f} MiB"]]
+    return "Daemon footprint\n" + table(rows)
+
+
+if __name__ == "__main__":
+    print(render(run(quick=True)))
