@@ -24,7 +24,8 @@ Link state, evaluated from the clock (``Driver.state``):
 - ``lost``: the last good message is older than ``timeout`` (or none came within ``timeout``
   of the start).
 - ``degraded``: a good message within ``timeout``, but an error was counted within the last
-  ``timeout``, or the last good message is older than half of it.
+  ``timeout``, or the last good message is older than half of it, or the transport is
+  down and being reconnected.
 - ``ok``: otherwise.
 
 An attempt counts as successful only once a good message arrived (a bus that opens but on
@@ -35,7 +36,6 @@ from __future__ import annotations
 
 import abc
 import asyncio
-import contextlib
 import enum
 import logging
 from collections.abc import Awaitable, Callable

@@ -165,7 +165,8 @@ async def test_each_frame_sent_matches_the_protocol(sim_config: Config) -> None:
     assert all(c == 0x141 and len(d) == 8 for _, c, d in frames)
     # first thing on a connection: the comm-loss protection in ms
     _, _, first = frames[0]
-    assert first[0] == 0xB3 and int.from_bytes(first[4:8], "little") == 200
+    assert first[0] == 0xB3
+    assert int.from_bytes(first[4:8], "little") == r.link.comm_loss_timeout_ms > 0
     assert first[1:4] == bytes(3)
     later = [(c, d) for ts, c, d in frames if ts >= t0]
     cmds = [d for _, d in later if d[0] not in (0x9C, 0x9A)]
@@ -186,7 +187,7 @@ async def test_each_frame_sent_matches_the_protocol(sim_config: Config) -> None:
 
 async def test_silent_motor_goes_lost_within_timeout(rig: Rig) -> None:
     await _hold(lambda: rig.driver.command_speed(1.0), 0.1)
-    assert rig.driver.state is LinkState.OK
+    await rig.driver.wait_state(LinkState.OK, timeout=2.0)
     rig.host.faults.silent = True
     t_silent = rig.driver.clock()
     await rig.driver.wait_state(LinkState.LOST, timeout=3.0)
