@@ -21,8 +21,15 @@ from rqd.drivers.base import LinkState
 from rqd.drivers.fc import FcDriver
 from rqd.drivers.rotors import RotorDriver
 from rqd.drivers.servo import ServoDriver
-from rqd.vehicle_io import (Actuation, AttitudeSample, BatterySample, LinkHealth, PoseSample,
-                            Snapshot, WheelSample)
+from rqd.vehicle_io import (
+    Actuation,
+    AttitudeSample,
+    BatterySample,
+    LinkHealth,
+    PoseSample,
+    Snapshot,
+    WheelSample,
+)
 
 log = logging.getLogger(__name__)
 

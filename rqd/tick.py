@@ -11,8 +11,22 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from rqd.config import Config
-from rqd.core import (Attitude, Battery, Core, Envelope, Inputs, LandedState, Link, Output,
-                      Pose, RollStatus, State, Tilt, TransitionStatus, WheelSpeed)
+from rqd.core import (
+    Attitude,
+    Battery,
+    Core,
+    Envelope,
+    Inputs,
+    LandedState,
+    Link,
+    Output,
+    Pose,
+    RollStatus,
+    State,
+    Tilt,
+    TransitionStatus,
+    WheelSpeed,
+)
 from rqd.dispatch import Dispatcher, DispatchResult
 from rqd.estimate import Estimate, estimate
 from rqd.modes import Mode

@@ -28,7 +28,7 @@ from rqd.sim_realtime import write_run_config
 def _spawn(conf: Path, log: Path, err: Path) -> subprocess.Popen[bytes]:
     return subprocess.Popen([sys.executable, "-m", "rqd", "run", "--config", str(conf),
                              "--log", str(log)], stdout=subprocess.DEVNULL,
-                            stderr=open(err, "wb"), start_new_session=True)  # noqa: SIM115
+                            stderr=open(err, "wb"), start_new_session=True)
 
 
 def _wait(states: StateWaiter, pred: Any, timeout: float) -> dict[str, Any]:
