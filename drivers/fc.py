@@ -80,6 +80,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from rqd.config.links import FlightControllerLink
+from rqd.controllers import frames as fr
 from rqd.drivers.base import (
     Backoff,
     Clock,
@@ -110,50 +111,29 @@ ACTUATOR_SET = 0
 N_ACTUATORS = 4
 
 
-# ---- frames (the one place NED/FRD <-> ENU/FLU happens) ------------------------------------
+# ---- frames (the conversions are rqd.controllers.frames'; these wrap them for arrays) ---------
 
 def ned_to_enu(v: ArrayLike) -> F64:
     """[north, east, down] -> [east, north, up] (positions or velocities)."""
     a = np.asarray(v, dtype=float)
-    return np.array([a[1], a[0], -a[2]])
+    return np.array(fr.ned_to_enu((float(a[0]), float(a[1]), float(a[2]))))
 
 
 def enu_to_ned(v: ArrayLike) -> F64:
     """[east, north, up] -> [north, east, down]."""
     a = np.asarray(v, dtype=float)
-    return np.array([a[1], a[0], -a[2]])
+    return np.array(fr.enu_to_ned((float(a[0]), float(a[1]), float(a[2]))))
 
 
-def wrap_pi(a: float) -> float:
-    """Angle wrapped to (-pi, pi] [rad]."""
-    w = math.fmod(a + math.pi, 2.0 * math.pi)
-    if w <= 0.0:
-        w += 2.0 * math.pi
-    return w - math.pi
-
-
-def yaw_ned_to_enu(yaw_ned: float) -> float:
-    """Heading [rad] clockwise from north -> yaw [rad] counter-clockwise from east."""
-    return wrap_pi(math.pi / 2.0 - yaw_ned)
-
-
-def yaw_enu_to_ned(yaw_enu: float) -> float:
-    """Yaw [rad] counter-clockwise from east -> heading [rad] clockwise from north."""
-    return wrap_pi(math.pi / 2.0 - yaw_enu)
-
-
-def euler_frd_ned_to_flu_enu(roll: float, pitch: float, yaw: float) -> tuple[float, float, float]:
-    """ZYX Euler angles [rad] of body FRD in NED -> of body FLU in ENU."""
-    return wrap_pi(roll), wrap_pi(-pitch), yaw_ned_to_enu(yaw)
+wrap_pi = fr.wrap_pi
+yaw_ned_to_enu = fr.yaw_ned_to_enu
+yaw_enu_to_ned = fr.yaw_enu_to_ned
+euler_frd_ned_to_flu_enu = fr.euler_frd_ned_to_flu_enu
 
 
 def quaternion_from_euler(roll: float, pitch: float, yaw: float) -> F64:
     """Unit quaternion [w, x, y, z] of ZYX Euler angles [rad]."""
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return np.array([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
-                     cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy])
+    return np.array(fr.quat_from_euler(roll, pitch, yaw))
 
 
 # ---- telemetry values ------------------------------------------------------------------------

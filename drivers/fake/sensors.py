@@ -20,6 +20,7 @@ import numpy as np
 
 from rqd.config import Config
 from rqd.config.runtime import Sensors as SensorsConfig
+from rqd.controllers.frames import qmul
 from rqd.drivers.fake.ports import F64
 
 Quat = tuple[float, float, float, float]
@@ -91,22 +92,13 @@ class BatteryReading:
 Measurement = MocapPose | ImuSample | WheelSpeed | EscTelemetry | BatteryReading
 
 
-def _qmul(a: Quat, b: Quat) -> Quat:
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b
-    return (w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2)
-
-
 def _perturb(q: Quat, e: F64) -> Quat:
     """q rotated by the small body-frame rotation vector e [rad]."""
     ang = math.sqrt(float(e @ e))
     if ang < 1e-15:
         return q
     s = math.sin(ang / 2) / ang
-    r = _qmul(q, (math.cos(ang / 2), float(e[0]) * s, float(e[1]) * s, float(e[2]) * s))
+    r = qmul(q, (math.cos(ang / 2), float(e[0]) * s, float(e[1]) * s, float(e[2]) * s))
     n = math.sqrt(sum(c * c for c in r))
     return (r[0] / n, r[1] / n, r[2] / n, r[3] / n)
 
