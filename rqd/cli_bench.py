@@ -20,6 +20,7 @@ SECTIONS: dict[str, str] = {
     "mpc": "rqd.bench.mpc",
     "plant": "rqd.bench.plant",
     "tick": "rqd.bench.tick",
+    "estimator": "rqd.bench.estimator",
     "sim": "rqd.bench.sim",
     "loop": "rqd.bench.loop",
     "zenoh": "rqd.bench.zenoh",

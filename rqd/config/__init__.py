@@ -18,6 +18,7 @@ from pydantic import Field, ValidationError
 
 from rqd.config.base import Model
 from rqd.config.controllers import Controllers
+from rqd.config.estimator import Estimator
 from rqd.config.links import Links
 from rqd.config.runtime import Failsafe, Fakes, Logging, Loop
 from rqd.config.vehicle import Vehicle
@@ -34,6 +35,7 @@ class Config(Model):
 
     vehicle: Vehicle = Field(..., description="The physical vehicle")
     controllers: Controllers = Controllers()
+    estimator: Estimator = Estimator()
     links: Links = Field(..., description="Hardware links")
     zenoh: Zenoh = Zenoh()
     loop: Loop = Loop()
