@@ -23,6 +23,8 @@ COMMANDS: dict[str, str] = {
     "bench": "rqd.cli_bench",
     "calibrate": "rqd.cli_calibrate",
     "fakes": "rqd.cli_fakes",
+    "router": "rqd.cli_router",
+    "fleet": "rqd.cli_fleet",
 }
 
 

@@ -14,7 +14,7 @@ from rqd.config import ConfigError, load_config
 from rqd.config.zenoh import Zenoh
 
 
-def _add_common(p: argparse.ArgumentParser) -> None:
+def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vehicle", metavar="ID", help="vehicle id (default: the config's)")
     p.add_argument("--connect", metavar="ENDPOINT", action="append",
                    help="Zenoh endpoint of the daemon or a router, e.g. tcp/127.0.0.1:7447 "
@@ -31,14 +31,14 @@ def register(sub: Any) -> None:
     c.add_argument("args", nargs="*", metavar="ARG",
                    help="a JSON object, or KEY=VALUE pairs (VALUE parsed as JSON when it can be)")
     c.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for the reply")
-    _add_common(c)
+    add_common(c)
     c.set_defaults(func=cmd)
     w = sub.add_parser("watch", help="live state of a vehicle, human readable")
     w.add_argument("--json", action="store_true", help="one JSON state per line instead")
     w.add_argument("--events", action="store_true", help="print events too")
     w.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     w.add_argument("--rate", type=float, default=5.0, help="screen updates per second")
-    _add_common(w)
+    add_common(w)
     w.set_defaults(func=watch)
 
 
@@ -61,7 +61,7 @@ def parse_args_payload(items: list[str]) -> dict[str, Any]:
     return out
 
 
-def _zenoh_cfg(args: argparse.Namespace) -> Zenoh:
+def zenoh_cfg(args: argparse.Namespace) -> Zenoh:
     if args.config is None:
         from rqd.config import bundled_config_dir
         args.config = str(bundled_config_dir() / "sim.toml")
@@ -71,7 +71,7 @@ def _zenoh_cfg(args: argparse.Namespace) -> Zenoh:
     return z
 
 
-def _connect(args: argparse.Namespace) -> tuple[str, ...] | None:
+def connect_arg(args: argparse.Namespace) -> tuple[str, ...] | None:
     return tuple(args.connect) if args.connect else None
 
 
@@ -83,11 +83,11 @@ def cmd(args: argparse.Namespace) -> int:
         print(f"rqd cmd: {e}", file=sys.stderr)
         return 2
     try:
-        z = _zenoh_cfg(args)
+        z = zenoh_cfg(args)
     except ConfigError as e:
         print(f"rqd cmd: {e}", file=sys.stderr)
         return 2
-    with Client(z, connect=_connect(args)) as c:
+    with Client(z, connect=connect_arg(args)) as c:
         reply = c.command(args.verb, payload, timeout=args.timeout)
     print(json.dumps(reply, indent=None))
     return 0 if reply.get("ok") is True else 1
@@ -115,7 +115,7 @@ def format_state(s: dict[str, Any]) -> str:
 def watch(args: argparse.Namespace) -> int:
     """Follow a vehicle's state until interrupted or --duration passes."""
     try:
-        z = _zenoh_cfg(args)
+        z = zenoh_cfg(args)
     except ConfigError as e:
         print(f"rqd watch: {e}", file=sys.stderr)
         return 2
@@ -136,7 +136,7 @@ def watch(args: argparse.Namespace) -> int:
 
     end = None if args.duration is None else time.monotonic() + args.duration
     tty = sys.stdout.isatty()
-    with Client(z, connect=_connect(args)) as c:
+    with Client(z, connect=connect_arg(args)) as c:
         c.on_state(on_state)
         if args.events:
             c.on_event(on_event)

@@ -10,7 +10,7 @@ from typing import Any
 
 import zenoh
 
-from rqd.config.zenoh import Zenoh
+from rqd.config.zenoh import Access, Identity, Zenoh
 
 KEY_PREFIX = "rqd"
 
@@ -45,6 +45,88 @@ def mocap_key(vid: str) -> str:
     return key(vid, "mocap")
 
 
+# Zenoh 1.x access_control message kinds (DEFAULT_CONFIG.json5 of eclipse-zenoh/zenoh)
+_OBSERVE_IN = ("declare_subscriber", "liveliness_query", "declare_liveliness_subscriber")
+_OBSERVE_OUT = ("put", "delete", "liveliness_token", "reply")
+_ALL = ("put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
+        "liveliness_token", "liveliness_query", "declare_liveliness_subscriber")
+
+
+# what a fleet view declares: allowed to every identity, the data itself is filtered per vehicle
+_FLEET_KEYS = [key("*", part) for part in ("state", "event", "alive")]
+
+
+def _observed_keys(vids: tuple[str, ...]) -> list[str]:
+    return [key(v, part) for v in dict.fromkeys(vids) for part in ("state", "event", "alive")]
+
+
+def _command_keys(vids: tuple[str, ...]) -> list[str]:
+    return [k for v in dict.fromkeys(vids) for k in (key(v, "cmd", "**"), mocap_key(v))]
+
+
+def _subjects(kind: str, who: Identity) -> list[dict[str, Any]]:
+    # one subject per identity kind: inside one subject Zenoh ANDs the properties
+    out: list[dict[str, Any]] = []
+    if who.users():
+        out.append({"id": f"{kind}:{who.name}:user", "usernames": list(who.users())})
+    if who.cert_common_names:
+        out.append({"id": f"{kind}:{who.name}:cn",
+                    "cert_common_names": list(who.cert_common_names)})
+    return out
+
+
+def access_control(a: Access) -> dict[str, Any]:
+    """Zenoh's ``access_control`` section for ``a``: deny by default; a vehicle owns
+    rqd/<vid>/**; an operator observes (state, event, alive) its ``observe`` vehicles and
+    commands (cmd/**, mocap) its ``command`` ones, which it also observes.
+
+    Flows are seen from the node enforcing it: ``ingress`` is what the subject sends here,
+    ``egress`` what is forwarded to it.
+    """
+    rules: list[dict[str, Any]] = []
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+
+    def rule(rid: str, messages: tuple[str, ...], flows: tuple[str, ...],
+             keys: list[str]) -> str:
+        rules.append({"id": rid, "messages": list(messages), "flows": list(flows),
+                      "permission": "allow", "key_exprs": keys})
+        return rid
+
+    for v in a.vehicles:
+        ids = [rule(f"vehicle:{v.name}:own", _ALL, ("ingress", "egress"),
+                    [key(v.vehicle_id, "**")]),
+               rule(f"vehicle:{v.name}:fleet-views", _OBSERVE_IN, ("egress",), _FLEET_KEYS)]
+        if v.observe:
+            ids.append(rule(f"vehicle:{v.name}:observe-in", _OBSERVE_IN, ("ingress",),
+                            _observed_keys(v.observe)))
+            ids.append(rule(f"vehicle:{v.name}:observe-out", _OBSERVE_OUT, ("egress",),
+                            _observed_keys(v.observe)))
+        subs = _subjects("vehicle", v)
+        subjects += subs
+        policies.append({"id": f"vehicle:{v.name}", "rules": ids,
+                         "subjects": [s["id"] for s in subs]})
+    for o in a.operators:
+        seen = (*o.command, *o.observe)
+        ids = [rule(f"operator:{o.name}:observe-in", _OBSERVE_IN, ("ingress",),
+                    [*_FLEET_KEYS, *_observed_keys(seen)])]
+        if seen:
+            ids.append(rule(f"operator:{o.name}:observe-out", _OBSERVE_OUT, ("egress",),
+                            _observed_keys(seen)))
+        if o.command:
+            ids.append(rule(f"operator:{o.name}:command-in", ("query", "put", "delete"),
+                            ("ingress",), _command_keys(o.command)))
+            ids.append(rule(f"operator:{o.name}:command-out",
+                            ("reply", "declare_queryable", "declare_subscriber"), ("egress",),
+                            _command_keys(o.command)))
+        subs = _subjects("operator", o)
+        subjects += subs
+        policies.append({"id": f"operator:{o.name}", "rules": ids,
+                         "subjects": [s["id"] for s in subs]})
+    return {"enabled": a.enabled, "default_permission": "deny", "rules": rules,
+            "subjects": subjects, "policies": policies}
+
+
 def config_dict(z: Zenoh, *, mode: str | None = None, connect: tuple[str, ...] | None = None,
                 listen: tuple[str, ...] | None = None) -> dict[str, Any]:
     """The Zenoh settings for ``z`` as a dict of json5 paths -> values (scouting always off)."""
@@ -69,6 +151,8 @@ def config_dict(z: Zenoh, *, mode: str | None = None, connect: tuple[str, ...] |
             if v is not None:
                 out[f"transport/link/tls/{name}"] = str(v)
         out["transport/link/tls/enable_mtls"] = t.enable_mtls
+    if z.access is not None and z.access.enabled:
+        out["access_control"] = access_control(z.access)
     return out
 
 

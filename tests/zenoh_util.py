@@ -2,7 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
+import json
+import os
+import selectors
 import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 from rqd.config.zenoh import Zenoh
 
@@ -16,4 +24,116 @@ def free_port() -> int:
 
 def daemon_zenoh(port: int, vid: str = "rq1", **kw: object) -> Zenoh:
     """A daemon-side Zenoh config listening on loopback ``port``."""
-    return Zenoh(mode="peer", vehicle_id=vid, listen=(f"tcp/127.0.0.1:{port}",), **kw)  # type: ignore[arg-type]
+    return Zenoh(mode="peer", vehicle_id=vid, listen=(f"tcp/127.0.0.1:{port}",), **kw)
+
+
+# -- fleet helpers: a router subprocess, a stand-in vehicle subprocess --------------------
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _python() -> str:
+    return sys.executable
+
+
+def read_json_line(proc: subprocess.Popen[str], timeout: float) -> dict[str, object]:
+    """The first stdout line of ``proc`` that is a JSON object, within ``timeout`` seconds."""
+    assert proc.stdout is not None
+    sel = selectors.DefaultSelector()
+    sel.register(proc.stdout, selectors.EVENT_READ)
+    end = time.monotonic() + timeout
+    try:
+        while time.monotonic() < end:
+            if not sel.select(max(0.0, end - time.monotonic())):
+                break
+            line = proc.stdout.readline()
+            if not line:
+                break
+            if line.lstrip().startswith("{"):
+                obj: dict[str, object] = json.loads(line)
+                return obj
+    finally:
+        sel.close()
+    err = ""
+    with contextlib.suppress(subprocess.TimeoutExpired):
+        proc.wait(1.0)
+    if proc.poll() is not None and proc.stderr is not None:
+        err = proc.stderr.read()
+    raise AssertionError(f"no JSON line from {proc.args!r} within {timeout} s; stderr: {err}")
+
+
+def start_router(config: str | os.PathLike[str], listen: str = "tcp/127.0.0.1:0",
+                 prefix: tuple[str, ...] = ()) -> tuple[subprocess.Popen[str], dict[str, object]]:
+    """``rqd router`` as a subprocess (optionally under ``prefix``, e.g. ip netns exec NS);
+    returns it and its start banner."""
+    p = subprocess.Popen([*prefix, _python(), "-m", "rqd.cli_router", "--config", str(config),
+                          "--listen", listen], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, cwd=ROOT)
+    try:
+        return p, read_json_line(p, 15.0)
+    except BaseException:
+        stop_process(p)
+        raise
+
+
+def stop_process(p: subprocess.Popen[str], timeout: float = 5.0) -> int:
+    """SIGTERM, then SIGKILL after ``timeout``; its exit code."""
+    if p.poll() is None:
+        p.terminate()
+        try:
+            p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(timeout)
+    for f in (p.stdout, p.stderr):
+        if f is not None:
+            f.close()
+    return int(p.returncode)
+
+
+def start_vehicle(config: str | os.PathLike[str], prefix: tuple[str, ...] = (),
+                  wait: bool = True) -> subprocess.Popen[str]:
+    """A stand-in vehicle (the daemon with test_daemon's StandInIO) as a subprocess; returns
+    once its Zenoh API is up (``wait``), else at once (then read_json_line it)."""
+    p = subprocess.Popen([*prefix, _python(), str(ROOT / "tests" / "zenoh_util.py"), "vehicle",
+                          str(config)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, cwd=ROOT)
+    if not wait:
+        return p
+    try:
+        read_json_line(p, 15.0)
+    except BaseException:
+        stop_process(p)
+        raise
+    return p
+
+
+def _vehicle_main(config: str) -> int:
+    import asyncio
+
+    from test_daemon import StandInIO
+
+    from rqd.config import load_config
+    from rqd.daemon import Daemon
+
+    cfg = load_config(config)
+
+    async def run() -> str:
+        d = Daemon(cfg, StandInIO())
+        task = asyncio.create_task(d.run())
+        while d.api is None or d.api.session is None:
+            if task.done():
+                return await task
+            await asyncio.sleep(0.01)
+        print(json.dumps({"vehicle": cfg.zenoh.vehicle_id, "ready": True}), flush=True)
+        return await task
+
+    print(json.dumps({"stopped": asyncio.run(run())}), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 3 and sys.argv[1] == "vehicle":
+        sys.exit(_vehicle_main(sys.argv[2]))
+    print("usage: zenoh_util.py vehicle CONFIG", file=sys.stderr)
+    sys.exit(2)

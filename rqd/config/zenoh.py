@@ -1,4 +1,9 @@
-"""Zenoh session settings: mode, endpoints, vehicle id, authentication. Never multicast."""
+"""Zenoh session settings: mode, endpoints, vehicle id, authentication, access control.
+
+Never multicast. ``access`` (on a router, or a listening daemon) names who may command and
+who may only observe which vehicle; rqd.zenoh_session turns it into Zenoh's own
+``access_control`` rules, so Zenoh enforces it and rqd adds nothing home-made.
+"""
 
 from __future__ import annotations
 
@@ -12,6 +17,7 @@ from rqd.config.base import Model
 
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream)/.+$")
 _VID = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
+_IDENT = re.compile(r"^[A-Za-z0-9_.@-]{1,64}$")
 
 
 class UserPassword(Model):
@@ -33,6 +39,92 @@ class Tls(Model):
     enable_mtls: bool = False
 
 
+def _check_vids(v: tuple[str, ...]) -> tuple[str, ...]:
+    for x in v:
+        if x != "*" and not _VID.match(x):
+            raise ValueError(f"vehicle {x!r}: expected a vehicle id (letters, digits, '_', '-') "
+                             "or '*' for every vehicle")
+    return v
+
+
+class Identity(Model):
+    """Who a policy is for: usrpwd user names and/or TLS certificate common names (any of them
+    matches). With neither given, the user name is the entry's ``name``."""
+
+    name: str = Field(..., description="Unique name of this entry (also the default user name)")
+    usernames: tuple[str, ...] = Field((), description="usrpwd user names")
+    cert_common_names: tuple[str, ...] = Field((), description="TLS client certificate CNs "
+                                                              "(needs tls.enable_mtls)")
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, v: str) -> str:
+        if not _IDENT.match(v):
+            raise ValueError("name: 1-64 characters of letters, digits, '_', '.', '@' or '-'")
+        return v
+
+    @field_validator("usernames", "cert_common_names")
+    @classmethod
+    def _nonempty(cls, v: tuple[str, ...]) -> tuple[str, ...]:
+        if any(not x.strip() for x in v):
+            raise ValueError("identities must not be empty strings")
+        return v
+
+    def users(self) -> tuple[str, ...]:
+        """The user names this entry matches (its name when nothing else is given)."""
+        if not self.usernames and not self.cert_common_names:
+            return (self.name,)
+        return self.usernames
+
+
+class OperatorPolicy(Identity):
+    """An operator: the vehicles it may command, and those it may only observe."""
+
+    command: tuple[str, ...] = Field((), description="Vehicle ids it may command ('*': all)")
+    observe: tuple[str, ...] = Field(("*",), description="Vehicle ids whose state, events and "
+                                                         "liveliness it may see ('*': all)")
+
+    @field_validator("command", "observe")
+    @classmethod
+    def _vids(cls, v: tuple[str, ...]) -> tuple[str, ...]:
+        return _check_vids(v)
+
+
+class VehiclePolicy(Identity):
+    """A vehicle: owns its namespace rqd/<vehicle_id>/** and nothing else."""
+
+    vehicle_id: str = Field(..., description="The namespace it owns")
+    observe: tuple[str, ...] = Field((), description="Other vehicles it may observe")
+
+    @field_validator("vehicle_id")
+    @classmethod
+    def _vid(cls, v: str) -> str:
+        if not _VID.match(v):
+            raise ValueError("vehicle_id: 1-32 characters of letters, digits, '_' or '-'")
+        return v
+
+    @field_validator("observe")
+    @classmethod
+    def _vids(cls, v: tuple[str, ...]) -> tuple[str, ...]:
+        return _check_vids(v)
+
+
+class Access(Model):
+    """Access control enforced by the node that has it (the router): deny by default."""
+
+    enabled: bool = Field(True, description="Enforce the policies (false: everything allowed)")
+    vehicles: tuple[VehiclePolicy, ...] = ()
+    operators: tuple[OperatorPolicy, ...] = ()
+
+    @model_validator(mode="after")
+    def _unique(self) -> Access:
+        names = [e.name for e in (*self.vehicles, *self.operators)]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ValueError(f"access: names must be unique, repeated: {', '.join(dup)}")
+        return self
+
+
 class Zenoh(Model):
     """The Zenoh session of the daemon or of a CLI client."""
 
@@ -45,6 +137,7 @@ class Zenoh(Model):
                                       description="Commands accepted per second; more refused [1/s]")
     usrpwd: UserPassword | None = None
     tls: Tls | None = None
+    access: Access | None = Field(None, description="Who may command / observe which vehicle")
     multicast_scouting: Literal[False] = Field(
         False, description="Always false: rqd never uses multicast")
 
