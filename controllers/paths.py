@@ -11,7 +11,9 @@ path. Units: m, m/s, m/s^2, rad, rad/s, s.
 
 The pydantic models match ``roll {path: PATH}`` in the interface contract:
 ``{"kind": "circle", "radius", "clockwise", "speed", "center"?}``,
-``{"kind": "line", "from", "to", "speed"}``, ``{"kind": "waypoints", "points", "speed"}``.
+``{"kind": "line", "from", "to", "speed"}``, ``{"kind": "waypoints", "points", "speed"}``;
+each may carry ``"corridor": {"start": [x, y], "end": [x, y], "width": W}`` (experiment 4's
+tunnel: the MPC holds the upright footprint between walls W apart along that centre line).
 Pass ``context={"speed_max": ...}`` (or use :func:`parse_path`) to bound the speed by the
 MPC's limit.
 """
@@ -37,11 +39,31 @@ Coord = Annotated[float, Field(ge=-COORD_MAX, le=COORD_MAX)]
 Point = tuple[Coord, Coord]
 
 
+class Corridor(BaseModel):
+    """A straight gap to roll through: centre line ``start`` -> ``end`` [m], wall-to-wall
+    ``width`` [m] (becomes :class:`rqd.controllers.corridor.CorridorSpec` for the MPC)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    start: Point = Field(..., description="Centre line start [x, y] [m]")
+    end: Point = Field(..., description="Centre line end [x, y] [m]")
+    width: float = Field(..., gt=0, le=100, description="Wall-to-wall width [m]")
+
+    @field_validator("end")
+    @classmethod
+    def _length(cls, v: Point, info: ValidationInfo) -> Point:
+        f = info.data.get("start")
+        if f is not None and math.hypot(v[0] - f[0], v[1] - f[1]) < 1e-3:
+            raise ValueError("corridor 'start' and 'end' must be at least 1 mm apart")
+        return v
+
+
 class _PathModel(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False,
                               populate_by_name=True)
 
     speed: float = Field(..., gt=0, le=SPEED_CAP, description="Cruise speed [m/s]")
+    corridor: Corridor | None = Field(None, description="Hold the vehicle inside this gap")
 
     @field_validator("speed")
     @classmethod

@@ -16,8 +16,8 @@ from pathlib import Path
 from typing import Any
 
 from rqd.config import ConfigError, bundled_config_dir, load_config, parse_config
-from rqd.report import report_dict, summary_table, write_report
-from rqd.scenario import list_scenarios, load_scenario
+from rqd.report import all_table, report_dict, summary_table, write_report
+from rqd.scenario import list_scenarios, load_scenario, parse_sets
 
 
 def register(sub: Any) -> None:
@@ -39,19 +39,34 @@ def register(sub: Any) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.add_argument("--free-ports", action="store_true",
                    help="realtime: pick free loopback ports instead of the config's")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="set a scenario variable, e.g. exp6's duration=2880 (the paper's 48 "
+                        "min); with 'all', only scenarios that have the variable take it")
     p.set_defaults(func=run)
 
 
-def _config(args: argparse.Namespace, overrides: dict[str, Any]) -> Any:
-    path = args.config or str(bundled_config_dir() / "sim.toml")
+def merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """``over`` merged into ``base`` table by table (a scenario's config_overrides)."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def scenario_config(path: str | None, overrides: dict[str, Any],
+                    seed: int | None = None) -> tuple[Any, str]:
+    """The run's config: ``path`` (default the bundled sim.toml) with a scenario's
+    ``config_overrides`` merged in and the seed set; ConfigError names a bad override."""
+    path = path or str(bundled_config_dir() / "sim.toml")
     cfg = load_config(path)
-    data = cfg.model_dump(mode="json")
-    for section, values in overrides.items():
-        if isinstance(values, dict) and isinstance(data.get(section), dict):
-            data[section] = {**data[section], **values}
-    if args.seed is not None:
-        data["fakes"]["seed"] = args.seed
+    data = merge(cfg.model_dump(mode="json"), overrides)
+    if seed is not None:
+        data["fakes"]["seed"] = seed
     return parse_config(data, path), path
+
+
+def _config(args: argparse.Namespace, overrides: dict[str, Any]) -> Any:
+    return scenario_config(args.config, overrides, args.seed)
 
 
 class _Progress:
@@ -87,14 +102,24 @@ def run(args: argparse.Namespace) -> int:
     if args.list:
         for name in list_scenarios():
             sc = load_scenario(name)
-            print(f"{name}\t{sc.description}")
+            exp = f"exp. {sc.experiment}" if sc.experiment else "-"
+            print(f"{name:<8} {exp:<9} {sc.description}")
         return 0
+    try:
+        sets = parse_sets(args.set)
+    except ValueError as e:
+        print(f"rqd sim: {e}", file=sys.stderr)
+        return 2
     names = list_scenarios() if args.scenario == "all" else [args.scenario]
     mode = "fast" if args.fast else "realtime"
     results = []
     for name in names:
         try:
-            sc = load_scenario(name)
+            over = sets
+            if len(names) > 1:
+                known = load_scenario(name).vars
+                over = {k: v for k, v in sets.items() if k in known}
+            sc = load_scenario(name, over)
             cfg, cfg_path = _config(args, sc.config_overrides)
         except ConfigError as e:
             for p in e.problems:
@@ -112,13 +137,13 @@ def run(args: argparse.Namespace) -> int:
             res = run_realtime(cfg, sc, out, progress=prog, free_ports=args.free_ports,
                                announce=lambda m: print(m, file=sys.stderr, flush=True))
         prog.done()
-        rep = report_dict(res, mode, cfg_path, cfg.fakes.seed)
-        write_report(out, rep)
+        rep = report_dict(res, mode, cfg_path, cfg.fakes.seed, sc.experiment, sc.description)
         try:
             from rqd.plots import write_plots
             rep["plots"] = [str(p) for p in write_plots(out, res)]
         except ImportError:
             rep["plots"] = []
+        write_report(out, rep)
         results.append(rep)
         if args.json:
             print(json.dumps(rep, default=str))
@@ -127,6 +152,5 @@ def run(args: argparse.Namespace) -> int:
             print(f"  report: {out / 'report.json'}")
     if len(results) > 1 and not args.json:
         print()
-        for r in results:
-            print(f"{r['scenario']:<10} {'PASS' if r['passed'] else 'FAIL'}  {r['failure']}")
+        print(all_table(results))
     return 0 if all(r["passed"] for r in results) else 1

@@ -17,12 +17,23 @@ import numpy as np
 from rqd.config import Config
 from rqd.controllers import allocation, wheel
 from rqd.controllers.base import Status
+from rqd.controllers.corridor import CorridorSpec, usable_half_width
 from rqd.controllers.mpc import RollingMpc
 from rqd.controllers.paths import Path, build_path
 from rqd.controllers.transition import Target, TransitionController
 from rqd.controllers.yaw_loop import YawRateLoop, YawRateReference
-from rqd.core import (Command, Disarm, FlightAction, FlightSetpoint, RollReference, RollStatus,
-                      RotorsStop, TransitionGoal, TransitionStatus, WheelStop)
+from rqd.core import (
+    Command,
+    Disarm,
+    FlightAction,
+    FlightSetpoint,
+    RollReference,
+    RollStatus,
+    RotorsStop,
+    TransitionGoal,
+    TransitionStatus,
+    WheelStop,
+)
 from rqd.estimate import Estimate
 from rqd.vehicle_io import Actuation, WheelMode
 
@@ -106,6 +117,8 @@ class Dispatcher:
                 if wheel_mode == "off":
                     wheel_mode = "hold"
         if not rolling:
+            if self.mpc.corridor is not None:
+                self.mpc.set_corridor(None)
             self._path, self._path_key = None, None
             self._mpc_failures = 0
             self.yaw.reset(None)
@@ -131,9 +144,11 @@ class Dispatcher:
             try:
                 self._path = build_path(c.path, self.cfg.controllers,
                                         (est.x, est.y, est.heading), c.started_at, est.speed)
+                self.mpc.set_corridor(self._corridor(c.path))
             except ValueError as e:
                 self._path = None
                 self._path_error = str(e)
+                self.mpc.set_corridor(None)
             self.mpc.reset([est.x, est.y, est.speed, est.heading])
             self.yaw.reset(None)
         if self._path is None:
@@ -163,6 +178,17 @@ class Dispatcher:
         thr = tuple(float(f) for f in rt.thrusts)
         return ("torque", wc.wheel_torque, (thr[0], thr[1], thr[2], thr[3]), rstat, ctrl, ref,
                 sat)
+
+    def _corridor(self, path: object) -> CorridorSpec | None:
+        """The MPC's corridor for a PATH's optional ``corridor`` (ValueError: too narrow)."""
+        cor = getattr(path, "corridor", None)
+        if cor is None:
+            return None
+        spec = CorridorSpec(start=cor.start, end=cor.end, width=cor.width)
+        if usable_half_width(spec, self.vehicle, self.cfg.controllers.corridor.margin) <= 0:
+            raise ValueError(f"corridor {cor.width} m wide is too narrow for the "
+                             f"{self.vehicle.geometry.width_rolling} m wide vehicle")
+        return spec
 
     # -- transitions ---------------------------------------------------------------------
     def _transition(self, now: float, est: Estimate | None, c: TransitionGoal) -> tuple[

@@ -35,7 +35,7 @@ def truth_sample(plant: Plant, events: list[dict[str, Any]]) -> dict[str, Any]:
     """The plant's state as the metrics read it (SI units, ENU)."""
     p = plant.position()
     return {"t": plant.t, "position": [float(p[0]), float(p[1]), float(p[2])],
-            "theta": plant.theta(), "theta_rate": plant.theta_rate(),
+            "theta": plant.theta(), "theta_rate": plant.theta_rate(), "yaw": plant.yaw(),
             "power": plant.electrical_power(), "contact": str(plant.contact.mode),
             "events": events}
 

@@ -22,8 +22,15 @@ from rqd.drivers.fake.fc import FakeFC
 from rqd.drivers.fc import euler_frd_ned_to_flu_enu, ned_to_enu, quaternion_from_euler, yaw_enu_to_ned
 from rqd.drivers.rotors import rotor_command
 from rqd.drivers.servo import make_backend
-from rqd.vehicle_io import (Actuation, AttitudeSample, BatterySample, LinkHealth, PoseSample,
-                            Snapshot, WheelSample)
+from rqd.vehicle_io import (
+    Actuation,
+    AttitudeSample,
+    BatterySample,
+    LinkHealth,
+    PoseSample,
+    Snapshot,
+    WheelSample,
+)
 
 MAV_FRAME_LOCAL_NED = 1
 MASK_POSITION = 0x9F8
@@ -65,6 +72,11 @@ class InProcessFc:
         self._next_sp = -math.inf
         self.rotor_dshot: tuple[int, int, int, int] | None = None
         self.sent = 0
+        self.custom_mode: int | None = None
+        """HEARTBEAT custom_mode; with the raw NED/FRD telemetry below, what a pilot sees."""
+        self.att_frd: tuple[float, float, float] | None = None
+        self.pos_ned: tuple[float, float, float] | None = None
+        self.vel_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     # -- to the FC -------------------------------------------------------------------------
     def _send(self, msg: Any, now: float) -> None:
@@ -136,13 +148,17 @@ class InProcessFc:
             if t == "HEARTBEAT":
                 self.armed = bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
                 self.mode = COPTER_MODES.get(int(m.custom_mode), f"MODE_{m.custom_mode}")
+                self.custom_mode = int(m.custom_mode)
             elif t == "ATTITUDE":
+                self.att_frd = (float(m.roll), float(m.pitch), float(m.yaw))
                 self._att = euler_frd_ned_to_flu_enu(m.roll, m.pitch, m.yaw)
                 self._rates = (m.rollspeed, -m.pitchspeed, -m.yawspeed)
                 q = quaternion_from_euler(*self._att)
                 self.attitude = AttitudeSample(now, (float(q[0]), float(q[1]), float(q[2]),
                                                      float(q[3])), self._rates)
             elif t == "LOCAL_POSITION_NED":
+                self.pos_ned = (float(m.x), float(m.y), float(m.z))
+                self.vel_ned = (float(m.vx), float(m.vy), float(m.vz))
                 p = ned_to_enu((m.x, m.y, m.z))
                 v = ned_to_enu((m.vx, m.vy, m.vz))
                 self.pose = PoseSample(now, (float(p[0]), float(p[1]), float(p[2])),
@@ -254,6 +270,37 @@ class InProcessServo:
     def health(self, now: float) -> LinkHealth:
         """Link state from the age of the last reply."""
         return _health(now - self.last_rx, self.link.timeout)
+
+
+class InProcessPilot:
+    """The scripted RC pilot (:class:`rqd.pilot.Pilot`) as a ground station with system id
+    SYSID_MYGCS, its MAVLink messages handed to the fake FC in-process. The FC's replies and
+    pending messages (which a UDP transport sends to every peer) go to rqd's adapter too."""
+
+    def __init__(self, pilot: Any, fc: InProcessFc) -> None:
+        self.pilot = pilot
+        self.fc = fc
+        self.src = (int(fc.fc.params.get("SYSID_MYGCS", 255)), 190)
+        self._next = -math.inf
+        self._next_hb = -math.inf
+
+    def tick(self, now: float) -> None:
+        """Send at the pilot's rate (and a GCS heartbeat at 1 Hz)."""
+        from rqd.pilot import PilotObs, mav_messages
+        if now + 1e-9 < self._next:
+            return
+        self._next = now + 1.0 / self.pilot.spec.rate
+        msgs: list[Any] = []
+        if now >= self._next_hb:
+            self._next_hb = now + 1.0
+            msgs.append(mav.MAVLink_heartbeat_message(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID,
+                                                      0, 0, mav.MAV_STATE_ACTIVE, 3))
+        f = self.fc
+        if f.att_frd is not None:
+            out = self.pilot.step(now, PilotObs(f.custom_mode, f.att_frd, f.pos_ned, f.vel_ned))
+            msgs += mav_messages(mav, out)
+        for m in msgs:
+            f.on_tick(f.fc.handle(m, now, src=self.src), now)
 
 
 def snapshot(now: float, fc: InProcessFc, servo: InProcessServo) -> Snapshot:

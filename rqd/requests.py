@@ -8,7 +8,8 @@ whether the request is allowed in the current mode. Units: metres, m/s, ENU worl
 Verbs: ``arm``, ``disarm {force?}``, ``takeoff {altitude?}``, ``land``, ``goto {x, y, z?,
 speed?}``, ``velocity {vx, vy, vz?}`` (a streamed flying setpoint; an extension of the contract:
 a stream that stops trips the setpoint-stale failsafe), ``transition {to}``, ``roll {path}``,
-``stop``, ``status``. PATH is :data:`rqd.controllers.paths.PathSpec`.
+``stop``, ``status``. PATH is :data:`rqd.controllers.paths.PathSpec`; any PATH may carry
+``corridor: {start, end, width}``, a gap the rolling MPC keeps the vehicle inside.
 """
 
 from __future__ import annotations

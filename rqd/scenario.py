@@ -6,10 +6,21 @@ A scenario file (TOML, ``configs/scenarios/NAME.toml``) is validated by :class:`
 message it says which command to send next, and it checks each reply and wait condition. The
 same runner drives a fast run (requests go straight to the daemon's handlers) and a real-time
 run (requests go over Zenoh), so both send the very same commands.
+
+Beyond requests: a step ``verb = "pilot"`` with a ``[steps.pilot]`` table is the scripted RC
+pilot of experiment 1 (:mod:`rqd.pilot`), flown by the runner, not sent to rqd. ``[vars]``
+names numbers that any value written ``"${expr}"`` uses (+ - * / and parentheses), so a run
+can change them: ``rqd sim --scenario exp6 --set duration=2880``. A criterion may carry the
+paper's figure (``paper``), an ``aim`` past the paper's bar (reported as met or not), ``gate =
+false`` (reported, never fails the run) or ``op = "report"`` (a figure with no bar). ``[paper]``
+holds reference data for reports (experiment 6's Table 1).
 """
 
 from __future__ import annotations
 
+import ast
+import operator
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,12 +31,15 @@ from pydantic import Field, ValidationError, model_validator
 from rqd.config import ConfigError, Problem, bundled_config_dir
 from rqd.config.base import Model
 from rqd.drivers.fake.world import World
+from rqd.pilot import PilotSpec
 
 Vec2 = tuple[float, float]
 
 
 class Start(Model):
-    """Where and how the vehicle starts (disarmed)."""
+    """Where and how the vehicle starts (disarmed). The flight controller's position origin
+    is where it boots, and rqd's frame is the FC's: keep ``position`` at the origin for
+    scenarios whose paths and metrics compare with the world (move the world instead)."""
 
     posture: Literal["flat", "upright"] = "upright"
     position: Vec2 = (0.0, 0.0)
@@ -49,21 +63,41 @@ class Step(Model):
     expect: Literal["ok", "refused"] = "ok"
     wait: Wait = Wait()
     note: str = ""
+    pilot: PilotSpec | None = Field(None, description="verb 'pilot': the scripted RC pilot "
+                                                      "(not a request to rqd)")
+
+    @model_validator(mode="after")
+    def _pilot_block(self) -> Step:
+        if (self.verb == "pilot") != (self.pilot is not None):
+            raise ValueError("a 'pilot' step needs a [steps.pilot] table, and only it has one")
+        return self
 
 
 class Criterion(Model):
     """A pass criterion on a measured figure: ``metric op value``, with the paper's figure."""
 
     metric: str
-    op: Literal["<=", ">=", "=="]
-    value: float
+    op: Literal["<=", ">=", "==", "report"]
+    """``report``: a figure shown beside the paper's, with no bar (passes when measured)."""
+    value: float = 0.0
     paper: float | str | None = None
     label: str = ""
+    aim: float | None = Field(None, description="Where we aim past the paper's bar (reported)")
+    gate: bool = Field(True, description="False: reported beside the paper, never fails the run")
+    note: str = ""
+
+    def aim_met(self, x: float | None) -> bool | None:
+        """Whether ``x`` also meets :attr:`aim` (None without an aim)."""
+        if self.aim is None:
+            return None
+        return Criterion(metric=self.metric, op=self.op, value=self.aim).holds(x)
 
     def holds(self, x: float | None) -> bool:
         """Whether measured ``x`` passes (a missing figure fails)."""
         if x is None or x != x:  # None or NaN
             return False
+        if self.op == "report":
+            return True
         if self.op == "<=":
             return x <= self.value
         if self.op == ">=":
@@ -84,6 +118,10 @@ class Scenario(Model):
     time_limit: float = Field(300.0, gt=0, le=36000, description="Whole run [s]")
     config_overrides: dict[str, Any] = Field(default_factory=dict,
                                              description="Merged over the run's config")
+    vars: dict[str, float] = Field(default_factory=dict,
+                                   description="Values a '${expr}' string uses (rqd sim --set)")
+    paper: dict[str, Any] = Field(default_factory=dict,
+                                  description="The paper's reference figures (reports, tables)")
 
 
 def scenario_dir() -> Path:
@@ -96,8 +134,69 @@ def list_scenarios(folder: Path | None = None) -> list[str]:
     return sorted(p.stem for p in (folder or scenario_dir()).glob("*.toml"))
 
 
-def load_scenario(name_or_path: str) -> Scenario:
-    """A scenario by bundled name or by file path; ConfigError names each problem."""
+_VAR = re.compile(r"^\$\{(.+)\}$")
+_OPS: dict[type, Any] = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,
+                         ast.Div: operator.truediv, ast.USub: operator.neg}
+
+
+def _eval(expr: str, env: dict[str, float]) -> float:
+    """A tiny arithmetic evaluator: numbers, names of ``env``, + - * / and parentheses."""
+    def ev(n: ast.AST) -> float:
+        if isinstance(n, ast.Expression):
+            return ev(n.body)
+        if isinstance(n, ast.Constant) and isinstance(n.value, int | float):
+            return float(n.value)
+        if isinstance(n, ast.Name):
+            if n.id not in env:
+                raise ValueError(f"unknown variable {n.id!r} (known: {', '.join(env) or 'none'})")
+            return float(env[n.id])
+        if isinstance(n, ast.BinOp) and type(n.op) in _OPS:
+            return float(_OPS[type(n.op)](ev(n.left), ev(n.right)))
+        if isinstance(n, ast.UnaryOp) and type(n.op) in _OPS:
+            return float(_OPS[type(n.op)](ev(n.operand)))
+        raise ValueError(f"not allowed in '${{{expr}}}': {type(n).__name__}")
+    try:
+        return ev(ast.parse(expr, mode="eval"))
+    except SyntaxError as e:
+        raise ValueError(f"bad expression '${{{expr}}}': {e.msg}") from None
+    except ZeroDivisionError:
+        raise ValueError(f"division by zero in '${{{expr}}}'") from None
+
+
+def substitute(data: Any, env: dict[str, float], where: str = "") -> Any:
+    """``data`` with every string ``"${expr}"`` replaced by its value (ValueError names where)."""
+    if isinstance(data, dict):
+        return {k: substitute(v, env, f"{where}.{k}" if where else str(k))
+                for k, v in data.items()}
+    if isinstance(data, list):
+        return [substitute(v, env, f"{where}.{i}") for i, v in enumerate(data)]
+    if isinstance(data, str):
+        m = _VAR.match(data.strip())
+        if m:
+            try:
+                return _eval(m.group(1), env)
+            except ValueError as e:
+                raise ValueError(f"{where}: {e}") from None
+    return data
+
+
+def parse_sets(items: list[str] | None) -> dict[str, float]:
+    """``NAME=VALUE`` strings (rqd sim --set) as a dict; ValueError names a bad one."""
+    out: dict[str, float] = {}
+    for it in items or ():
+        name, sep, val = it.partition("=")
+        if not sep or not name.strip().isidentifier():
+            raise ValueError(f"--set {it!r}: expected NAME=NUMBER")
+        try:
+            out[name.strip()] = float(val)
+        except ValueError:
+            raise ValueError(f"--set {it!r}: {val!r} is not a number") from None
+    return out
+
+
+def load_scenario(name_or_path: str, overrides: dict[str, float] | None = None) -> Scenario:
+    """A scenario by bundled name or by file path, ``overrides`` replacing its ``vars``;
+    ConfigError names each problem."""
     p = Path(name_or_path)
     if not p.suffix:
         p = scenario_dir() / f"{name_or_path}.toml"
@@ -109,6 +208,21 @@ def load_scenario(name_or_path: str) -> Scenario:
         data = tomllib.loads(p.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(src, [Problem("", f"TOML syntax error: {e}")]) from None
+    raw_vars = data.get("vars", {})
+    if not isinstance(raw_vars, dict):
+        raise ConfigError(src, [Problem("vars", "must be a table of numbers")])
+    unknown = sorted(set(overrides or {}) - set(raw_vars))
+    if unknown:
+        known = ", ".join(sorted(raw_vars)) or "none"
+        raise ConfigError(src, [Problem("vars", f"no variable {u!r} to set (known: {known})")
+                                for u in unknown])
+    env = {**raw_vars, **(overrides or {})}
+    try:
+        env = {k: float(v) for k, v in env.items()}
+        body = substitute({k: v for k, v in data.items() if k != "vars"}, env)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(src, [Problem("", str(e))]) from None
+    data = {**body, "vars": env} if raw_vars else body
     try:
         return Scenario.model_validate(data)
     except ValidationError as e:

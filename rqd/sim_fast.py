@@ -21,8 +21,9 @@ from rqd.drivers.fake.fc import FakeFC
 from rqd.drivers.fake.plant import Plant
 from rqd.drivers.fake.servo import FakeRmdx
 from rqd.fakes import place, truth_sample
-from rqd.inproc import InProcessFc, InProcessServo, apply, snapshot
+from rqd.inproc import InProcessFc, InProcessPilot, InProcessServo, apply, snapshot
 from rqd.metrics import Metrics
+from rqd.pilot import Pilot, angle_max_of
 from rqd.recorder import Recorder, pose_message
 from rqd.requests import RequestError, parse_request
 from rqd.scenario import Scenario, ScriptRunner
@@ -45,6 +46,10 @@ class SimResult:
     trace: dict[str, list[float]] = field(default_factory=dict)
     modes: list[str] = field(default_factory=list)
     """mode/substate at each state sample."""
+    paper: dict[str, Any] = field(default_factory=dict)
+    """The scenario's reference figures (its ``paper`` table)."""
+    boxes: list[Any] = field(default_factory=list)
+    """The world's boxes (for the plan-view plot)."""
 
     @property
     def speedup(self) -> float:
@@ -98,6 +103,7 @@ def run_fast(cfg: Config, sc: Scenario, out: Path | None = None,
     n = 0
     ready_at: float | None = None
     plant_events: list[dict[str, Any]] = []
+    pilot: InProcessPilot | None = None
     try:
         while t < sc.time_limit and not runner.finished:
             if ready_at is None and t > READY_TIMEOUT:
@@ -111,7 +117,13 @@ def run_fast(cfg: Config, sc: Scenario, out: Path | None = None,
                     ready_at = t
                     metrics.ready_at = t
                 step = runner.poll(t, last_state) if ready_at is not None else None
-                if step is not None:
+                if step is not None and step.pilot is not None:
+                    pilot = InProcessPilot(Pilot(step.pilot, angle_max_of(cfg)), fc)
+                    metrics.pilot = pilot.pilot
+                    if rec:
+                        rec.write("/request", t, {"verb": "pilot",
+                                                  "args": step.pilot.model_dump(mode="json")})
+                elif step is not None:
                     try:
                         req = parse_request(step.verb, step.args,
                                             speed_max=cfg.controllers.mpc.speed_max)
@@ -142,7 +154,9 @@ def run_fast(cfg: Config, sc: Scenario, out: Path | None = None,
                                                {"period_s": tick.period(),
                                                 "late_p99_s": rep.late_p99_s,
                                                 "missed": rep.missed})
-                    metrics.on_sample(t, last_state, truth_sample(plant, plant_events))
+                    truth = truth_sample(plant, plant_events)
+                    truth.setdefault("yaw", plant.yaw())
+                    metrics.on_sample(t, last_state, truth)
                     plant_events = []
                     if rec:
                         rec.write("/state", t, last_state)
@@ -151,6 +165,14 @@ def run_fast(cfg: Config, sc: Scenario, out: Path | None = None,
                     if progress is not None:
                         progress(t, last_state)
                 next_ctrl += tick.period()
+            if pilot is not None:
+                pilot.tick(t)
+                if pilot.pilot.finished:
+                    p = pilot.pilot
+                    runner.on_reply(t, {"ok": True} if p.phase == "done" else
+                                    {"ok": False, "error": {"code": "pilot",
+                                                            "message": p.failure}})
+                    pilot = None
             fc.on_tick(fake_fc.tick(t), t)
             servo.tick(t)
             plant.step(h)
@@ -169,4 +191,5 @@ def run_fast(cfg: Config, sc: Scenario, out: Path | None = None,
     crit = metrics.judge(figures)
     passed = not runner.failed and all(c["pass"] for c in crit)
     return SimResult(sc.name, passed, t, time.perf_counter() - wall0, figures, crit,
-                     runner.summary(), runner.failed, events, metrics.trace, metrics.modes)
+                     runner.summary(), runner.failed, events, metrics.trace, metrics.modes,
+                     dict(sc.paper), list(sc.world.boxes))

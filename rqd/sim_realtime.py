@@ -10,7 +10,6 @@ for every link; both children are stopped (SIGTERM, then SIGKILL) whatever happe
 from __future__ import annotations
 
 import json
-import math
 import os
 import signal
 import socket
@@ -26,6 +25,7 @@ from rqd.client import Client, StateWaiter
 from rqd.config import Config
 from rqd.fakes import truth_key
 from rqd.metrics import Metrics
+from rqd.pilot import MavlinkPilot, angle_max_of
 from rqd.scenario import Scenario, ScriptRunner
 from rqd.sim_fast import SimResult, _ready
 
@@ -83,7 +83,7 @@ def write_run_config(cfg: Config, out: Path, fc_port: int, servo_port: int,
 def _spawn(args: list[str], log: Path) -> subprocess.Popen[str]:
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     return subprocess.Popen([sys.executable, "-m", "rqd", *args], stdout=subprocess.PIPE,
-                            stderr=open(log, "w"), text=True, env=env,  # noqa: SIM115
+                            stderr=open(log, "w"), text=True, env=env,
                             start_new_session=True)
 
 
@@ -158,6 +158,11 @@ def choose_ports(cfg: Config, free: bool) -> tuple[int, int, int]:
     return out[0], out[1], out[2]
 
 
+def _newer_than(states: StateWaiter, seen: int) -> Callable[[dict[str, Any]], bool]:
+    """A wait predicate: a state message arrived after the ``seen``-th."""
+    return lambda _s: states.count > seen
+
+
 def run_realtime(cfg: Config, sc: Scenario, out: Path,
                  progress: Callable[[float, dict[str, Any]], None] | None = None,
                  free_ports: bool = False,
@@ -180,6 +185,7 @@ def run_realtime(cfg: Config, sc: Scenario, out: Path,
     failure = ""
     t_sim = 0.0
     loop_stats: dict[str, Any] = {}
+    pilot: MavlinkPilot | None = None
     try:
         fakes = _spawn(["fakes", "--config", str(run_cfg), "--scenario", sc.name,
                         "--truth", f"tcp/127.0.0.1:{truth_port}"],
@@ -210,7 +216,7 @@ def run_realtime(cfg: Config, sc: Scenario, out: Path,
                                    f"{out / 'daemon.log'}")
             if fakes.poll() is not None:
                 raise RuntimeError(f"the fakes exited with {fakes.returncode}")
-            s = states.wait(lambda _s: states.count > seen, 1.0)
+            s = states.wait(_newer_than(states, seen), 1.0)
             if s is None:
                 continue
             seen = states.count
@@ -223,8 +229,21 @@ def run_realtime(cfg: Config, sc: Scenario, out: Path,
                 metrics.on_sample(t_sim, s, tr)
             if progress is not None:
                 progress(t_sim, s)
+            if pilot is not None and pilot.finished:
+                p = pilot.pilot
+                pilot.stop()
+                runner.on_reply(t_sim, {"ok": True} if p.phase == "done" else
+                                {"ok": False, "error": {"code": "pilot",
+                                                        "message": p.failure or pilot.error}})
+                pilot = None
             step = runner.poll(t_sim, s)
-            if step is not None:
+            if step is not None and step.pilot is not None:
+                # the RC pilot: a ground station on the fake FC's UDP port, system id 255
+                sysid = int(cfg.fakes.fc_params.get("SYSID_MYGCS", 255))
+                pilot = MavlinkPilot(step.pilot, fc_port, angle_max_of(cfg), sysid=sysid)
+                metrics.pilot = pilot.pilot
+                pilot.start()
+            elif step is not None:
                 reply = client.command(step.verb, step.args, timeout=COMMAND_TIMEOUT)
                 runner.on_reply(float(states.latest["t"]) if states.latest else t_sim, reply)
         sub.undeclare()
@@ -233,6 +252,8 @@ def run_realtime(cfg: Config, sc: Scenario, out: Path,
     except RuntimeError as e:
         failure = str(e)
     finally:
+        if pilot is not None:
+            pilot.stop()
         if client is not None:
             client.close()
         rc_daemon = _stop(daemon)
@@ -247,6 +268,7 @@ def run_realtime(cfg: Config, sc: Scenario, out: Path,
     crit = metrics.judge(figures)
     passed = not failure and all(c["pass"] for c in crit)
     return SimResult(sc.name, passed, t_sim, time.monotonic() - wall0, figures, crit,
-                     runner.summary(), failure, events, metrics.trace, metrics.modes)
+                     runner.summary(), failure, events, metrics.trace, metrics.modes,
+                     dict(sc.paper), list(sc.world.boxes))
 
 

@@ -1,0 +1,381 @@
+"""A scripted pilot: experiment 1's hand-flying in ArduPilot Stabilize through MANUAL_CONTROL.
+
+A scenario step ``verb = "pilot"`` with a ``[steps.pilot]`` table (:class:`PilotSpec`) is not a
+request to rqd: it is the human with the RC transmitter. The pilot (a ground station with
+MAVLink system id ``SYSID_MYGCS``, 255 by default) sends hover throttle, flips the flight
+controller into STABILIZE, flies a roll and pitch waveform for ``duration`` seconds (sums of
+sines under a smooth envelope, plus a weak position hold as a human pilot keeps the vehicle
+over the same spot, all clipped to ``limit``) while holding its altitude with the throttle,
+then flips back to GUIDED and hands the vehicle back to rqd.
+
+:class:`Pilot` is pure (time and observations come in, MAVLink field values go out); the
+transports are :class:`rqd.sim_fast` (messages handed to the fake FC in-process) and
+:class:`MavlinkPilot` (a pymavlink UDP client on the fake FC's port, real time). Angles are
+ArduPilot's: roll right-down positive, pitch nose-up positive (FRD body, NED world) [rad].
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from pydantic import Field, model_validator
+
+from rqd.config.base import Model
+
+STABILIZE = 0
+ALT_HOLD = 2
+GUIDED = 4
+MODES = {"STABILIZE": STABILIZE, "ALT_HOLD": ALT_HOLD, "GUIDED": GUIDED}
+GCS_COMPONENT = 190  # MAV_COMP_ID_MISSIONPLANNER
+ENGAGE_SECONDS = 0.5  # s of hover throttle before the mode switch
+SWITCH_RESEND = 0.5  # s between mode-switch messages until the heartbeat shows the mode
+SWITCH_TIMEOUT = 5.0  # s to see the mode switch before the pilot gives up
+G = 9.80665  # m/s^2, only to scale the pilot's own corrections (a human's feel, not physics)
+
+
+class Sine(Model):
+    """One component of a stick waveform: amplitude * sin(2 pi t / period + phase)."""
+
+    amplitude: float = Field(..., ge=0, le=1.0, description="[rad]")
+    period: float = Field(..., gt=0.2, le=600, description="[s]")
+    phase: float = Field(0.0, ge=-10, le=10, description="[rad]")
+
+
+class PilotSpec(Model):
+    """What the scripted pilot flies (``[steps.pilot]``)."""
+
+    duration: float = Field(30.0, gt=0, le=3600, description="Hand-flying time [s]")
+    rate: float = Field(50.0, ge=10, le=400, description="MANUAL_CONTROL rate [Hz]")
+    mode: Literal["STABILIZE", "ALT_HOLD"] = "STABILIZE"
+    handback: Literal["GUIDED"] = "GUIDED"
+    limit: float = Field(0.3, gt=0, le=0.5, description="Largest roll/pitch command [rad]")
+    ramp: float = Field(2.0, ge=0, le=60, description="Envelope rise and fall time [s]")
+    roll: tuple[Sine, ...] = ()
+    pitch: tuple[Sine, ...] = ()
+    altitude: float | None = Field(None, gt=0, le=100,
+                                   description="Height the pilot holds [m] (None: where it is)")
+    hold_accel: float = Field(0.6, ge=0, le=10,
+                              description="Position hold: accel per metre off [1/s^2]")
+    hold_damping: float = Field(1.2, ge=0, le=10,
+                                description="Position hold: accel per m/s [1/s]")
+    hold_limit: float = Field(0.06, ge=0, le=0.3, description="Largest hold correction [rad]")
+    climb_accel: float = Field(3.0, ge=0, le=20, description="Height hold P [1/s^2]")
+    climb_damping: float = Field(2.5, ge=0, le=20, description="Height hold D [1/s]")
+
+    @model_validator(mode="after")
+    def _within_limit(self) -> PilotSpec:
+        for axis in ("roll", "pitch"):
+            amp = sum(s.amplitude for s in getattr(self, axis))
+            if amp > self.limit + 1e-12:
+                raise ValueError(f"{axis}: amplitudes add up to {amp:g} rad, above the "
+                                 f"limit {self.limit:g} rad")
+        return self
+
+
+@dataclass(frozen=True)
+class PilotObs:
+    """What the pilot sees of the vehicle (the FC's own telemetry), NED/FRD, SI units."""
+
+    mode: int | None
+    """HEARTBEAT custom_mode (None: none yet)."""
+    attitude: tuple[float, float, float] | None
+    """ATTITUDE roll, pitch, yaw [rad]."""
+    position: tuple[float, float, float] | None = None
+    """LOCAL_POSITION_NED [m]."""
+    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """LOCAL_POSITION_NED velocity [m/s]."""
+
+
+@dataclass(frozen=True)
+class PilotOutput:
+    """What to send now: MANUAL_CONTROL (x, y, z, r) and/or a SET_MODE custom mode."""
+
+    manual: tuple[int, int, int, int] | None = None
+    set_mode: int | None = None
+
+
+@dataclass
+class PilotSample:
+    """One sent command and the attitude seen at the same moment [s, rad]."""
+
+    t: float
+    roll_cmd: float
+    pitch_cmd: float
+    roll: float
+    pitch: float
+
+
+def envelope(t: float, duration: float, ramp: float) -> float:
+    """0 -> 1 -> 0 smoothly (raised cosine) over ``ramp`` seconds at both ends of [0, duration]."""
+    if t <= 0 or t >= duration:
+        return 0.0
+    if ramp <= 0:
+        return 1.0
+    r = min(ramp, duration / 2)
+    if t < r:
+        return 0.5 * (1 - math.cos(math.pi * t / r))
+    if t > duration - r:
+        return 0.5 * (1 - math.cos(math.pi * (duration - t) / r))
+    return 1.0
+
+
+def waveform(sines: tuple[Sine, ...], t: float) -> float:
+    """Sum of the sines at ``t`` [s] (no envelope) [rad]."""
+    return sum(s.amplitude * math.sin(2 * math.pi * t / s.period + s.phase) for s in sines)
+
+
+def _clip(x: float, lim: float) -> float:
+    return max(-lim, min(lim, x))
+
+
+@dataclass
+class Pilot:
+    """The pilot's decisions; call :meth:`step` at ``spec.rate`` with the time and what it sees."""
+
+    spec: PilotSpec
+    angle_max: float
+    """ANGLE_MAX of the FC [rad]: full stick."""
+    phase: Literal["engage", "switch", "fly", "handback", "done", "failed"] = "engage"
+    started: float | None = None
+    fly_t0: float | None = None
+    failure: str = ""
+    samples: list[PilotSample] = field(default_factory=list)
+    _switch_at: float = -math.inf
+    _switch_since: float | None = None
+    _home: tuple[float, float, float] | None = None
+    _alt: float | None = None
+
+    @property
+    def finished(self) -> bool:
+        """Done or failed."""
+        return self.phase in ("done", "failed")
+
+    def command(self, t: float, obs: PilotObs) -> tuple[float, float, float]:
+        """(roll, pitch [rad], throttle 0..1) the pilot wants at fly time ``t`` [s]."""
+        sp = self.spec
+        env = envelope(t, sp.duration, sp.ramp)
+        roll = env * waveform(sp.roll, t)
+        pitch = env * waveform(sp.pitch, t)
+        thr = 0.5
+        if obs.position is not None and self._home is not None and self._alt is not None:
+            n, e, d = obs.position
+            vn, ve, vd = obs.velocity
+            yaw = obs.attitude[2] if obs.attitude is not None else 0.0
+            c, s = math.cos(yaw), math.sin(yaw)
+            dn, de = n - self._home[0], e - self._home[1]
+            fwd, right = c * dn + s * de, -s * dn + c * de
+            vf, vr = c * vn + s * ve, -s * vn + c * ve
+            a_f = -sp.hold_accel * fwd - sp.hold_damping * vf
+            a_r = -sp.hold_accel * right - sp.hold_damping * vr
+            # forward acceleration wants the nose down (pitch < 0), right wants roll right
+            pitch += _clip(-a_f / G, sp.hold_limit)
+            roll += _clip(a_r / G, sp.hold_limit)
+            a_up = sp.climb_accel * (self._alt - (-d)) - sp.climb_damping * (-vd)
+            thr = 0.5 * (1 + max(-0.8, min(0.8, a_up / G)))
+        return _clip(roll, sp.limit), _clip(pitch, sp.limit), thr
+
+    def _manual(self, roll: float, pitch: float, thr: float) -> tuple[int, int, int, int]:
+        """MANUAL_CONTROL fields as ArduPilot reads them (y roll, x = -pitch, z throttle)."""
+        am = max(self.angle_max, 1e-6)
+        return (round(_clip(-pitch / am, 1.0) * 1000), round(_clip(roll / am, 1.0) * 1000),
+                round(max(0.0, min(1.0, thr)) * 1000), 0)
+
+    def step(self, now: float, obs: PilotObs) -> PilotOutput:
+        """What to send at ``now`` [s]; records a sample while flying the waveform."""
+        sp = self.spec
+        if self.started is None:
+            self.started = now
+        want = MODES[sp.mode]
+        if self.phase == "engage":
+            if obs.position is not None and self._home is None:
+                self._home = obs.position
+                self._alt = sp.altitude if sp.altitude is not None else -obs.position[2]
+            if now - self.started < ENGAGE_SECONDS or self._home is None:
+                return PilotOutput(manual=self._manual(*self.command(0.0, obs)))
+            self.phase = "switch"
+            self._switch_since = now
+        if self.phase == "switch":
+            man = self._manual(*self.command(0.0, obs))
+            if obs.mode == want:
+                self.phase = "fly"
+                self.fly_t0 = now
+            else:
+                return self._switching(now, want, man)
+        if self.phase == "fly":
+            assert self.fly_t0 is not None
+            tf = now - self.fly_t0
+            if tf >= sp.duration:
+                self.phase = "handback"
+                self._switch_since = now
+                self._switch_at = -math.inf
+            else:
+                r, p, thr = self.command(tf, obs)
+                att = obs.attitude
+                self.samples.append(PilotSample(tf, r, p, att[0] if att else math.nan,
+                                                att[1] if att else math.nan))
+                return PilotOutput(manual=self._manual(r, p, thr))
+        if self.phase == "handback":
+            man = self._manual(*self.command(sp.duration, obs))
+            if obs.mode == MODES[sp.handback]:
+                self.phase = "done"
+                return PilotOutput(manual=man)
+            return self._switching(now, MODES[sp.handback], man)
+        return PilotOutput()
+
+    def _switching(self, now: float, mode: int, man: tuple[int, int, int, int]) -> PilotOutput:
+        assert self._switch_since is not None
+        if now - self._switch_since > SWITCH_TIMEOUT:
+            self.phase = "failed"
+            self.failure = f"the flight controller did not switch to mode {mode} within " \
+                           f"{SWITCH_TIMEOUT:g} s"
+            return PilotOutput()
+        if now - self._switch_at >= SWITCH_RESEND:
+            self._switch_at = now
+            return PilotOutput(manual=man, set_mode=mode)
+        return PilotOutput(manual=man)
+
+
+def tracking_errors(samples: list[PilotSample]) -> dict[str, float | None]:
+    """Max and RMS |command - attitude| for roll and pitch [rad], largest command [rad]."""
+    out: dict[str, float | None] = {}
+    for axis in ("roll", "pitch"):
+        errs = [abs(getattr(s, f"{axis}_cmd") - getattr(s, axis)) for s in samples
+                if math.isfinite(getattr(s, axis))]
+        out[f"pilot_{axis}_max_error_rad"] = max(errs) if errs else None
+        out[f"pilot_{axis}_rms_error_rad"] = (math.sqrt(sum(e * e for e in errs) / len(errs))
+                                              if errs else None)
+    # the response's lag behind the command (input shaping + loops + telemetry age), and the
+    # error left once it is taken out: how much of the error is delay, not shape
+    best: tuple[float, int] | None = None
+    n = len(samples)
+    for k in range(min(25, n // 2)):
+        e2 = [(samples[i].roll_cmd - samples[i + k].roll) ** 2
+              + (samples[i].pitch_cmd - samples[i + k].pitch) ** 2 for i in range(n - k)]
+        e2 = [e for e in e2 if math.isfinite(e)]
+        if e2 and (best is None or sum(e2) / len(e2) < best[0]):
+            best = (sum(e2) / len(e2), k)
+    if best is not None and n > 1:
+        k = best[1]
+        dt = (samples[-1].t - samples[0].t) / (n - 1)
+        out["pilot_lag_s"] = k * dt
+        for axis in ("roll", "pitch"):
+            al = [abs(getattr(samples[i], f"{axis}_cmd") - getattr(samples[i + k], axis))
+                  for i in range(n - k) if math.isfinite(getattr(samples[i + k], axis))]
+            out[f"pilot_{axis}_max_error_lag_removed_rad"] = max(al) if al else None
+    cmds = [max(abs(s.roll_cmd), abs(s.pitch_cmd)) for s in samples]
+    out["pilot_max_command_rad"] = max(cmds) if cmds else None
+    out["pilot_seconds"] = samples[-1].t - samples[0].t if len(samples) > 1 else 0.0
+    return out
+
+
+def angle_max_of(cfg: Any) -> float:
+    """The fake FC's ANGLE_MAX [rad] for a config (full stick; a real GCS reads the param)."""
+    from rqd.drivers.fake.fc import PARAMS
+    cdeg = cfg.fakes.fc_params.get("ANGLE_MAX", PARAMS["ANGLE_MAX"].default)
+    return math.radians(float(cdeg) / 100)
+
+
+def mav_messages(mav: Any, out: PilotOutput) -> list[Any]:
+    """pymavlink messages for one output (``mav`` is the ardupilotmega dialect module)."""
+    msgs: list[Any] = []
+    if out.set_mode is not None:
+        msgs.append(mav.MAVLink_set_mode_message(1, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                                 out.set_mode))
+    if out.manual is not None:
+        x, y, z, r = out.manual
+        msgs.append(mav.MAVLink_manual_control_message(1, x, y, z, r, 0))
+    return msgs
+
+
+class MavlinkPilot:
+    """The pilot as a ground station over UDP (pymavlink), in a thread, in real time.
+
+    Connects ``udpout`` to the fake FC's port with system id ``sysid`` (the FC's SYSID_MYGCS),
+    sends a GCS heartbeat at 1 Hz and the pilot's output at ``spec.rate``; every socket call
+    is non-blocking. :meth:`start` it, poll :attr:`finished`, :meth:`stop` it always.
+    """
+
+    def __init__(self, spec: PilotSpec, port: int, angle_max: float, sysid: int = 255,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.pilot = Pilot(spec, angle_max)
+        self.port = port
+        self.sysid = sysid
+        self.clock = clock
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._mode: int | None = None
+        self._att: tuple[float, float, float] | None = None
+        self._pos: tuple[float, float, float] | None = None
+        self._vel: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self.error = ""
+
+    def start(self) -> None:
+        """Open the link and fly in a background thread."""
+        self._thread = threading.Thread(target=self._run, name="pilot", daemon=True)
+        self._thread.start()
+
+    @property
+    def finished(self) -> bool:
+        """The pilot is done, failed, or its thread died."""
+        return self.pilot.finished or bool(self.error) or (
+            self._thread is not None and not self._thread.is_alive())
+
+    def stop(self) -> None:
+        """Stop the thread and close the socket."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(3.0)
+
+    def _absorb(self, m: Any) -> None:
+        t = m.get_type()
+        if m.get_srcSystem() != 1:
+            return
+        if t == "HEARTBEAT" and m.get_srcComponent() == 1:
+            self._mode = int(m.custom_mode)
+        elif t == "ATTITUDE":
+            self._att = (float(m.roll), float(m.pitch), float(m.yaw))
+        elif t == "LOCAL_POSITION_NED":
+            self._pos = (float(m.x), float(m.y), float(m.z))
+            self._vel = (float(m.vx), float(m.vy), float(m.vz))
+
+    def _run(self) -> None:
+        from pymavlink import mavutil
+        from pymavlink.dialects.v20 import ardupilotmega as mav
+        conn: Any = None
+        try:
+            conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{self.port}",
+                                              source_system=self.sysid,
+                                              source_component=GCS_COMPONENT, dialect="ardupilotmega")
+            period = 1.0 / self.pilot.spec.rate
+            nxt = self.clock()
+            next_hb = nxt
+            while not self._stop.is_set() and not self.pilot.finished:
+                now = self.clock()
+                if now >= next_hb:
+                    next_hb = now + 1.0
+                    conn.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0,
+                                            mav.MAV_STATE_ACTIVE)
+                while True:
+                    m = conn.recv_match(blocking=False)
+                    if m is None:
+                        break
+                    self._absorb(m)
+                if self._att is not None:
+                    out = self.pilot.step(now, PilotObs(self._mode, self._att, self._pos,
+                                                        self._vel))
+                    for msg in mav_messages(mav, out):
+                        conn.mav.send(msg)
+                nxt += period
+                time.sleep(max(0.0, nxt - self.clock()))
+        except Exception as e:  # the report says why; the thread must not die silently
+            self.error = f"pilot: {type(e).__name__}: {e}"
+        finally:
+            if conn is not None:
+                with contextlib.suppress(Exception):
+                    conn.close()
