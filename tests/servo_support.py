@@ -8,11 +8,11 @@ servo uses.
 from __future__ import annotations
 
 import math
-import socket
 import threading
 
 from rqd.config.vehicle import Wheel
 from rqd.controllers import wheel as gear
+from rqd.sim_realtime import free_port  # noqa: F401 (re-exported for the tests)
 
 
 class WheelPlant:
@@ -70,8 +70,3 @@ class WheelPlant:
             self.t += h
 
 
-def free_port() -> int:
-    """A free TCP port on loopback (for a server that must come back on the same port)."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])

@@ -10,7 +10,6 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from zenoh_util import free_port
 
 from rqd.client import Client, StateWaiter
 from rqd.clock import MonotonicClock, RelativeClock
@@ -19,16 +18,11 @@ from rqd.daemon import Daemon
 from rqd.driver_io import DriverIO
 from rqd.fakes import FakeHardware
 from rqd.scenario import Start
-
-
-def _udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from rqd.sim_realtime import free_port
 
 
 def _config(base: Config, tmp: Path) -> Config:
-    fc, servo, zp = _udp_port(), free_port(), free_port()
+    fc, servo, zp = free_port(socket.SOCK_DGRAM), free_port(), free_port()
     d = base.model_dump(mode="json", exclude_none=True)
     d["links"]["fc"]["url"] = f"udpout://127.0.0.1:{fc}"
     d["links"]["servo"].update(interface="socketcand", host="127.0.0.1", port=servo)

@@ -6,20 +6,13 @@ import contextlib
 import json
 import os
 import selectors
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 from rqd.config.zenoh import Zenoh
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from rqd.sim_realtime import free_port  # noqa: F401 (re-exported for the tests)
 
 
 def daemon_zenoh(port: int, vid: str = "rq1", **kw: object) -> Zenoh:
