@@ -157,6 +157,23 @@ class _Delayed:
         self.inc: list[tuple[float, object, bytes]] = []
 
 
+def _to_wire(msgs: Iterable[Msg], now: float, faults: Faults, codec: Codec, delayed: _Delayed,
+             emit: Callable[[bytes], object]) -> None:
+    """Pack ``msgs``, apply the faults (drop, duplicate, corrupt), and emit the bytes now or
+    queue them in ``delayed`` until ``now + faults.delay``."""
+    for m in msgs:
+        n = faults.fate()
+        if n == 0:
+            continue
+        data = codec.encode(m)
+        for _ in range(n):
+            wire = faults.mangle(data)
+            if faults.delay > 0:
+                delayed.out.append((now + faults.delay, wire))
+            else:
+                emit(wire)
+
+
 class FcUdpServer:
     """The fake FC on a UDP port of 127.0.0.1 (see the module docstring)."""
 
@@ -189,18 +206,7 @@ class FcUdpServer:
 
     def send(self, msgs: Iterable[Msg], now: float) -> None:
         """Pack and send to every peer (through the faults)."""
-        f = self.faults
-        for m in msgs:
-            n = f.fate()
-            if n == 0:
-                continue
-            data = self.codec.encode(m)
-            for _ in range(n):
-                wire = f.mangle(data)
-                if f.delay > 0:
-                    self._q.out.append((now + f.delay, wire))
-                else:
-                    self._send_bytes(wire)
+        _to_wire(msgs, now, self.faults, self.codec, self._q, self._send_bytes)
 
     def poll(self, now: float) -> None:
         """Receive every waiting datagram, handle it, send replies and due delayed packets."""
@@ -270,18 +276,7 @@ class FcPtyServer:
 
     def send(self, msgs: Iterable[Msg], now: float) -> None:
         """Pack and write (through the faults)."""
-        f = self.faults
-        for m in msgs:
-            n = f.fate()
-            if n == 0:
-                continue
-            data = self.codec.encode(m)
-            for _ in range(n):
-                wire = f.mangle(data)
-                if f.delay > 0:
-                    self._q.out.append((now + f.delay, wire))
-                else:
-                    self._out += wire
+        _to_wire(msgs, now, self.faults, self.codec, self._q, self._out.extend)
         self._flush()
 
     def _flush(self) -> None:
