@@ -9,7 +9,7 @@ rate, and the steady offset of a naive ``||u||_R`` cost is gone):
          + sum_k (rho s_k + rho s_k^2)                        (soft corridor, slack s_k >= 0)
     s.t. e_0 = e(measurement),  e_{k+1} = A_k e_k + B_k du_k,
          u_min <= u_ref,k + du_k <= u_max,  |v_ref,k + e_v,k| <= v_max,
-         corridor rows G (x_ref,k + T_k e_k) - s_k <= h    (always present; +-inf when inactive)
+         corridor rows G (x_ref,k + T_k e_k) - s_k <= h    (only while a corridor applies)
 
 ``formulation = "path"`` (default): e = [along-track, cross-track, v - v_ref, yaw - yaw_ref]
 in the frame of the reference point. Linearised, e' = [e_v + w_r e_d, -w_r e_s + v_r e_psi,
@@ -21,10 +21,11 @@ exactly for piecewise-constant (v_r, w_r) (matrix exponential, batched Taylor se
 
 Chosen by measurement (``python -m rqd.bench.mpc``: closed-loop 0.25 m circle at 0.18 m/s,
 50 Hz loop, mocap-like noise, 10 s, this 2-core machine, per-step median / closed-loop RMS):
-N = 20: path frame 214 us / 0.652 mm, world frame 420 us / 0.647 mm; N = 50: 374 us /
-0.581 mm vs 675 us / 0.578 mm. Same tracking, the path frame about 1.9x faster (no
-refactorisation on arcs), so it is the default. CasADi Opti + IPOPT on the nonlinear model
-took 3495 us (N = 20) and 5314 us (N = 50), RMS 0.619 / 0.564 mm.
+N = 20: path frame 162 us / 0.652 mm (109 us / 0.649 mm unpolished), world frame 289 us /
+0.647 mm; N = 50: 310 us / 0.581 mm (206 us / 0.579 mm) vs 545 us / 0.578 mm. Same tracking,
+the path frame about 1.8x faster (no refactorisation on arcs), so it is the default. In the
+same run CasADi Opti + IPOPT on the nonlinear model took 2917 us (N = 20) and 5312 us
+(N = 50), RMS 0.619 / 0.564 mm; TinyMPC (one time-invariant model) 38 / 62 us, RMS 0.70 mm.
 
 Solver settings (by the same measurement): eps 1e-3 with polishing (polish refines onto the
 active set, so answers match a 1e-10 reference solve to < 1e-4, and warm starts from the
@@ -33,9 +34,15 @@ A corridor's rows are soft (slack s_k >= 0, cost rho s + rho s^2 with rho =
 ``corridor_weight``, an exact penalty), and the reference is pulled into the corridor
 (:func:`rqd.controllers.corridor.project_reference`) so the QP does not fight its own rows.
 
-Yaw errors are wrapped to [-pi, pi). The problem is built once (fixed sparsity); each step
-calls only ``update(l=, u=)`` (plus ``Ax=`` when A's values changed) and warm-starts from the
-previous primal and dual solution shifted by the elapsed time. ``compute`` never raises: on
+Yaw errors are wrapped to [-pi, pi). Two problems are built once, each of fixed sparsity: the
+plain one, and the same plus the corridor rows and slacks, solved only while some corridor row
+applies over the horizon (a far-away or absent corridor costs nothing: the rows used to be
+always present, set to +-inf). Each step sends only the bounds (plus A's values when they
+changed) through the OSQP extension's own handle, and warm-starts from the previous primal and
+dual solution shifted by the elapsed time (the plain problem is a prefix of the other, so a
+solution carries over either way). Polishing off (``controllers.mpc.polish = false``) takes
+the N = 20 step from ~150 to ~100 us here with the same closed-loop RMS; the command then
+matches a tight solve to ~1e-3 instead of 1e-4 (tests/test_mpc.py). ``compute`` never raises: on
 bad input it brakes (a = -v/dt within the bound, w = 0); when the solver fails (iteration or
 time limit, infeasible, non-finite) it holds the last good plan while that is younger than
 half the horizon, else brakes; Status.ok is False and Status.reason names the cause.
@@ -62,11 +69,14 @@ F64 = NDArray[np.float64]
 _Maps = tuple[NDArray[np.intp], NDArray[np.intp], F64]  # gather indices and weights
 NX, NU = 4, 2
 _GOOD = ("solved", "solved inaccurate")
+OSQP_INF = 1e30  # OSQP_INFTY: OSQP treats bounds at or beyond it as absent
 SOLVER_RHO = 1.0  # OSQP initial step size: fewest iterations in the closed-loop benchmark
 
 # structural non-zeros of A_k (rows 0-1 full, rows 2-3 diagonal) and B_k
 _A_PAT = [(0, 0), (0, 1), (0, 2), (0, 3), (1, 0), (1, 1), (1, 2), (1, 3), (2, 2), (3, 3)]
 _B_PAT = [(0, 0), (0, 1), (1, 0), (1, 1), (2, 0), (3, 1)]
+_AI, _AJ = np.array([p[0] for p in _A_PAT]), np.array([p[1] for p in _A_PAT])
+_BI, _BJ = np.array([p[0] for p in _B_PAT]), np.array([p[1] for p in _B_PAT])
 
 
 @dataclass(frozen=True)
@@ -125,6 +135,20 @@ def error_dynamics(v_r: F64, w_r: F64, yaw_r: F64, dt: float,
     return e[:, :NX, :NX], e[:, :NX, NX:]
 
 
+def tracking_error(x: F64, x_ref: F64, formulation: str) -> F64:
+    """Error state of measurement x against reference state x_ref (both [p_x, p_y, v, yaw]):
+    [along, cross, v, yaw] in the reference's frame ("path") or x - x_ref ("world"), with the
+    yaw error wrapped to [-pi, pi)."""
+    px, py, v, yaw = x.tolist()
+    rx, ry, rv, ryaw = x_ref.tolist()
+    dx, dy = px - rx, py - ry
+    dpsi = (yaw - ryaw + math.pi) % (2 * math.pi) - math.pi
+    if formulation == "path":
+        c0, s0 = math.cos(ryaw), math.sin(ryaw)
+        return np.array([c0 * dx + s0 * dy, -s0 * dx + c0 * dy, v - rv, dpsi])
+    return np.array([dx, dy, v - rv, dpsi])
+
+
 class _Csc:
     """A sparse matrix assembled from slots, so values can be updated in CSC order."""
 
@@ -154,11 +178,199 @@ class _Csc:
         return sp.csc_matrix((self.csc_data(), self.indices, self.indptr), shape=self.shape)
 
 
+class _Layout:
+    """Where each block sits in the decision vector z and the constraint rows, horizon n.
+
+    z = [e_0..e_N (NX each), du_0..du_{N-1} (NU each), s_1..s_N (corridor variant only)];
+    rows = [dynamics (NX (N+1)), input bounds (NU N), speed bounds (N),
+            corridor half-planes (ROWS N) and s_k >= 0 (N) (corridor variant only)].
+    The plain variant is a prefix of the corridor one in both z and rows, so a solution moves
+    between them by truncating or zero-padding.
+    """
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.ie = 0  # first e_k in z
+        self.iu = NX * (n + 1)  # first du_k
+        self.isl = self.iu + NU * n  # first slack
+        self.r_u = NX * (n + 1)  # first input-bound row
+        self.r_v = self.r_u + NU * n  # first speed-bound row
+        self.r_c = self.r_v + n  # first corridor row
+        self.r_s = self.r_c + ROWS * n  # first slack row
+
+    def nz(self, corridor: bool) -> int:
+        return self.isl + (self.n if corridor else 0)
+
+    def m(self, corridor: bool) -> int:
+        return self.r_s + self.n if corridor else self.r_c
+
+
+class _Qp:
+    """One OSQP problem of fixed sparsity: the tracking QP, plus (``corridor``) the soft
+    corridor rows and their slacks. Values of A, l and u change; the structure never does."""
+
+    def __init__(self, cfg: MpcConfig, lay: _Layout, corridor: bool,
+                 settings: dict[str, float | int | bool]) -> None:
+        n = lay.n
+        self.lay = lay
+        self.corridor = corridor
+        self.nz, self.m = lay.nz(corridor), lay.m(corridor)
+        a = _Csc((self.m, self.nz))
+        ones: list[int] = []  # slots of +1 (identity on e_{k+1}, bounds rows)
+        for i in range(NX):
+            ones.append(a.add(i, lay.ie + i))
+        sa: list[list[int]] = []  # slots of -A_k
+        sb: list[list[int]] = []  # slots of -B_k
+        for k in range(n):
+            r0 = NX * (k + 1)
+            sa.append([a.add(r0 + i, lay.ie + NX * k + j) for i, j in _A_PAT])
+            ones += [a.add(r0 + i, lay.ie + NX * (k + 1) + i) for i in range(NX)]
+            sb.append([a.add(r0 + i, lay.iu + NU * k + j) for i, j in _B_PAT])
+        for k in range(n):
+            ones += [a.add(lay.r_u + NU * k + j, lay.iu + NU * k + j) for j in range(NU)]
+            ones.append(a.add(lay.r_v + k, lay.ie + NX * (k + 1) + 2))
+        sc: list[list[int]] = []  # corridor coefficients on e_{k+1}: (px, py, psi) per row
+        minus: list[int] = []  # slots of -s_k in the corridor rows
+        if corridor:
+            for k in range(n):
+                slots = []
+                for r in range(ROWS):
+                    row = lay.r_c + ROWS * k + r
+                    slots += [a.add(row, lay.ie + NX * (k + 1) + j) for j in (0, 1, 3)]
+                    minus.append(a.add(row, lay.isl + k))
+                sc.append(slots)
+                ones.append(a.add(lay.r_s + k, lay.isl + k))
+        a.freeze()
+        a.values[ones] = 1.0
+        a.values[minus] = -1.0
+        self.a = a
+        self.sa, self.sb = np.asarray(sa), np.asarray(sb)
+        self.sc = np.asarray(sc, dtype=np.intp).reshape(n if corridor else 0, ROWS * 3)
+        # cost
+        pdiag = np.zeros(self.nz)
+        for k in range(1, n):
+            pdiag[lay.ie + NX * k: lay.ie + NX * (k + 1)] = cfg.q
+        pdiag[lay.ie + NX * n: lay.ie + NX * (n + 1)] = cfg.s
+        pdiag[lay.iu: lay.isl] = np.tile(cfg.r, n)
+        q = np.zeros(self.nz)
+        if corridor:
+            pdiag[lay.isl:] = cfg.corridor_weight
+            q[lay.isl:] = cfg.corridor_weight
+        self.p = sp.diags(2.0 * pdiag, format="csc")
+        self.q = q
+        self.l = np.zeros(self.m)
+        self.u = np.zeros(self.m)
+        if corridor:
+            self.l[lay.r_c:lay.r_s] = -OSQP_INF
+            self.u[lay.r_c:] = OSQP_INF
+        self.dyn_version = -1  # which dynamics A's values hold (-1: placeholders)
+        self.a_dirty = True
+        self.prev_ax: F64 | None = None
+        wrapper = osqp.OSQP()
+        wrapper.setup(self.p, self.q, a.matrix(), self.l, self.u, **settings)
+        # osqp.OSQP's update() and solve() add ~30 us of Python per step (a namespace of every
+        # info field, constant look-ups, clipping to OSQP_INFTY): the bounds here are kept
+        # within +-OSQP_INF and the extension's solver handle is called directly
+        self._wrapper = wrapper
+        self._h = wrapper._solver
+        self._shift_cache: dict[float, tuple[_Maps, _Maps]] = {}
+
+    def set_dynamics(self, a_d: F64, b_d: F64, version: int) -> None:
+        """Load (A_k, B_k) into the equality rows (as -A_k, -B_k)."""
+        self.a.values[self.sa] = -a_d[:, _AI, _AJ]
+        self.a.values[self.sb] = -b_d[:, _BI, _BJ]
+        self.dyn_version = version
+        self.a_dirty = True
+
+    def set_corridor_coeffs(self, coeff: F64) -> None:
+        """Load the corridor rows' coefficients on (e_s, e_d, e_psi), shape (n, ROWS, 3)."""
+        self.a.values[self.sc] = coeff.reshape(self.lay.n, -1)
+        self.a_dirty = True
+
+    def corridor_coeffs(self) -> F64:
+        """The corridor rows' current coefficients, shape (n, ROWS, 3)."""
+        return self.a.values[self.sc].reshape(self.lay.n, ROWS, 3)
+
+    def push(self) -> None:
+        """Send this step's bounds (and A's values, when they changed) to OSQP."""
+        self._h.update_data_vec(q=None, l=self.l, u=self.u)
+        if self.a_dirty:
+            self.a_dirty = False
+            ax = self.a.csc_data()
+            if self.prev_ax is None or not np.array_equal(ax, self.prev_ax):
+                self._h.update_data_mat(P_x=None, P_i=None, A_x=ax, A_i=None)
+                self.prev_ax = ax
+
+    def solve(self) -> tuple[str, int, float, F64, F64]:
+        """(status, iterations, solver time [s], x, y) of one OSQP solve."""
+        h = self._h
+        h.solve()
+        info, sol = h.info, h.solution
+        return (str(info.status), int(info.iter), float(info.solve_time + info.update_time),
+                sol.x, sol.y)
+
+    def matrix(self) -> sp.csc_matrix:
+        return self.a.matrix()
+
+    # --- warm start -----------------------------------------------------------------------
+    @staticmethod
+    def _gather(blocks: list[tuple[int, int, int]], size: int, shift: float) -> _Maps:
+        """Index arrays (i0, i1, f) that shift each (start, width, count) block by ``shift``."""
+        i0 = np.arange(size)
+        i1 = np.arange(size)
+        f = np.zeros(size)
+        for start, width, count in blocks:
+            k = np.arange(count) + shift
+            k0 = np.clip(np.floor(k).astype(int), 0, count - 1)
+            k1 = np.clip(k0 + 1, 0, count - 1)
+            fr = k - np.floor(k)
+            sl = slice(start, start + width * count)
+            i0[sl] = (start + width * k0[:, None] + np.arange(width)).ravel()
+            i1[sl] = (start + width * k1[:, None] + np.arange(width)).ravel()
+            f[sl] = np.repeat(fr, width)
+        return i0.astype(np.intp), i1.astype(np.intp), f
+
+    def _shift_maps(self, shift: float) -> tuple[_Maps, _Maps]:
+        key = round(shift, 3)
+        hit = self._shift_cache.get(key)
+        if hit is None:
+            lay, n = self.lay, self.lay.n
+            xb = [(lay.ie, NX, n + 1), (lay.iu, NU, n)]
+            yb = [(0, NX, n + 1), (lay.r_u, NU, n), (lay.r_v, 1, n)]
+            if self.corridor:
+                xb.append((lay.isl, 1, n))
+                yb += [(lay.r_c, ROWS, n), (lay.r_s, 1, n)]
+            hit = (self._gather(xb, self.nz, key), self._gather(yb, self.m, key))
+            if len(self._shift_cache) > 64:
+                self._shift_cache.clear()
+            self._shift_cache[key] = hit
+        return hit
+
+    def warm_start(self, x: F64, y: F64, shift: float) -> None:
+        """Warm-start from a previous (x, y) of either variant, moved ``shift`` steps on."""
+        xm, ym = self._shift_maps(shift)
+        self._h.warm_start(_apply(_fit(x, self.nz), xm), _apply(_fit(y, self.m), ym))
+
+
+def _fit(v: F64, size: int) -> F64:
+    """v truncated or zero-padded to ``size`` (the variants share their leading blocks)."""
+    if v.shape[0] >= size:
+        return v[:size]
+    return np.concatenate([v, np.zeros(size - v.shape[0])])
+
+
+def _apply(v: F64, maps: _Maps) -> F64:
+    i0, i1, f = maps
+    return np.asarray((1.0 - f) * v[i0] + f * v[i1], dtype=np.float64)
+
+
 class RollingMpc:
     """The rolling MPC controller: ``reset(state)``, ``compute(measurement, horizon, t)``.
 
     measurement: [p_x, p_y, v, yaw] [m, m, m/s, rad]; reference: a :class:`Horizon` with
     N + 1 states at the configured dt. Returns (:class:`MpcCommand`, :class:`Status`).
+    Two QPs of fixed sparsity: without corridor rows (no corridor set, or none of its rows
+    applies over this horizon) and with them; warm starts carry over between the two.
     """
 
     def __init__(self, cfg: MpcConfig, vehicle: Vehicle, corridor_margin: float = 0.005,
@@ -167,120 +379,28 @@ class RollingMpc:
         override OSQP settings (e.g. eps_abs for a reference solve)."""
         self.corridor_lead_in = corridor_lead_in
         self.cfg = cfg
-        self._extra = dict(solver_settings)
         self._umax = np.array([cfg.accel_max, cfg.yaw_rate_max])
         self.vehicle = vehicle
         self.corridor_margin = corridor_margin
         self.corridor: CorridorSpec | None = None
-        n = cfg.horizon
-        self.n = n
-        self.nz = NX * (n + 1) + NU * n + n
-        self.ie = 0
-        self.iu = NX * (n + 1)
-        self.isl = self.iu + NU * n
-        # rows
-        self.r_dyn = 0
-        self.r_u = NX * (n + 1)
-        self.r_v = self.r_u + NU * n
-        self.r_c = self.r_v + n
-        self.r_s = self.r_c + ROWS * n
-        self.m = self.r_s + n
-        self._build()
-        self.reset(None)
-
-    # --- construction ---------------------------------------------------------------------
-    def _build(self) -> None:
-        cfg, n = self.cfg, self.n
-        a = _Csc((self.m, self.nz))
-        for i in range(NX):
-            a.add(self.r_dyn + i, self.ie + i)
-        self._sa: list[list[int]] = []  # slots of -A_k
-        self._sb: list[list[int]] = []  # slots of -B_k
-        for k in range(n):
-            r0 = self.r_dyn + NX * (k + 1)
-            self._sa.append([a.add(r0 + i, self.ie + NX * k + j) for i, j in _A_PAT])
-            for i in range(NX):
-                a.add(r0 + i, self.ie + NX * (k + 1) + i)
-            self._sb.append([a.add(r0 + i, self.iu + NU * k + j) for i, j in _B_PAT])
-        for k in range(n):
-            for j in range(NU):
-                a.add(self.r_u + NU * k + j, self.iu + NU * k + j)
-            a.add(self.r_v + k, self.ie + NX * (k + 1) + 2)
-        self._sc: list[list[int]] = []  # corridor coefficients on e_{k+1}: (px, py, psi) per row
-        for k in range(n):
-            slots = []
-            for r in range(ROWS):
-                row = self.r_c + ROWS * k + r
-                slots += [a.add(row, self.ie + NX * (k + 1) + j) for j in (0, 1, 3)]
-                a.add(row, self.isl + k)
-            self._sc.append(slots)
-            a.add(self.r_s + k, self.isl + k)
-        a.freeze()
-        self._a = a
-        # constant entries
-        vals = a.values
-        ident = [i for i in range(len(a.rows)) if not self._is_var_slot(i)]
-        for i in ident:
-            r, c = a.rows[i], a.cols[i]
-            if self.r_c <= r < self.r_s and c >= self.isl:
-                vals[i] = -1.0  # - s_k in corridor rows
-            else:
-                vals[i] = 1.0
-        self._sa_arr = np.asarray(self._sa)
-        self._sb_arr = np.asarray(self._sb)
-        self._sc_arr = np.asarray(self._sc)
-        # placeholders: set nominal (v, w) = 0 dynamics
-        a_d, b_d = error_dynamics(np.zeros(n), np.zeros(n), np.zeros(n), cfg.dt,
-                                  cfg.formulation)
-        self._set_dynamics(a_d, b_d)
-        self._set_corridor_coeffs(np.zeros((n, ROWS, 3)))
-        # cost
-        pdiag = np.zeros(self.nz)
-        for k in range(1, n):
-            pdiag[self.ie + NX * k: self.ie + NX * (k + 1)] = cfg.q
-        pdiag[self.ie + NX * n: self.ie + NX * (n + 1)] = cfg.s
-        pdiag[self.iu: self.isl] = np.tile(cfg.r, n)
-        pdiag[self.isl:] = cfg.corridor_weight
-        self._p = sp.diags(2.0 * pdiag, format="csc")
-        self._q = np.zeros(self.nz)
-        self._q[self.isl:] = cfg.corridor_weight
-        self._l = np.zeros(self.m)
-        self._u = np.zeros(self.m)
-        self._set_static_bounds()
+        self.n = n = cfg.horizon
+        lay = _Layout(n)
+        self.lay = lay
+        self.ie, self.iu, self.isl = lay.ie, lay.iu, lay.isl
         settings: dict[str, float | int | bool] = dict(
             verbose=False, eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, max_iter=cfg.max_iter,
             time_limit=cfg.time_limit, polishing=cfg.polish, warm_starting=True,
             adaptive_rho_interval=25, check_termination=5, rho=SOLVER_RHO)
-        settings.update(self._extra)
-        self._solver = osqp.OSQP()
-        self._solver.setup(self._p, self._q, a.matrix(), self._l, self._u, **settings)
-        self._shift_cache: dict[float, tuple[_Maps, _Maps]] = {}
-
-    def _is_var_slot(self, i: int) -> bool:
-        if not hasattr(self, "_var_slots"):
-            self._var_slots = set(np.concatenate(
-                [np.ravel(self._sa), np.ravel(self._sb), np.ravel(self._sc)]).tolist())
-        return i in self._var_slots
-
-    def _set_dynamics(self, a_d: F64, b_d: F64) -> None:
-        ai = np.array([p[0] for p in _A_PAT])
-        aj = np.array([p[1] for p in _A_PAT])
-        bi = np.array([p[0] for p in _B_PAT])
-        bj = np.array([p[1] for p in _B_PAT])
-        self._a.values[self._sa_arr] = -a_d[:, ai, aj]
-        self._a.values[self._sb_arr] = -b_d[:, bi, bj]
+        settings.update(solver_settings)
+        self._plain = _Qp(cfg, lay, False, settings)
+        self._with_corridor = _Qp(cfg, lay, True, settings)
+        self._qp = self._plain
+        # placeholders: nominal (v, w) = 0 dynamics
+        a_d, b_d = error_dynamics(np.zeros(n), np.zeros(n), np.zeros(n), cfg.dt,
+                                  cfg.formulation)
         self._dyn = (a_d, b_d)
-        self._a_dirty = True
-
-    def _set_corridor_coeffs(self, coeff: F64) -> None:
-        self._a.values[self._sc_arr] = coeff.reshape(self.n, -1)
-        self._a_dirty = True
-
-    def _set_static_bounds(self) -> None:
-        self._l[self.r_c:self.r_s] = -np.inf
-        self._u[self.r_c:self.r_s] = np.inf
-        self._l[self.r_s:] = 0.0
-        self._u[self.r_s:] = np.inf
+        self._dyn_version = 0
+        self.reset(None)
 
     # --- interface ------------------------------------------------------------------------
     def set_corridor(self, corridor: CorridorSpec | None) -> None:
@@ -292,17 +412,19 @@ class RollingMpc:
         self._prev_x: F64 | None = None
         self._prev_y: F64 | None = None
         self._prev_t: float | None = None
-        self._prev_ax: F64 | None = None
-        self._dyn_key: tuple[F64, F64] | None = None
-        self._a_dirty = True
+        self._dyn_key = b""  # the reference values the dynamics were computed for
         self._prev_plan: F64 | None = None
         self._prev_speed = 0.0
-        self.last_qp: tuple[sp.csc_matrix, F64, sp.csc_matrix, F64, F64] | None = None
+
+    @property
+    def _prev_ax(self) -> F64 | None:
+        """A's values last sent to OSQP for the QP in use (for tests of refactorisation)."""
+        return self._qp.prev_ax
 
     def qp(self) -> tuple[sp.csc_matrix, F64, sp.csc_matrix, F64, F64]:
         """(P, q, A, l, u) of the last step's QP (for independent checks)."""
-        a = self._a.matrix()
-        return self._p, self._q.copy(), a, self._l.copy(), self._u.copy()
+        qp = self._qp
+        return qp.p, qp.q.copy(), qp.matrix(), qp.l.copy(), qp.u.copy()
 
     def _brake(self, v: float, reason: str, t0: float) -> tuple[MpcCommand, Status]:
         cfg = self.cfg
@@ -330,7 +452,7 @@ class RollingMpc:
 
     def _compute(self, x: F64, ref: Horizon, t: float,
                  t0: float) -> tuple[MpcCommand, Status]:
-        cfg, n = self.cfg, self.n
+        cfg, n, lay = self.cfg, self.n, self.lay
         if not (np.isfinite(x).all() and math.isfinite(t)):
             return self._brake(float(x[2]) if math.isfinite(x[2]) else 0.0,
                                "bad input: measurement or time not finite", t0)
@@ -342,54 +464,31 @@ class RollingMpc:
         if self.corridor is not None:
             xr = project_reference(self.corridor, self.vehicle, self.corridor_margin, xr,
                                    self.corridor_lead_in)
-        # error at k = 0
-        dp = x[:2] - xr[0, :2]
-        dpsi = (float(x[3] - xr[0, 3]) + math.pi) % (2 * math.pi) - math.pi
-        if cfg.formulation == "path":
-            c0, s0 = math.cos(xr[0, 3]), math.sin(xr[0, 3])
-            e0 = np.array([c0 * dp[0] + s0 * dp[1], -s0 * dp[0] + c0 * dp[1],
-                           x[2] - xr[0, 2], dpsi])
-        else:
-            e0 = np.array([dp[0], dp[1], x[2] - xr[0, 2], dpsi])
-        # dynamics
-        k1 = xr[:n, 2]
-        k2 = ur[:, 1] if cfg.formulation == "path" else xr[:n, 3]
-        if (self._dyn_key is None or not np.array_equal(k1, self._dyn_key[0])
-                or not np.array_equal(k2, self._dyn_key[1])):
-            a_d, b_d = error_dynamics(xr[:n, 2], ur[:, 1], xr[:n, 3], cfg.dt, cfg.formulation)
-            self._set_dynamics(a_d, b_d)
-            self._dyn_key = (k1.copy(), k2.copy())
+        e0 = tracking_error(x, xr[0], cfg.formulation)
+        # dynamics: they depend on (v_r, w_r) in the path frame, (v_r, yaw_r) in the world one
+        key = xr[:n, 2].tobytes() + (ur[:, 1] if cfg.formulation == "path"
+                                     else xr[:n, 3]).tobytes()
+        if key != self._dyn_key:
+            self._dyn = error_dynamics(xr[:n, 2], ur[:, 1], xr[:n, 3], cfg.dt, cfg.formulation)
+            self._dyn_version += 1
+            self._dyn_key = key
+        qp = self._select_qp(xr)
+        if qp.dyn_version != self._dyn_version:
+            qp.set_dynamics(*self._dyn, self._dyn_version)
         # bounds
-        lo, hi = self._l, self._u
+        lo, hi = qp.l, qp.u
         lo[0:NX] = e0
         hi[0:NX] = e0
         umax = self._umax
-        lo[self.r_u:self.r_v] = (-umax - ur).ravel()
-        hi[self.r_u:self.r_v] = (umax - ur).ravel()
-        lo[self.r_v:self.r_c] = -cfg.speed_max - xr[1:, 2]
-        hi[self.r_v:self.r_c] = cfg.speed_max - xr[1:, 2]
-        self._corridor_rows(xr)
-        s = self._solver
-        if self._a_dirty:
-            ax = self._a.csc_data()
-            if self._prev_ax is None or not np.array_equal(ax, self._prev_ax):
-                s.update(l=lo, u=hi, Ax=ax)
-                self._prev_ax = ax
-            else:
-                s.update(l=lo, u=hi)
-            self._a_dirty = False
-        else:
-            s.update(l=lo, u=hi)
+        lo[lay.r_u:lay.r_v] = (-umax - ur).ravel()
+        hi[lay.r_u:lay.r_v] = (umax - ur).ravel()
+        lo[lay.r_v:lay.r_c] = -cfg.speed_max - xr[1:, 2]
+        hi[lay.r_v:lay.r_c] = cfg.speed_max - xr[1:, 2]
+        qp.push()
         if self._prev_x is not None and self._prev_t is not None and self._prev_y is not None:
-            shift = max(0.0, (t - self._prev_t) / cfg.dt)
-            s.warm_start(x=self._shift_x(self._prev_x, shift),
-                         y=self._shift_y(self._prev_y, shift))
-        res = s.solve(raise_error=False)
-        status = str(res.info.status)
-        z = np.array(res.x, dtype=float)
-        iters = int(res.info.iter)
-        stime = float(res.info.solve_time) + float(res.info.update_time)
-        if status not in _GOOD or z.shape != (self.nz,) or not np.all(np.isfinite(z)):
+            qp.warm_start(self._prev_x, self._prev_y, max(0.0, (t - self._prev_t) / cfg.dt))
+        status, iters, stime, z, y = qp.solve()
+        if status not in _GOOD or z.shape != (qp.nz,) or not np.all(np.isfinite(z)):
             held = self._previous_plan(t)
             if held is not None:
                 return held, Status(ok=False, reason=f"solver: {status}; holding previous plan",
@@ -397,11 +496,10 @@ class RollingMpc:
             cmd, st = self._brake(float(x[2]), f"solver: {status}; braking", t0)
             return cmd, Status(ok=False, reason=st.reason, solve_time_s=stime, iterations=iters)
         self._prev_x = z
-        self._prev_y = np.array(res.y, dtype=float)
+        self._prev_y = y
         self._prev_t = t
-        du = z[self.iu:self.isl].reshape(n, NU)
-        plan = ur + du
-        plan = np.clip(plan, -umax, umax)
+        du = z[lay.iu:lay.isl].reshape(n, NU)
+        plan = np.minimum(np.maximum(ur + du, -umax), umax)
         a_cmd, w_cmd = float(plan[0, 0]), float(plan[0, 1])
         self._prev_plan = plan
         sat: list[str] = []
@@ -409,16 +507,17 @@ class RollingMpc:
             sat.append("accel")
         if abs(w_cmd) >= cfg.yaw_rate_max * (1 - 1e-3):
             sat.append("yaw_rate")
-        v1 = float(np.clip(xr[1, 2] + z[self.ie + NX + 2], -cfg.speed_max, cfg.speed_max))
+        v1 = min(max(float(xr[1, 2] + z[lay.ie + NX + 2]), -cfg.speed_max), cfg.speed_max)
         if abs(v1) >= cfg.speed_max * (1 - 1e-3):
             sat.append("speed")
-        if self.corridor is not None and float(np.max(z[self.isl:])) > 1e-4:
+        if qp.corridor and float(np.max(z[lay.isl:])) > 1e-4:
             sat.append("corridor")
         self._prev_speed = v1
+        e0l = e0.tolist()
         reason = "ok" if status == "solved" else f"solver: {status}"
         yaw_acc = float((plan[1, 1] - plan[0, 1]) / cfg.dt) if n > 1 else 0.0
         return (MpcCommand(accel=a_cmd, yaw_rate=w_cmd, speed=v1, yaw_accel=yaw_acc,
-                           error=(float(e0[0]), float(e0[1]), float(e0[2]), float(e0[3])),
+                           error=(e0l[0], e0l[1], e0l[2], e0l[3]),
                            plan=plan),
                 Status(ok=True, reason=reason, solve_time_s=stime, iterations=iters,
                        saturated=tuple(sat)))
@@ -434,14 +533,17 @@ class RollingMpc:
         return MpcCommand(accel=float(u[0]), yaw_rate=float(u[1]), speed=self._prev_speed,
                           plan=self._prev_plan[k:])
 
-    def _corridor_rows(self, xr: F64) -> None:
-        n = self.n
-        lo, hi = self._l, self._u
+    def _select_qp(self, xr: F64) -> _Qp:
+        """The QP for this step, its corridor rows filled in when it has them."""
         if self.corridor is None:
-            lo[self.r_c:self.r_s] = -np.inf
-            hi[self.r_c:self.r_s] = np.inf
-            return
+            self._qp = self._plain
+            return self._qp
         hp = halfplanes(self.corridor, self.vehicle, self.corridor_margin, xr[1:])
+        if not hp.active.any():
+            # no row applies over this horizon: the rows would all be +-inf, so leave them out
+            self._qp = self._plain
+            return self._qp
+        qp = self._qp = self._with_corridor
         g = hp.g  # (n, ROWS, 4) on the world state
         if self.cfg.formulation == "path":
             c, s = np.cos(xr[1:, 3]), np.sin(xr[1:, 3])
@@ -452,53 +554,9 @@ class RollingMpc:
         else:
             coeff = np.stack([g[:, :, 0], g[:, :, 1], g[:, :, 3]], axis=-1)
         # keep the previous coefficients where inactive (no needless refactorisation)
-        old = self._a.values[self._sc_arr].reshape(n, ROWS, 3)
-        coeff = np.where(hp.active[:, None, None], coeff, old)
-        self._set_corridor_coeffs(coeff)
+        coeff = np.where(hp.active[:, None, None], coeff, qp.corridor_coeffs())
+        qp.set_corridor_coeffs(coeff)
         rhs = hp.h - np.einsum("krj,kj->kr", g, xr[1:])
-        hi[self.r_c:self.r_s] = np.where(hp.active[:, None], rhs, np.inf).ravel()
-        lo[self.r_c:self.r_s] = -np.inf
-
-    # --- warm start -----------------------------------------------------------------------
-    @staticmethod
-    def _gather(blocks: list[tuple[int, int, int]], size: int, shift: float) -> _Maps:
-        """Index arrays (i0, i1, f) that shift each (start, width, count) block by ``shift``."""
-        i0 = np.arange(size)
-        i1 = np.arange(size)
-        f = np.zeros(size)
-        for start, width, count in blocks:
-            k = np.arange(count) + shift
-            k0 = np.clip(np.floor(k).astype(int), 0, count - 1)
-            k1 = np.clip(k0 + 1, 0, count - 1)
-            fr = k - np.floor(k)
-            sl = slice(start, start + width * count)
-            i0[sl] = (start + width * k0[:, None] + np.arange(width)).ravel()
-            i1[sl] = (start + width * k1[:, None] + np.arange(width)).ravel()
-            f[sl] = np.repeat(fr, width)
-        return i0.astype(np.intp), i1.astype(np.intp), f
-
-    def _shift_maps(self, shift: float) -> tuple[_Maps, _Maps]:
-        key = round(shift, 3)
-        hit = self._shift_cache.get(key)
-        if hit is None:
-            n = self.n
-            xm = self._gather([(self.ie, NX, n + 1), (self.iu, NU, n), (self.isl, 1, n)],
-                              self.nz, key)
-            ym = self._gather([(self.r_dyn, NX, n + 1), (self.r_u, NU, n), (self.r_v, 1, n),
-                               (self.r_c, ROWS, n), (self.r_s, 1, n)], self.m, key)
-            if len(self._shift_cache) > 64:
-                self._shift_cache.clear()
-            hit = (xm, ym)
-            self._shift_cache[key] = hit
-        return hit
-
-    @staticmethod
-    def _apply(v: F64, maps: _Maps) -> F64:
-        i0, i1, f = maps
-        return np.asarray((1.0 - f) * v[i0] + f * v[i1], dtype=np.float64)
-
-    def _shift_x(self, z: F64, shift: float) -> F64:
-        return self._apply(z, self._shift_maps(shift)[0])
-
-    def _shift_y(self, y: F64, shift: float) -> F64:
-        return self._apply(y, self._shift_maps(shift)[1])
+        lay = self.lay
+        qp.u[lay.r_c:lay.r_s] = np.where(hp.active[:, None], rhs, OSQP_INF).ravel()
+        return qp

@@ -33,6 +33,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
@@ -41,7 +42,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from rqd.config.links import RotorLink
-from rqd.config.vehicle import DShot, Vehicle
+from rqd.config.vehicle import DShot, Rotor, Vehicle
 from rqd.controllers import dshot as ds
 from rqd.controllers import rotor as rm
 from rqd.drivers.base import Clock, Health, LinkState, Measurement
@@ -166,8 +167,24 @@ def rotor_command(vehicle: Vehicle, thrusts: ArrayLike) -> RotorCommand:
     """Run the chain for four signed thrust demands [N] (see the module docstring).
 
     Raises ValueError if ``thrusts`` does not hold exactly four values; non-finite demands
-    stop that rotor and are flagged saturated.
+    stop that rotor and are flagged saturated. Computed per rotor on Python floats
+    (:func:`_rotor_chain`, which mirrors the vector functions stage by stage and is tested
+    against them): numpy's per-call cost on 4-vectors made the vector chain ~140 us a tick.
     """
+    f = np.asarray(thrusts, dtype=float).ravel()
+    if f.size != N_ROTORS:
+        raise ValueError(f"need {N_ROTORS} thrust demands, got {f.size}")
+    k = _chain_constants(vehicle)
+    stages = [_rotor_chain(k, x) for x in f.tolist()]
+    a, dd, v3, omega, thrust, f_sat, w_sat = zip(*stages, strict=True)
+    return RotorCommand(
+        thrust_demand=f, actuator=np.array(a), dshot=np.array(dd, dtype=np.int64),
+        dshot3d=np.array(v3, dtype=np.int64), omega=np.array(omega), thrust=np.array(thrust),
+        thrust_saturated=np.array(f_sat), speed_saturated=np.array(w_sat))
+
+
+def rotor_command_vector(vehicle: Vehicle, thrusts: ArrayLike) -> RotorCommand:
+    """:func:`rotor_command` composed from the vector functions (the reference it must equal)."""
     f = np.asarray(thrusts, dtype=float).ravel()
     if f.size != N_ROTORS:
         raise ValueError(f"need {N_ROTORS} thrust demands, got {f.size}")
@@ -181,6 +198,93 @@ def rotor_command(vehicle: Vehicle, thrusts: ArrayLike) -> RotorCommand:
         thrust_demand=f, actuator=a, dshot=dd.value, dshot3d=v_sent, omega=omega,
         thrust=rm.thrust(vehicle.rotor, omega),
         thrust_saturated=sp.saturated | ~np.isfinite(f), speed_saturated=dd.saturated)
+
+
+@dataclass(frozen=True)
+class _ChainConstants:
+    """Per-vehicle numbers of the chain, taken from the vector functions once."""
+
+    rotor: Rotor
+    dshot: DShot
+    fwd_side: int  # _forward_side
+    fwd_high: bool  # forward band is the high one
+    lo_w: float  # speed at DShot 48 [rad/s]
+    hi_u: float  # u_peak
+    hi_w: float  # speed_max [rad/s]
+
+
+_CONSTANTS: dict[int, tuple[Vehicle, _ChainConstants]] = {}
+
+
+def _chain_constants(vehicle: Vehicle) -> _ChainConstants:
+    hit = _CONSTANTS.get(id(vehicle))
+    if hit is not None and hit[0] is vehicle:
+        return hit[1]
+    d = vehicle.dshot
+    k = _ChainConstants(rotor=vehicle.rotor, dshot=d, fwd_side=_forward_side(d),
+                        fwd_high=d.forward_band == "high",
+                        lo_w=float(ds.speed_from_dshot(d, ds.DSHOT_MIN)), hi_u=ds.u_peak(d),
+                        hi_w=ds.speed_max(d))
+    if len(_CONSTANTS) > 16:
+        _CONSTANTS.clear()
+    _CONSTANTS[id(vehicle)] = (vehicle, k)
+    return k
+
+
+def _rotor_chain(k: _ChainConstants, f: float
+                 ) -> tuple[float, int, int, float, float, bool, bool]:
+    """One rotor through the chain on floats: (actuator, dshot, dshot3d, omega [rad/s],
+    thrust [N], thrust saturated, speed saturated). Each block mirrors the vector function
+    named in its comment (np.rint and Python's round both round half to even)."""
+    r, d = k.rotor, k.dshot
+    finite = math.isfinite(f)
+    f0 = f if finite else 0.0
+    # rm.speed_for_thrust (clip_thrust: flagged when the clip moved it by > 1e-12)
+    fc = min(max(f0, -r.thrust_rev_max), r.thrust_max)
+    f_sat = abs(fc - f0) > 1e-12 or not finite
+    w_dem = math.sqrt(fc / r.k_f) if fc >= 0 else -math.sqrt(-fc / r.k_f_rev)
+    # ds.dshot_from_speed
+    w = abs(w_dem)
+    wc = min(max(w, k.lo_w), k.hi_w)
+    if abs(d.p1) < 1e-15:
+        u = (wc - d.p3) / d.p2
+    else:
+        u = (-d.p2 + math.sqrt(max(d.p2 * d.p2 - 4 * d.p1 * (d.p3 - wc), 0.0))) / (2 * d.p1)
+    u = min(max(float(round(u)), ds.DSHOT_MIN), math.floor(k.hi_u))
+    w_sat = w > k.hi_w * (1 + 1e-9) or (w > 0 and w < k.lo_w * (1 - 1e-9))
+    dd = int(u) if w > 0 else ds.DSHOT_STOP
+    # ds.to_3d (reverse when the demanded speed is negative)
+    v3 = 0
+    if dd >= ds.DSHOT_MIN:
+        pos = round((min(dd, ds.DSHOT_MAX) - ds.DSHOT_MIN) * ds.BAND_SPAN
+                    / (ds.DSHOT_MAX - ds.DSHOT_MIN))
+        use_high = (not k.fwd_high) if w_dem < 0 else k.fwd_high
+        v3 = (ds.BAND_HIGH[0] if use_high else ds.BAND_LOW[0]) + pos
+    # actuator_from_dshot3d
+    a = 0.0
+    if v3 >= ds.DSHOT_MIN:
+        high = v3 >= ds.BAND_HIGH[0]
+        bpos = float(v3 - (ds.BAND_HIGH[0] if high else ds.BAND_LOW[0]))
+        steps = min(max(round((bpos + 1.0) / 2.0 if high else bpos / 2.0), 1), PWM_SPAN)
+        a = (steps if (-1 if high else 1) == k.fwd_side else -steps) / PWM_SPAN
+    # dshot3d_from_actuator = dshot3d_from_pwm(pwm_from_actuator)
+    side = k.fwd_side * (1 if a > 0 else -1 if a < 0 else 0)
+    pwm = PWM_NEUTRAL + side * math.floor(abs(a) * PWM_SPAN + 0.5)
+    val = min(2 * (min(max(pwm, PWM_MIN), PWM_MAX) - PWM_MIN), 1999)
+    val = 1999 - val if val < 1000 else (val - 1000 if val > 1000 else 0)
+    v_sent = 0 if pwm == 0 or val == 0 else val + ds.DSHOT_MIN
+    # _speed_from_3d (ds.from_3d, ds.speed_from_dshot)
+    omega = 0.0
+    if v_sent >= ds.DSHOT_MIN:
+        high = v_sent >= ds.BAND_HIGH[0]
+        un = ds.DSHOT_MIN + (v_sent - (ds.BAND_HIGH[0] if high else ds.BAND_LOW[0])) * (
+            ds.DSHOT_MAX - ds.DSHOT_MIN) / ds.BAND_SPAN
+        ws = max(d.p1 * un * un + d.p2 * un + d.p3, 0.0)
+        rev = (not k.fwd_high) if high else k.fwd_high
+        omega = -ws if rev else ws
+    # rm.thrust
+    thrust = r.k_f * omega * omega if omega >= 0 else -r.k_f_rev * omega * omega
+    return a, dd, v_sent, omega, thrust, f_sat, w_sat
 
 
 def stop_command(vehicle: Vehicle) -> RotorCommand:

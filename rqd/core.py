@@ -691,7 +691,8 @@ class _Step:
         dec = fs.update(self.now, self.fs_inputs(), core.th, s.failsafe, s.mode,
                         self.effective(s.mode), core.specs)
         self.conditions = dec.conditions
-        self.s = replace(s, failsafe=dec.state)
+        if dec.state is not s.failsafe:
+            self.s = replace(s, failsafe=dec.state)
         for ch in dec.changes:
             if ch.what == "cleared":
                 self.event("info", "failsafe", f"failsafe {ch.kind} cleared", failsafe=ch.kind,
@@ -719,7 +720,9 @@ class _Step:
                     self.take(trig, reason)
                     break
                 act = Action(act - 1)
-        self.s = replace(self.s, failsafe=fs.mark_applied(self.s.failsafe, self.s.mode))
+        marked = fs.mark_applied(self.s.failsafe, self.s.mode)
+        if marked is not self.s.failsafe:
+            self.s = replace(self.s, failsafe=marked)
 
     # -- 3. requests --------------------------------------------------------------------------
     def request(self, env: Envelope) -> None:
@@ -833,7 +836,8 @@ class _Step:
                     self.cmds.append(FlightAction("disarm"))
             else:
                 keep.append(p)
-        self.s = replace(self.s, pending=tuple(keep))
+        if len(keep) != len(self.s.pending):
+            self.s = replace(self.s, pending=tuple(keep))
 
     def standing(self) -> list[Command]:
         s, fc_ok = self.s, self.inp.fc.ok

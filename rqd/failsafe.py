@@ -460,7 +460,10 @@ def update(now: float, inp: Inputs, th: Thresholds, state: FailsafeState, mode: 
         if a > best:
             best, cause = a, spec.kind
     apply = best if rose and best >= Action.WARN else Action.NONE
-    return Decision(FailsafeState(tuple(tracks)), apply, cause, tuple(changes), conds)
+    # the very same state when no track changed (the core then keeps its state value)
+    same = all(a is b for a, b in zip(tracks, state.tracks, strict=True))
+    return Decision(state if same else FailsafeState(tuple(tracks)), apply, cause,
+                    tuple(changes), conds)
 
 
 def catalogue(specs: tuple[Spec, ...] = SPECS) -> list[dict[str, Any]]:
@@ -474,7 +477,11 @@ def catalogue(specs: tuple[Spec, ...] = SPECS) -> list[dict[str, Any]]:
 
 
 def mark_applied(state: FailsafeState, mode: Mode) -> FailsafeState:
-    """Record the mode the applied actions left the vehicle in (for ON_MODE_CHANGE)."""
+    """Record the mode the applied actions left the vehicle in (for ON_MODE_CHANGE); the very
+    same state when there is nothing to record."""
+    if not any(t.active and t.mode_at_apply is None and t.applied >= Action.HOLD
+               for t in state.tracks):
+        return state
     return FailsafeState(tuple(
         replace(t, mode_at_apply=mode) if t.active and t.mode_at_apply is None
         and t.applied >= Action.HOLD else t for t in state.tracks))

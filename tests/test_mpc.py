@@ -155,8 +155,12 @@ def _lq_reference(mpc: RollingMpc, e0: np.ndarray) -> np.ndarray:
     return np.asarray(-gains[-1] @ e0)
 
 
-def test_solution_matches_independent_solves(sim_config: Config) -> None:
-    mc = sim_config.controllers.mpc
+@pytest.mark.parametrize("polish", [True, False])
+def test_solution_matches_independent_solves(sim_config: Config, polish: bool) -> None:
+    """Polished answers match to 1e-4; unpolished ones to the solver tolerance (eps 1e-3 gives
+    about 1e-3 on the command, far below what the closed loop notices)."""
+    mc = sim_config.controllers.mpc.model_copy(update={"polish": polish})
+    tol = 1e-4 if polish else 5e-3
     spec = parse_path({"kind": "circle", "radius": 0.25, "clockwise": True, "speed": 0.18})
     path = build_path(spec, sim_config.controllers, (0.0, 0.0, 0.0), 0.0, v0=0.18)
     mpc = RollingMpc(mc, sim_config.vehicle)
@@ -169,8 +173,8 @@ def test_solution_matches_independent_solves(sim_config: Config) -> None:
     c0, s0 = math.cos(h.x[0, 3]), math.sin(h.x[0, 3])
     e0 = np.array([c0 * 0.004 + s0 * -0.003, -s0 * 0.004 + c0 * -0.003, 0.01, 0.02])
     du = _lq_reference(mpc, e0)
-    assert cmd.accel - h.u[0, 0] == pytest.approx(du[0], abs=1e-4)
-    assert cmd.yaw_rate - h.u[0, 1] == pytest.approx(du[1], abs=1e-4)
+    assert cmd.accel - h.u[0, 0] == pytest.approx(du[0], abs=tol)
+    assert cmd.yaw_rate - h.u[0, 1] == pytest.approx(du[1], abs=tol)
     # large error: bounds active -> a second OSQP at tight tolerance on the same QP
     x = h.x[0] + np.array([0.3, -0.2, -0.15, 0.5])
     mpc.reset(None)
@@ -183,8 +187,8 @@ def test_solution_matches_independent_solves(sim_config: Config) -> None:
               polishing=True)
     z = ref.solve(raise_error=False).x
     u0 = z[mpc.iu:mpc.iu + 2] + h.u[0]
-    assert cmd.accel == pytest.approx(u0[0], abs=1e-4)
-    assert cmd.yaw_rate == pytest.approx(u0[1], abs=1e-4)
+    assert cmd.accel == pytest.approx(u0[0], abs=tol)
+    assert cmd.yaw_rate == pytest.approx(u0[1], abs=tol)
 
 
 def test_bad_input_and_failed_solve_give_safe_command(sim_config: Config) -> None:
@@ -222,3 +226,39 @@ def test_constraint_matrix_constant_on_arc(sim_config: Config) -> None:
         h = path.horizon(t, mc.horizon, mc.dt)
         mpc.compute(h.x[0], h, t)
         assert mpc._prev_ax is ax  # the very same array: no Ax update was sent
+
+
+def test_corridor_rows_only_while_they_apply(sim_config: Config) -> None:
+    """Without applicable corridor rows the smaller QP is solved; with them the larger one,
+    whose answer matches an independent tight solve of the same QP; warm starts carry over."""
+    from rqd.controllers.corridor import CorridorSpec
+
+    mc = sim_config.controllers.mpc.model_copy(update={"polish": True})
+    spec = parse_path({"kind": "line", "from": [0.0, 0.0], "to": [2.0, 0.0], "speed": 0.2})
+    path = build_path(spec, sim_config.controllers, (0.0, 0.0, 0.0), 0.0)
+    mpc = RollingMpc(mc, sim_config.vehicle)
+    mpc.set_corridor(CorridorSpec(start=(0.8, 0.0), end=(1.2, 0.0), width=0.18))
+    plant = Unicycle(np.zeros(4))
+    used, checked = [], 0
+    for i in range(round(12.0 / LOOP_DT)):
+        t = i * LOOP_DT
+        h = path.horizon(t, mc.horizon, mc.dt)
+        cmd, st = mpc.compute(plant.x + np.array([0.0, 0.004, 0.0, 0.0]), h, t)
+        assert st.ok, st.reason
+        big = mpc._qp is mpc._with_corridor
+        used.append(big)
+        if big and checked < 3:
+            p, q, a, lo, hi = mpc.qp()
+            assert a.shape[0] > mpc._plain.m
+            ref = osqp.OSQP()
+            ref.setup(p, q, a, lo, hi, verbose=False, eps_abs=1e-10, eps_rel=1e-10,
+                      max_iter=200000, polishing=True)
+            u0 = ref.solve(raise_error=False).x[mpc.iu:mpc.iu + 2] + h.u[0]
+            assert cmd.accel == pytest.approx(u0[0], abs=1e-4)
+            assert cmd.yaw_rate == pytest.approx(u0[1], abs=1e-4)
+            checked += 1
+        plant.step(cmd.accel, cmd.yaw_rate, LOOP_DT)
+    # plain before the corridor comes within the horizon, corridor rows through it, plain after
+    assert not used[0] and any(used) and not used[-1]
+    assert checked == 3
+    assert abs(plant.x[0] - 2.0) < 0.05 and abs(plant.x[1]) < 0.02

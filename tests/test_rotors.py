@@ -23,6 +23,7 @@ from rqd.drivers.rotors import (
     dshot3d_from_pwm,
     pwm_from_actuator,
     rotor_command,
+    rotor_command_vector,
     speed_from_actuator,
 )
 
@@ -233,3 +234,21 @@ def test_yaw_couple_on_the_plant_through_the_fake_fc(sim_config: Config) -> None
     got = rolling_wrench(v, rm.thrust(v.rotor, plant.rotor_speeds()))[0]
     want = rolling_wrench(v, demand)[0]
     assert got == pytest.approx(want, rel=0.02)
+
+
+_DEMAND = st.one_of(st.floats(-20.0, 20.0), st.floats(-1e-3, 1e-3),
+                    st.sampled_from([0.0, -0.0, math.nan, math.inf, -math.inf, 1e9, -1e9]))
+
+
+@settings(max_examples=300, deadline=None)
+@given(f=st.lists(_DEMAND, min_size=4, max_size=4), band=st.sampled_from(["high", "low"]))
+def test_float_chain_equals_vector_chain(vehicle: Vehicle, f: list[float], band: str) -> None:
+    """rotor_command's per-rotor float path gives exactly what the vector functions give."""
+    veh = _with_band(vehicle, band)
+    fast, ref = rotor_command(veh, f), rotor_command_vector(veh, f)
+    for name in ("actuator", "dshot", "dshot3d", "omega", "thrust", "thrust_saturated",
+                 "speed_saturated"):
+        got, want = getattr(fast, name), getattr(ref, name)
+        assert got.dtype.kind == want.dtype.kind, name
+        assert got.tolist() == want.tolist(), name
+    assert np.array_equal(fast.thrust_demand, ref.thrust_demand, equal_nan=True)

@@ -880,7 +880,10 @@ class FakeFC:
 
     def _output(self, now: float, thrust: float, torque: Vec3) -> None:
         """Flight code's thrusts -> PWM per output, DO_SET_ACTUATOR overrides on top."""
-        pwms = [self._stop_pwm(i) for i in range(ROTORS)]
+        mask = int(self._p("SERVO_BLH_3DMASK"))
+        is3d = [bool(mask >> i & 1) for i in range(ROTORS)]  # as _is3d / _stop_pwm
+        stops = [1500 if d else 1000 for d in is3d]
+        pwms = stops
         if self.armed and thrust > 0:
             f = self._allocate(thrust, torque, not self.landed)
             tab = self._thrust_table
@@ -890,18 +893,17 @@ class FakeFC:
             self._thrust_out = sum(f)
         else:
             self._thrust_out = 0.0
-        overridden = False
-        for i in range(ROTORS):
-            if now < self.actuator_until[i]:
-                overridden = True
-                pwms[i] = self.actuator_pwm[i]
-        if overridden:
+        until = self.actuator_until
+        if any(now < u for u in until):
+            pwms = [self.actuator_pwm[i] if now < until[i] else pwms[i] for i in range(ROTORS)]
             self._rate_i = [0.0, 0.0, 0.0]
             self._vel_i = [0.0, 0.0, 0.0]
         if not self.armed:
-            pwms = [self._stop_pwm(i) for i in range(ROTORS)]
+            pwms = stops
         self.pwm = pwms
-        self.rotor_cmd = [self._speed_from_pwm(i, pwms[i]) for i in range(ROTORS)]
+        # _speed_from_pwm for each output
+        self.rotor_cmd = [self._table(is3d[i])[2][int(_clip(pwms[i], 1000, 2000)) - 1000]
+                          for i in range(ROTORS)]
         self.plant.set_rotor_commands(np.array(self.rotor_cmd))
 
     @property

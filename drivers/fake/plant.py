@@ -326,10 +326,11 @@ class Plant:
         a = np.asarray(omega, dtype=float).reshape(-1)
         if a.shape != (4,):
             raise ValueError(f"rotor commands: expected 4 speeds, got shape {a.shape}")
-        if not np.all(np.isfinite(a)):
+        vals = a.tolist()
+        if not all(math.isfinite(x) for x in vals):
             raise ValueError("rotor commands must be finite")
         fm, rm = self._w_fwd_max, self._w_rev_max
-        self._c = [min(fm, max(-rm, float(x))) for x in a]
+        self._c = [min(fm, max(-rm, x)) for x in vals]
 
     def rotor_speeds(self) -> F64:
         """Actual signed rotor speeds [rad/s] after the motor lag."""

@@ -1,5 +1,9 @@
 """Loop timing: lateness of rqd's deadline clock vs a bare ``time.sleep`` loop vs a bare
-``asyncio.sleep`` loop, side by side in one run, at 50, 100 and 200 Hz.
+``asyncio.sleep`` loop, side by side in one run, at 50, 100 and 200 Hz; then the whole
+daemon's control loop (a :class:`rqd.daemon.Daemon` with its Zenoh API on loopback and a
+stand-in vehicle IO lying flat, disarmed) idle and under a flood of 1000 ``status`` commands/s
+from a Zenoh client process, with a bare ``time.sleep`` loop in a third process running over
+the very same window for the ratio.
 
 ``python -m rqd.bench.loop`` prints the table; :func:`run` returns the figures.
 """
@@ -7,13 +11,20 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import json
+import socket
+import sys
 import time
 from typing import Any
 
 from rqd.bench.stats import summarize, table
-from rqd.clock import MonotonicClock
+from rqd.clock import LoopTiming, MonotonicClock
 
 STALL = 0.005  # s: lateness counted as a host stall, not in the percentiles
+FLOOD_RATE = 1000.0  # commands/s (issue 10, item 3)
+FLOOD_VERB = "status"
+START_TIMEOUT = 20.0  # s: a helper process must be up by then
 
 
 def _bare_sleep(period: float, n: int) -> list[float]:
@@ -52,12 +63,178 @@ async def _rqd_clock(period: float, n: int) -> list[float]:
     return out
 
 
-def run(quick: bool = False) -> dict[str, Any]:
-    """Lateness figures (microseconds) per rate and mechanism, plus rqd / bare ratios."""
-    seconds = 1.0 if quick else 4.0
+class _StandInIO:
+    """A vehicle that lies flat with every link up and never arms (the loop's load is rqd's)."""
+
+    async def start(self) -> None:
+        return None
+
+    async def stop(self) -> None:
+        return None
+
+    def ready(self) -> bool:
+        return True
+
+    def snapshot(self, now: float) -> Any:
+        from rqd.vehicle_io import (
+            AttitudeSample,
+            BatterySample,
+            LinkHealth,
+            PoseSample,
+            Snapshot,
+            WheelSample,
+        )
+        ok = LinkHealth("ok", 0.01)
+        return Snapshot(t=now, fc=ok, servo=ok, rotors=ok, armed=False, fc_mode="STABILIZE",
+                        landed="on_ground",
+                        pose=PoseSample(now, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)),
+                        attitude=AttitudeSample(now, (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0)),
+                        wheel=WheelSample(now, 0.0, 0.0),
+                        battery=BatterySample(now, 16.4, 1.0, 10.0, 0.95))
+
+    def apply(self, act: Any, heading: float, now: float) -> None:
+        return None
+
+    def take_errors(self) -> list[str]:
+        return []
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+async def _helper(*args: str) -> asyncio.subprocess.Process:
+    """``python -m rqd.bench.loop ARGS`` with its stdout piped."""
+    return await asyncio.create_subprocess_exec(sys.executable, "-m", "rqd.bench.loop", *args,
+                                                stdout=asyncio.subprocess.PIPE)
+
+
+async def _line(proc: asyncio.subprocess.Process, timeout: float) -> str:
+    assert proc.stdout is not None
+    raw = await asyncio.wait_for(proc.stdout.readline(), timeout)
+    if not raw:
+        raise RuntimeError(f"helper process ended early (exit {await proc.wait()})")
+    return raw.decode().strip()
+
+
+async def _daemon_vs_bare(hz: int, seconds: float, flood: bool) -> dict[str, Any]:
+    """The daemon's lateness [us] and a bare time.sleep loop's over the same window."""
+    from rqd.config import bundled_config_dir, load_config
+    from rqd.config.zenoh import Zenoh
+    from rqd.daemon import Daemon
+
+    base = load_config(bundled_config_dir() / "sim.toml")
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    cfg = base.model_copy(update={
+        "zenoh": Zenoh(mode="peer", vehicle_id="bench", listen=(endpoint,)),
+        "logging": base.logging.model_copy(update={"enabled": False}),
+        "loop": base.loop.model_copy(update={"flight_rate": float(hz)})})  # disarmed: this rate
+    d = Daemon(cfg, _StandInIO())
+    await d.start()
+    task = asyncio.create_task(d.control_loop())
+    procs: list[asyncio.subprocess.Process] = []
+    out: dict[str, Any] = {}
+    try:
+        if flood:
+            procs.append(await _helper("flood", endpoint, "bench", str(FLOOD_RATE),
+                                       str(seconds + 1.0)))
+            await _line(procs[-1], START_TIMEOUT)  # "connected": the flood starts now
+        procs.append(await _helper("bare", str(hz), str(seconds)))
+        bare_proc = procs[-1]
+        await _line(bare_proc, START_TIMEOUT)  # "go"
+        d.timing = LoopTiming(1.0 / hz, STALL)
+        stats0 = dict(d.api.stats.__dict__) if d.api is not None else {}
+        bare = json.loads(await _line(bare_proc, seconds + START_TIMEOUT))
+        rep = d.timing.report()
+        api = dict(d.api.stats.__dict__) if d.api is not None else {}
+        out["rqd"] = {"n": rep.ticks, "median": rep.late_median_s * 1e6,
+                      "p99": rep.late_p99_s * 1e6, "max": rep.late_max_s * 1e6,
+                      "stalls": rep.stalls, "missed": rep.missed}
+        out["time.sleep"] = bare
+        out["commands"] = {k: api.get(k, 0) - stats0.get(k, 0)
+                           for k in ("commands", "refused_rate", "refused_busy")}
+        out["rqd_over_bare_median"] = (out["rqd"]["median"] / bare["median"]
+                                       if bare["median"] > 0 else None)
+        if flood:
+            out["flood"] = json.loads(await _line(procs[0], seconds + START_TIMEOUT))
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        for p in procs:
+            if p.returncode is None:
+                with contextlib.suppress(ProcessLookupError):
+                    p.kill()
+            await p.wait()
+        await d.stop()
+    return out
+
+
+async def _daemon_rates(seconds: float, rates: tuple[int, ...]) -> dict[str, Any]:
+    return {str(hz): {"idle": await _daemon_vs_bare(hz, seconds, False),
+                      "flood": await _daemon_vs_bare(hz, seconds, True)}
+            for hz in rates}
+
+
+def _bare_main(hz: float, seconds: float) -> None:
+    """Helper process: a bare time.sleep loop; prints "go", then its lateness summary [us]."""
+    period = 1.0 / hz
+    print("go", flush=True)
+    lat = _bare_sleep(period, round(seconds * hz))
+    s = summarize(lat, STALL).as_dict(1e6)
+    s["missed"] = sum(1 for x in lat if x >= period)
+    print(json.dumps(s), flush=True)
+
+
+def _flood_main(endpoint: str, vid: str, rate: float, seconds: float) -> None:
+    """Helper process: a Zenoh client sending ``rate`` commands/s (not waiting for replies,
+    counting them); prints "connected", then a JSON summary."""
+    from rqd.client import Client
+    from rqd.config.zenoh import Zenoh
+    from rqd.zenoh_session import cmd_key
+
+    client = Client(Zenoh(mode="peer", vehicle_id=vid), connect=(endpoint,))
+    try:
+        for _ in range(50):
+            if client.command(FLOOD_VERB, timeout=1.0).get("ok") is True:
+                break
+        print("connected", flush=True)
+        replies = {"ok": 0, "refused": 0}
+
+        def on_reply(r: Any) -> None:
+            ok = r.ok is not None and json.loads(r.ok.payload.to_bytes()).get("ok") is True
+            replies["ok" if ok else "refused"] += 1
+
+        sel, batch = cmd_key(vid, FLOOD_VERB), 10
+        sent, t = 0, time.monotonic()
+        end = t + seconds
+        while t < end:
+            for _ in range(batch):
+                client.session.get(sel, on_reply, payload="{}", timeout=1.0)
+            sent += batch
+            t += batch / rate
+            d = t - time.monotonic()
+            if d > 0:
+                time.sleep(d)
+        time.sleep(0.5)
+        print(json.dumps({"sent": sent, "rate": sent / seconds, **replies}), flush=True)
+    finally:
+        client.close()
+
+
+def run(quick: bool = False, seconds: float | None = None,
+        daemon_seconds: float | None = None,
+        rates: tuple[int, ...] = (50, 100, 200)) -> dict[str, Any]:
+    """Lateness figures (microseconds) per rate and mechanism, plus rqd / bare ratios.
+    ``seconds`` (clock loops), ``daemon_seconds`` (daemon windows) and ``rates`` override the
+    defaults for a smoke run."""
+    if seconds is None:
+        seconds = 1.0 if quick else 4.0
     res: dict[str, Any] = {"stall_threshold_s": STALL, "mechanism": MonotonicClock().mechanism,
                            "rates": {}}
-    for hz in (50, 100, 200):
+    for hz in rates:
         n = int(hz * seconds)
         period = 1.0 / hz
         # interleave the three in short rounds so they see the same machine load
@@ -72,6 +249,11 @@ def run(quick: bool = False) -> dict[str, Any]:
         bare = entry["time.sleep"]["median"]
         entry["rqd_over_bare_median"] = entry["rqd"]["median"] / bare if bare > 0 else None
         res["rates"][str(hz)] = entry
+    if daemon_seconds is None:
+        daemon_seconds = 2.0 if quick else 6.0
+    res["daemon"] = asyncio.run(_daemon_rates(daemon_seconds, rates))
+    res["target_rqd_over_bare"] = 2.0
+    res["target_missed_fraction"] = 0.001
     return res
 
 
@@ -84,8 +266,40 @@ def render(res: dict[str, Any]) -> str:
             rows.append([f"{hz} Hz", k, f"{s['median']:.1f}", f"{s['p99']:.1f}",
                          str(s["stalls"]), str(s["missed"])])
         rows.append([f"{hz} Hz", "rqd/bare", f"{e['rqd_over_bare_median']:.2f}x", "", "", ""])
-    return f"Loop lateness (rqd mechanism: {res['mechanism']})\n" + table(rows)
+    out = f"Loop lateness (rqd mechanism: {res['mechanism']})\n" + table(rows)
+    drows = [["rate", "load", "loop", "median us", "p99 us", "stalls", "missed", "rqd/bare",
+              "commands (refused by rate limit)"]]
+    for hz, e in res.get("daemon", {}).items():
+        for load in ("idle", "flood"):
+            x = e[load]
+            cmds = x["commands"]
+            for k in ("rqd", "time.sleep"):
+                s = x[k]
+                drows.append([f"{hz} Hz", load, "daemon" if k == "rqd" else k,
+                              f"{s['median']:.1f}", f"{s['p99']:.1f}", str(s["stalls"]),
+                              f"{s['missed']}/{s['n']}",
+                              f"{x['rqd_over_bare_median']:.2f}x" if k == "rqd" else "",
+                              f"{cmds['commands']} ({cmds['refused_rate']})" if k == "rqd"
+                              else ""])
+    if len(drows) > 1:
+        out += ("\nDaemon control loop (stand-in IO), idle and under "
+                f"{FLOOD_RATE:.0f} commands/s over Zenoh; bare loop in a process of its own, "
+                f"same window (targets: rqd/bare <= {res['target_rqd_over_bare']:.0f}x, missed "
+                f"<= {100 * res['target_missed_fraction']:.1f} %)\n" + table(drows))
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``python -m rqd.bench.loop`` (the table), or a helper: ``bare HZ SECONDS``,
+    ``flood ENDPOINT VID RATE SECONDS``."""
+    a = sys.argv[1:] if argv is None else argv
+    if a and a[0] == "bare":
+        _bare_main(float(a[1]), float(a[2]))
+    elif a and a[0] == "flood":
+        _flood_main(a[1], a[2], float(a[3]), float(a[4]))
+    else:
+        print(render(run(quick="--quick" in a)))
 
 
 if __name__ == "__main__":
-    print(render(run()))
+    main()

@@ -5,11 +5,17 @@ dt = 0.05 s, a 50 Hz loop around a unicycle with 30 ms / 50 ms lags on accelerat
 rate, mocap-like noise (1 mm, 0.5 deg; 5 mm/s on speed), one seed for all. Peers:
 
 - ``ours``: :class:`rqd.controllers.mpc.RollingMpc` as configured (path-frame error QP);
+- ``ours-polish-off`` (or ``-on``): the same with OSQP's polishing toggled;
 - ``ours-world``: the same with ``formulation = "world"`` (the measurement behind the choice);
 - ``casadi-ipopt``: CasADi Opti, nonlinear unicycle, multiple shooting (RK4 per step), SX
   expanded, IPOPT warm-started from the previous primal/dual solution shifted one step;
 - ``cvxpy``: the linearised QP (world frame, about the reference) rebuilt as a cvxpy problem
-  every step and solved by cvxpy's default QP solver.
+  every step and solved by cvxpy's default QP solver;
+- ``tinympc``: TinyMPC (``pip install tinympc``; ADMM with a cached Riccati factorisation, so
+  one time-invariant model): the path-frame error model of the steady arc (v_r, w_r of the
+  circle), the same Q and R (its terminal cost is its own infinite-horizon one), the same
+  input and speed bounds, warm-started by the solver itself. Its C++ prints a line per solve;
+  stdout is sent to /dev/null while it runs.
 Per-step times cover the controller call only (the reference horizon is shared), in
 microseconds; median, p99, p99 outside host stalls (steps over 20 ms), and ratios to ours.
 Closed-loop RMS position error after the first 2 s, in mm.
@@ -20,9 +26,11 @@ Closed-loop RMS position error after the first 2 s, in mm.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import json
 import math
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -33,7 +41,7 @@ from numpy.typing import NDArray
 
 from rqd.config import Config, load_config
 from rqd.config.controllers import Mpc as MpcConfig
-from rqd.controllers.mpc import RollingMpc, error_dynamics
+from rqd.controllers.mpc import RollingMpc, error_dynamics, tracking_error
 from rqd.controllers.paths import Horizon, Path, build_path, parse_path
 
 F64 = NDArray[np.float64]
@@ -165,12 +173,53 @@ def _cvxpy(mc: MpcConfig) -> tuple[Step, list[str]]:
     return step, used
 
 
+def _tinympc(mc: MpcConfig, path: Path) -> Step:
+    tm: Any = importlib.import_module("tinympc")
+
+    n = mc.horizon
+    h0 = path.horizon(10.0, n, mc.dt)  # on the arc: the circle's steady (v_r, w_r)
+    a_d, b_d = error_dynamics(h0.x[:1, 2], h0.u[:1, 1], h0.x[:1, 3], mc.dt, "path")
+    solver = tm.TinyMPC()
+    solver.setup(a_d[0], b_d[0], np.diag(mc.q), np.diag(mc.r), n + 1, rho=1.0,
+                 abs_pri_tol=mc.eps_abs, abs_dua_tol=mc.eps_abs, max_iter=mc.max_iter)
+    umax = np.array([mc.accel_max, mc.yaw_rate_max])
+    inf = 1e17
+
+    def step(xm: F64, h: Horizon, t: float) -> tuple[float, float]:
+        x_lo = np.full((4, n + 1), -inf)
+        x_hi = np.full((4, n + 1), inf)
+        x_lo[2] = -mc.speed_max - h.x[:, 2]
+        x_hi[2] = mc.speed_max - h.x[:, 2]
+        solver.set_bound_constraints(x_lo, x_hi, (-umax - h.u).T, (umax - h.u).T)
+        solver.set_x0(tracking_error(xm, h.x[0], "path"))
+        du = solver.solve()["controls"]
+        return float(h.u[0, 0] + du[0]), float(h.u[0, 1] + du[1])
+    return step
+
+
+@contextlib.contextmanager
+def _quiet_stdout() -> Any:
+    """Send file descriptor 1 to /dev/null (C++ output included) for the block."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    null = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(null, 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(null)
+
+
 def closed_loop(step: Step, path: Path, mc: MpcConfig, seconds: float,
                 seed: int = 7) -> dict[str, float]:
-    """Run one controller around the plant; per-step times [us] and RMS error [mm]."""
+    """Run one controller around the plant; per-step times [us] and RMS error [mm] after the
+    first 2 s (half the run if shorter)."""
     rng = np.random.default_rng(seed)
     plant = _Plant()
     times, errs = [], []
+    settle = min(2.0, seconds / 2)  # RMS after the start-up transient
     for i in range(round(seconds / LOOP_DT)):
         t = i * LOOP_DT
         h = path.horizon(t, mc.horizon, mc.dt)
@@ -180,7 +229,7 @@ def closed_loop(step: Step, path: Path, mc: MpcConfig, seconds: float,
         times.append(time.perf_counter() - t0)
         plant.step(a, w, LOOP_DT)
         ref, _, _ = path.sample(np.array([t + LOOP_DT]))
-        if t + LOOP_DT > 2.0:
+        if t + LOOP_DT > settle:
             errs.append(math.hypot(*(plant.x[:2] - ref[0, :2])))
     ts = np.array(times)
     calm = ts[ts < STALL_S]
@@ -191,17 +240,26 @@ def closed_loop(step: Step, path: Path, mc: MpcConfig, seconds: float,
             "max_mm": float(np.max(errs) * 1e3)}
 
 
-def run(quick: bool = False, config: str | None = None) -> dict[str, Any]:
-    """Benchmark every peer at N = 20 and 50; returns {"N=20": {peer: figures}, ...}."""
+def run(quick: bool = False, config: str | None = None,
+        seconds: float | None = None) -> dict[str, Any]:
+    """Benchmark every peer at N = 20 and 50; returns {"N=20": {peer: figures}, ...}.
+    ``seconds`` overrides the closed-loop duration (and cvxpy's) for a smoke run."""
     cfg = load_config(config) if config else load_config(_default_config())
     spec = parse_path({"kind": "circle", "radius": 0.25, "clockwise": True, "speed": 0.18})
     path = build_path(spec, cfg.controllers, (0.0, 0.0, 0.0), 0.0)
-    seconds = 4.0 if quick else 10.0
+    if seconds is None:
+        seconds = 4.0 if quick else 10.0
+        cvx_seconds = 4.0 if quick else 6.0
+    else:
+        cvx_seconds = seconds
     out: dict[str, Any] = {"seconds": seconds, "loop_hz": 1 / LOOP_DT}
     for n in (20, 50):
         mc = cfg.controllers.mpc.model_copy(update={"horizon": n})
         res: dict[str, Any] = {}
         res["ours"] = closed_loop(_ours(mc, cfg), path, mc, seconds)
+        mp = mc.model_copy(update={"polish": not mc.polish})
+        res["ours-polish-" + ("on" if mp.polish else "off")] = closed_loop(_ours(mp, cfg), path,
+                                                                           mp, seconds)
         mw = mc.model_copy(update={"formulation": "world"})
         res["ours-world"] = closed_loop(_ours(mw, cfg), path, mw, seconds)
         try:
@@ -210,10 +268,16 @@ def run(quick: bool = False, config: str | None = None) -> dict[str, Any]:
             res["casadi-ipopt"] = {"error": f"not installed ({exc}); pip install .[bench]"}
         try:
             step, used = _cvxpy(mc)
-            res["cvxpy"] = closed_loop(step, path, mc, min(seconds, 4.0 if quick else 6.0))
+            res["cvxpy"] = closed_loop(step, path, mc, min(seconds, cvx_seconds))
             res["cvxpy"]["solver"] = used[0] if used else "?"
         except ImportError as exc:
             res["cvxpy"] = {"error": f"not installed ({exc}); pip install .[bench]"}
+        try:
+            tiny = _tinympc(mc, path)
+            with _quiet_stdout():
+                res["tinympc"] = closed_loop(tiny, path, mc, seconds)
+        except ImportError as exc:
+            res["tinympc"] = {"error": f"not installed ({exc}); pip install tinympc"}
         base = res["ours"]["median_us"]
         for v in res.values():
             if "median_us" in v:
@@ -221,6 +285,13 @@ def run(quick: bool = False, config: str | None = None) -> dict[str, Any]:
         ip = res["casadi-ipopt"]
         if "rms_mm" in ip:
             res["ours_vs_ipopt_rms_mm"] = res["ours"]["rms_mm"] - ip["rms_mm"]
+            res["ipopt_over_ours"] = ip["median_us"] / base
+        if "median_us" in res["cvxpy"]:
+            res["cvxpy_over_ours"] = res["cvxpy"]["median_us"] / base
+        tiny_res = res["tinympc"]
+        if "median_us" in tiny_res:
+            res["ours_over_tinympc"] = base / tiny_res["median_us"]
+            res["rms_over_tinympc"] = res["ours"]["rms_mm"] / tiny_res["rms_mm"]
         out[f"N={n}"] = res
     return out
 
@@ -234,19 +305,31 @@ def table(result: dict[str, Any]) -> str:
     """The figures as a text table."""
     lines = [f"closed-loop circle r=0.25 m, 0.18 m/s, {result['loop_hz']:.0f} Hz, "
              f"{result['seconds']:.0f} s (cvxpy shorter)",
-             f"{'N':>3} {'peer':<13} {'median us':>10} {'p99 us':>10} {'p99 calm':>10} "
+             f"{'N':>3} {'peer':<16} {'median us':>10} {'p99 us':>10} {'p99 calm':>10} "
              f"{'x ours':>8} {'RMS mm':>7} {'max mm':>7}"]
     for key in ("N=20", "N=50"):
         for peer, v in result[key].items():
             if not isinstance(v, dict):
                 continue
             if "error" in v:
-                lines.append(f"{key[2:]:>3} {peer:<13} {v['error']}")
+                lines.append(f"{key[2:]:>3} {peer:<16} {v['error']}")
                 continue
-            lines.append(f"{key[2:]:>3} {peer:<13} {v['median_us']:10.0f} {v['p99_us']:10.0f} "
+            lines.append(f"{key[2:]:>3} {peer:<16} {v['median_us']:10.0f} {v['p99_us']:10.0f} "
                          f"{v['p99_calm_us']:10.0f} {v['ratio_to_ours']:8.1f} "
                          f"{v['rms_mm']:7.3f} {v['max_mm']:7.3f}")
-    lines.append("targets: median >= 25x faster than casadi-ipopt, RMS within 0.5 mm of IPOPT's")
+        r = result[key]
+        parts = []
+        if "ipopt_over_ours" in r:
+            parts.append(f"ipopt/ours {r['ipopt_over_ours']:.1f}x, RMS ours-ipopt "
+                         f"{r['ours_vs_ipopt_rms_mm']:+.3f} mm")
+        if "cvxpy_over_ours" in r:
+            parts.append(f"cvxpy/ours {r['cvxpy_over_ours']:.0f}x")
+        if "ours_over_tinympc" in r:
+            parts.append(f"ours/tinympc {r['ours_over_tinympc']:.1f}x, RMS ours/tinympc "
+                         f"{r['rms_over_tinympc']:.2f}")
+        lines.append(f"{key[2:]:>3} " + "; ".join(parts))
+    lines.append("targets: ipopt/ours >= 25x with |RMS ours-ipopt| <= 0.5 mm; cvxpy/ours >= 700x;"
+                 " ours/tinympc <= 3x with RMS ours/tinympc <= 0.7")
     return "\n".join(lines)
 
 

@@ -30,7 +30,7 @@ class Mpc(Model):
     eps_abs: float = Field(1e-3, gt=0, le=1, description="OSQP absolute tolerance [-]")
     eps_rel: float = Field(1e-3, gt=0, le=1, description="OSQP relative tolerance [-]")
     time_limit: float = Field(0.01, gt=0, le=1, description="OSQP wall-time limit per solve [s]")
-    polish: bool = Field(True, description="OSQP solution polishing (active-set refinement: "
+    polish: bool = Field(False, description="OSQP solution polishing (active-set refinement: "
                                            "solutions accurate to ~1e-6 for ~25 % more time)")
     formulation: Literal["path", "world"] = Field(
         "path", description="Error dynamics in the path frame (constant constraint matrix on "
