@@ -103,6 +103,9 @@ class Mode(enum.Enum):
 
 _CUTTING = (rmdx.ErrorBits.STALL | rmdx.ErrorBits.OVER_TEMPERATURE | rmdx.ErrorBits.LOW_VOLTAGE
             | rmdx.ErrorBits.OVER_VOLTAGE)
+_CUTTING_INT = int(_CUTTING)
+_LOW_VOLTAGE = int(rmdx.ErrorBits.LOW_VOLTAGE)
+_OVER_VOLTAGE = int(rmdx.ErrorBits.OVER_VOLTAGE)
 
 
 def _wrap_int16_deg(deg: float) -> float:
@@ -266,13 +269,20 @@ class FakeRmdx:
             self._stall_for = 0.0
         if self.temperature >= self.p.over_temperature:
             self._latched |= rmdx.ErrorBits.OVER_TEMPERATURE
-        if self.errors & _CUTTING:
+        # the cutting error bits (as :attr:`errors` has them), in plain ints: this runs at the
+        # plant rate and IntFlag arithmetic is slow
+        v = self.plant.battery_voltage()
+        bits = int(self._latched) | int(self._injected)
+        if v < self.p.low_voltage:
+            bits |= _LOW_VOLTAGE
+        if v > self.p.over_voltage:
+            bits |= _OVER_VOLTAGE
+        if bits & _CUTTING_INT:
             ref, self._integ = 0.0, 0.0
             if self.mode is not Mode.OFF:
                 self.mode = Mode.OFF
         # voltage headroom: R iq + k_t w must stay within the supply
-        v, r, kt = self.plant.battery_voltage(), self.wheel.winding_resistance, \
-            self.wheel.torque_constant
+        r, kt = self.wheel.winding_resistance, self.wheel.torque_constant
         if r > 0:
             hi, lo = (v - kt * w) / r, (-v - kt * w) / r
             ref = _clip(max(min(ref, hi), lo), limit)
