@@ -50,6 +50,14 @@ def rotate(q: Quat, v: Vec3) -> Vec3:
             vz + w * tz + (x * ty - y * tx))
 
 
+def rotation_matrix(q: Quat) -> tuple[Vec3, Vec3, Vec3]:
+    """Rows of the rotation matrix of a unit quaternion (body -> world)."""
+    w, x, y, z = q
+    return ((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+            (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+            (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
+
+
 def euler_from_quat(q: Quat) -> Vec3:
     """(roll, pitch, yaw) [rad], ZYX, of a unit quaternion."""
     w, x, y, z = q

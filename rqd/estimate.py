@@ -12,29 +12,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from rqd.vehicle_io import Quat, Snapshot, Vec3
-
-
-def rotate(q: Quat, v: Vec3) -> Vec3:
-    """v (body) expressed in the world by unit quaternion q = [w, x, y, z]."""
-    w, x, y, z = q
-    vx, vy, vz = v
-    # t = 2 q_vec x v ; v' = v + w t + q_vec x t
-    tx = 2 * (y * vz - z * vy)
-    ty = 2 * (z * vx - x * vz)
-    tz = 2 * (x * vy - y * vx)
-    return (vx + w * tx + (y * tz - z * ty),
-            vy + w * ty + (z * tx - x * tz),
-            vz + w * tz + (x * ty - y * tx))
-
-
-def euler_zyx(q: Quat) -> Vec3:
-    """(roll, pitch, yaw) [rad], ZYX, of body FLU in ENU."""
-    w, x, y, z = q
-    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
-    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return roll, pitch, yaw
+from rqd.controllers.frames import euler_from_quat, rotate
+from rqd.vehicle_io import Snapshot
 
 
 @dataclass(frozen=True, slots=True)
@@ -78,7 +57,7 @@ def estimate(s: Snapshot, wheel_radius: float) -> Estimate | None:
         speed = s.wheel.omega * wheel_radius
     else:
         speed = vx * math.cos(heading) + vy * math.sin(heading)
-    roll, pitch, yaw = euler_zyx(q)
+    roll, pitch, yaw = euler_from_quat(q)
     return Estimate(t=max(s.pose.t, s.attitude.t), x=s.pose.position[0], y=s.pose.position[1],
                     z=s.pose.position[2], heading=heading, yaw_rate=wz, theta=theta,
                     theta_rate=p, speed=speed, roll=roll, pitch=pitch, yaw=yaw)

@@ -22,11 +22,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from rqd.config import Config, load_config, parse_config
 from rqd.controllers.dshot import speed_from_dshot
-from rqd.drivers.fake.fc import (
-    PARAMS,
-    FakeFC,
-    Landed,
-    Mode,
+from rqd.controllers.frames import (
     enu_to_ned,
     euler_from_quat,
     flu_to_frd,
@@ -36,6 +32,7 @@ from rqd.drivers.fake.fc import (
     quat_enu_flu_to_ned_frd,
     quat_from_euler,
 )
+from rqd.drivers.fake.fc import PARAMS, FakeFC, Landed, Mode
 from rqd.drivers.fake.fc_link import (
     Codec,
     FastRunner,

@@ -52,3 +52,11 @@ def test_headings() -> None:
     assert fr.qmul(fr.quat_about_z(0.3), fr.qconj(fr.quat_about_z(0.3))) == pytest.approx(
         (1, 0, 0, 0))
     assert fr.rotate(fr.quat_about_x(math.pi / 2), (0, 1, 0)) == pytest.approx((0, 0, 1))
+
+
+@given(ang, st.floats(-1.5, 1.5), ang, st.tuples(*[st.floats(-5, 5)] * 3))
+def test_rotation_matrix_agrees_with_rotate(r: float, p: float, y: float,
+                                            v: tuple[float, ...]) -> None:
+    q = fr.quat_from_euler(r, p, y)
+    m = np.array(fr.rotation_matrix(q))
+    assert np.allclose(m @ np.array(v), fr.rotate(q, v), atol=1e-9)  # type: ignore[arg-type]

@@ -57,6 +57,16 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 from rqd.calibrate import dshot_from_pwm, pwm_from_dshot
 from rqd.config import Config
 from rqd.controllers.dshot import DSHOT_MAX, DSHOT_MIN, dshot_from_speed, from_3d, speed_from_dshot, to_3d
+from rqd.controllers.frames import (
+    enu_to_ned,
+    euler_from_quat,
+    flu_to_frd,
+    frd_to_flu,
+    qconj,
+    qmul,
+    quat_enu_flu_to_ned_frd,
+    quat_from_euler,
+)
 from rqd.controllers.mixer import unmix
 from rqd.controllers.rotor import speed_for_thrust
 from rqd.drivers.fake.dataflash import DataFlashWriter
@@ -222,63 +232,7 @@ LOG_BAT_INTERVAL = 1 / 10
 
 # --- frames -------------------------------------------------------------------------------
 
-def enu_to_ned(v: Vec3) -> Vec3:
-    """A world vector ENU -> NED."""
-    return (v[1], v[0], -v[2])
-
-
-def ned_to_enu(v: Vec3) -> Vec3:
-    """A world vector NED -> ENU."""
-    return (v[1], v[0], -v[2])
-
-
-def flu_to_frd(v: Vec3) -> Vec3:
-    """A body vector FLU -> FRD (its own inverse)."""
-    return (v[0], -v[1], -v[2])
-
-
-frd_to_flu = flu_to_frd
-
-_S2 = math.sqrt(0.5)
-_Q_NED_ENU: Quat = (0.0, _S2, _S2, 0.0)  # 180 deg about (1, 1, 0) / sqrt 2
-_Q_FLU_FRD: Quat = (0.0, 1.0, 0.0, 0.0)  # 180 deg about x
-
-
-def qmul(a: Quat, b: Quat) -> Quat:
-    """Hamilton product a b."""
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b
-    return (w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2)
-
-
-def qconj(q: Quat) -> Quat:
-    """Conjugate (inverse of a unit quaternion)."""
-    return (q[0], -q[1], -q[2], -q[3])
-
-
-def quat_enu_flu_to_ned_frd(q: Quat) -> Quat:
-    """Attitude body FLU -> world ENU  into  body FRD -> world NED, [w, x, y, z]."""
-    r = qmul(qmul(_Q_NED_ENU, q), _Q_FLU_FRD)
-    return r if r[0] >= 0 else (-r[0], -r[1], -r[2], -r[3])
-
-
-def euler_from_quat(q: Quat) -> Vec3:
-    """Roll, pitch, yaw (ZYX) [rad] from [w, x, y, z]."""
-    w, x, y, z = q
-    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
-    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return roll, pitch, yaw
-
-
-def quat_from_euler(roll: float, pitch: float, yaw: float) -> Quat:
-    """[w, x, y, z] from ZYX Euler angles [rad]."""
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
+# (conversions and quaternion maths: rqd.controllers.frames)
 
 
 def _quat_from_axes(b1: Vec3, b2: Vec3, b3: Vec3) -> Quat:

@@ -64,6 +64,7 @@ from numpy.typing import ArrayLike
 from rqd.config import Config
 from rqd.config.vehicle import Vehicle
 from rqd.controllers import mixer, pendulum, rotor, wheel
+from rqd.controllers.frames import qmul, quat_about_x, quat_about_z, rotation_matrix
 from rqd.drivers.fake.battery import Battery, PowerModel
 from rqd.drivers.fake.ports import F64, PlantPort
 from rqd.drivers.fake.world import Collider, Hit, World
@@ -135,31 +136,6 @@ def _coulomb(v: float, stop: float) -> float:
     if v < -stop:
         return v + stop
     return 0.0
-
-
-def _quat_mul(a: tuple[float, float, float, float],
-              b: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b
-    return (w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2)
-
-
-def _rot(q: tuple[float, float, float, float]) -> tuple[tuple[float, float, float], ...]:
-    w, x, y, z = q
-    return ((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
-            (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
-            (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
-
-
-def _qz(a: float) -> tuple[float, float, float, float]:
-    return (math.cos(a / 2), 0.0, 0.0, math.sin(a / 2))
-
-
-def _qx(a: float) -> tuple[float, float, float, float]:
-    return (math.cos(a / 2), math.sin(a / 2), 0.0, 0.0)
 
 
 class Plant:
@@ -443,7 +419,7 @@ class Plant:
             return self._th
         if self._mode == _FLAT:
             return 0.0 if self._face > 0 else math.pi
-        r = _rot(self._q)
+        r = rotation_matrix(self._q)
         return math.acos(max(-1.0, min(1.0, r[2][2])))
 
     @property
@@ -458,7 +434,7 @@ class Plant:
             return self._thd
         if self._mode == _FLAT:
             return 0.0
-        r = _rot(self._q)
+        r = rotation_matrix(self._q)
         ax, ay = -r[1][2], r[0][2]
         s = math.hypot(ax, ay)
         if s < 1e-9:
@@ -474,14 +450,14 @@ class Plant:
             return self._psi
         if self._mode == _FLAT:
             return self._psi
-        r = _rot(self._q)
+        r = rotation_matrix(self._q)
         return math.atan2(r[1][0], r[0][0])
 
     def yaw_rate(self) -> float:
         """Rate of turn about the world vertical [rad/s]."""
         if self._mode != _AIR:
             return self._r
-        r = _rot(self._q)
+        r = rotation_matrix(self._q)
         o = self._om
         return r[2][0] * o[0] + r[2][1] * o[1] + r[2][2] * o[2]
 
@@ -663,7 +639,7 @@ class Plant:
     def _touch_down(self) -> None:
         """Airborne -> on the floor: land flat, or on the rim's lowest point."""
         q = self._q
-        rm = _rot(q)
+        rm = rotation_matrix(q)
         p, v, o = self._p, self._v, self._om
         r20, r21, r22 = rm[2]
         st = math.hypot(r20, r21)
@@ -747,7 +723,7 @@ class Plant:
         if pmag > 1e-12 and n * u * rr + pmag - big_w * rr > 0.0:
             ux, uy = -n * pxm / pmag, -n * pym / pmag
             beta = math.atan2(ux, -uy)
-            rm = _rot(self._flat_q())
+            rm = rotation_matrix(self._flat_q())
             cxw = p[0] + rr * (rm[0][0] * ux + rm[0][1] * uy)
             cyw = p[1] + rr * (rm[1][0] * ux + rm[1][1] * uy)
             psi = self._psi + beta if n > 0 else self._psi - beta
@@ -791,8 +767,8 @@ class Plant:
             p[2] = v[2] = 0.0
 
     def _flat_q(self) -> tuple[float, float, float, float]:
-        q = _qz(self._psi)
-        return q if self._face > 0 else _quat_mul(q, (0.0, 1.0, 0.0, 0.0))
+        q = quat_about_z(self._psi)
+        return q if self._face > 0 else qmul(q, (0.0, 1.0, 0.0, 0.0))
 
     def _lift_off_flat(self) -> None:
         q = self._flat_q()
@@ -938,7 +914,7 @@ class Plant:
             self._respond_rim()
 
     def _rim_q(self) -> tuple[float, float, float, float]:
-        return _quat_mul(_quat_mul(_qz(self._psi), _qx(self._th)), _qz(-self._beta))
+        return qmul(qmul(quat_about_z(self._psi), quat_about_x(self._th)), quat_about_z(-self._beta))
 
     def _rim_full(self) -> tuple[float, ...]:
         th, psi, l_ = self._th, self._psi, self._R
@@ -952,7 +928,7 @@ class Plant:
         vy = self._vf * sp_ + self._sd * cp + (wzw * ox - wxw * oz)
         vz = wxw * oy - wyw * ox
         q = self._rim_q()
-        rm = _rot(q)
+        rm = rotation_matrix(q)
         bx = rm[0][0] * wxw + rm[1][0] * wyw + rm[2][0] * wzw
         by = rm[0][1] * wxw + rm[1][1] * wyw + rm[2][1] * wzw
         bz = rm[0][2] * wxw + rm[1][2] * wyw + rm[2][2] * wzw
@@ -974,7 +950,7 @@ class Plant:
     def _land_flat(self, th: float) -> None:
         self._td_rate = abs(self._thd)
         st = self._rim_full()
-        rm = _rot((st[6], st[7], st[8], st[9]))
+        rm = rotation_matrix((st[6], st[7], st[8], st[9]))
         self._mode = _FLAT
         self._face = 1.0 if th <= 0.0 else -1.0
         self._psi = math.atan2(rm[1][0], rm[0][0])
