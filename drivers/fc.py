@@ -613,13 +613,18 @@ class FcDriver(Driver):
         self._count("attitude")
 
     def _on_rates(self, msg: Any) -> None:
-        self.telemetry.rates = Measurement(
-            BodyRates(msg.roll_rad_s, -msg.pitch_rad_s, -msg.yaw_rad_s), self.clock())
+        rates = (msg.roll_rad_s, -msg.pitch_rad_s, -msg.yaw_rad_s)
+        if not all(math.isfinite(x) for x in rates):
+            raise ValueError(f"body rates not finite: {rates}")
+        self.telemetry.rates = Measurement(BodyRates(*rates), self.clock())
         self._count("rates")
 
     def _on_posvel(self, msg: Any) -> None:
         pos = ned_to_enu([msg.position.north_m, msg.position.east_m, msg.position.down_m])
         vel = ned_to_enu([msg.velocity.north_m_s, msg.velocity.east_m_s, msg.velocity.down_m_s])
+        if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel))):
+            # a bad sample is counted and dropped: the last good one ages into pose_stale
+            raise ValueError(f"LOCAL_POSITION_NED not finite: {pos.tolist()} {vel.tolist()}")
         self.telemetry.position_velocity = Measurement(PositionVelocity(pos, vel), self.clock())
         self._count("position_velocity")
 

@@ -197,9 +197,10 @@ class ZenohApi:
         raw = query.payload.to_bytes() if query.payload is not None else b""
         try:
             req.payload = json.loads(raw) if raw.strip() else {}
-        except (ValueError, UnicodeDecodeError) as e:
+        except (ValueError, UnicodeDecodeError, RecursionError) as e:
             self.stats.malformed += 1
-            req.reply(error_reply("malformed", f"{verb}: payload is not JSON: {e}"))
+            what = "nested too deeply" if isinstance(e, RecursionError) else f"not JSON: {e}"
+            req.reply(error_reply("malformed", f"{verb}: payload is {what}"))
             return
         if len(self._pending) >= self._max_pending:
             self.stats.refused_busy += 1
