@@ -8,6 +8,12 @@ sines under a smooth envelope, plus a weak position hold as a human pilot keeps 
 over the same spot, all clipped to ``limit``) while holding its altitude with the throttle,
 then flips back to GUIDED and hands the vehicle back to rqd.
 
+An aggressive pilot (experiment 6's manual flight, the paper's run G3): with ``course`` set,
+the pilot races from marker to marker (plan-view offsets from where it took over, cycled),
+as fast as ``speed`` and the lean ``limit`` allow, braking hard into each marker and punching
+the throttle to each marker's height (``heights``): back-and-forth dashes, climbs and dives
+at large lean angles, as a human flies to empty a pack. The sines, if any, add on top.
+
 :class:`Pilot` is pure (time and observations come in, MAVLink field values go out); the
 transports are :class:`rqd.sim_fast` (messages handed to the fake FC in-process) and
 :class:`MavlinkPilot` (a pymavlink UDP client on the fake FC's port, real time). Angles are
@@ -54,7 +60,24 @@ class PilotSpec(Model):
     rate: float = Field(50.0, ge=10, le=400, description="MANUAL_CONTROL rate [Hz]")
     mode: Literal["STABILIZE", "ALT_HOLD"] = "STABILIZE"
     handback: Literal["GUIDED"] = "GUIDED"
-    limit: float = Field(0.3, gt=0, le=0.5, description="Largest roll/pitch command [rad]")
+    limit: float = Field(0.3, gt=0, le=1.2, description="Largest roll/pitch command [rad] "
+                                                         "(above ANGLE_MAX it is clipped)")
+    course: tuple[tuple[float, float], ...] = Field(
+        (), max_length=64, description="Aggressive flying: markers raced to in turn, "
+                                       "(north, east) from where the pilot took over [m]")
+    heights: tuple[float, ...] = Field(
+        (), max_length=64, description="Height of each course marker [m] (empty: altitude)")
+    speed: float = Field(4.0, gt=0, le=30, description="Course: top ground speed [m/s]")
+    speed_gain: float = Field(4.0, gt=0, le=50,
+                              description="Course: accel per m/s of speed error [1/s]")
+    reach: float = Field(0.5, gt=0, le=10, description="Course: a marker counts as reached "
+                                                       "this close [m]")
+    brake: float = Field(0.8, gt=0, le=1.0, description="Course: braking deceleration as a "
+                                                         "fraction of g tan(limit) [-]")
+    stick_rate: float | None = Field(None, gt=0, le=100,
+                                     description="Course: fastest change of the roll/pitch "
+                                                 "command, a thumb's speed [rad/s] "
+                                                 "(None: no limit)")
     ramp: float = Field(2.0, ge=0, le=60, description="Envelope rise and fall time [s]")
     roll: tuple[Sine, ...] = ()
     pitch: tuple[Sine, ...] = ()
@@ -67,9 +90,17 @@ class PilotSpec(Model):
     hold_limit: float = Field(0.06, ge=0, le=0.3, description="Largest hold correction [rad]")
     climb_accel: float = Field(3.0, ge=0, le=20, description="Height hold P [1/s^2]")
     climb_damping: float = Field(2.5, ge=0, le=20, description="Height hold D [1/s]")
+    throttle_swing: float = Field(0.8, gt=0, le=1.0,
+                                  description="Height hold: largest throttle excursion from "
+                                              "mid stick, as a fraction of half the stick [-]")
 
     @model_validator(mode="after")
     def _within_limit(self) -> PilotSpec:
+        if self.heights and len(self.heights) != len(self.course):
+            raise ValueError(f"heights: {len(self.heights)} values for {len(self.course)} "
+                             f"course markers (give one per marker, or none)")
+        if any(not (0 < h <= 100) for h in self.heights):
+            raise ValueError("heights must be within 0..100 m")
         for axis in ("roll", "pitch"):
             amp = sum(s.amplitude for s in getattr(self, axis))
             if amp > self.limit + 1e-12:
@@ -150,6 +181,10 @@ class Pilot:
     _switch_since: float | None = None
     _home: tuple[float, float, float] | None = None
     _alt: float | None = None
+    legs: int = 0
+    """Course markers reached so far."""
+    _last_cmd: tuple[float, float, float] | None = None
+    """Course: (fly time [s], roll, pitch [rad]) last commanded, for the stick rate."""
 
     @property
     def finished(self) -> bool:
@@ -163,6 +198,10 @@ class Pilot:
         roll = env * waveform(sp.roll, t)
         pitch = env * waveform(sp.pitch, t)
         thr = 0.5
+        if sp.course and obs.position is not None and self._home is not None \
+                and self._alt is not None:
+            r_c, p_c, thr = self._course(t, obs)
+            return _clip(roll + r_c, sp.limit), _clip(pitch + p_c, sp.limit), thr
         if obs.position is not None and self._home is not None and self._alt is not None:
             n, e, d = obs.position
             vn, ve, vd = obs.velocity
@@ -177,8 +216,50 @@ class Pilot:
             pitch += _clip(-a_f / G, sp.hold_limit)
             roll += _clip(a_r / G, sp.hold_limit)
             a_up = sp.climb_accel * (self._alt - (-d)) - sp.climb_damping * (-vd)
-            thr = 0.5 * (1 + max(-0.8, min(0.8, a_up / G)))
+            thr = 0.5 * (1 + _clip(a_up / G, sp.throttle_swing))
         return _clip(roll, sp.limit), _clip(pitch, sp.limit), thr
+
+    def _course(self, t: float, obs: PilotObs) -> tuple[float, float, float]:
+        """Roll, pitch [rad] and throttle racing the course at fly time ``t`` [s]."""
+        sp = self.spec
+        assert obs.position is not None and self._home is not None and self._alt is not None
+        n, e, d = obs.position
+        vn, ve, vd = obs.velocity
+        lean = min(sp.limit, self.angle_max)
+        a_max = G * math.tan(lean)
+        k = self.legs % len(sp.course)
+        tn, te = self._home[0] + sp.course[k][0], self._home[1] + sp.course[k][1]
+        if self.phase == "fly" and 0 < t < sp.duration - sp.ramp \
+                and math.hypot(tn - n, te - e) < sp.reach:
+            self.legs += 1
+            k = self.legs % len(sp.course)
+            tn, te = self._home[0] + sp.course[k][0], self._home[1] + sp.course[k][1]
+        height = sp.heights[k] if sp.heights else self._alt
+        if 0 < t < sp.duration - sp.ramp:
+            dn, de = tn - n, te - e
+            dist = math.hypot(dn, de)
+            v_want = min(sp.speed, math.sqrt(2 * sp.brake * a_max * dist))
+            wn, we = (v_want * dn / dist, v_want * de / dist) if dist > 1e-6 else (0.0, 0.0)
+        else:  # before and at the end: brake to a hover where it is
+            wn = we = 0.0
+        an, ae = sp.speed_gain * (wn - vn), sp.speed_gain * (we - ve)
+        a = math.hypot(an, ae)
+        if a > a_max:
+            an, ae = an * a_max / a, ae * a_max / a
+        yaw = obs.attitude[2] if obs.attitude is not None else 0.0
+        c, s = math.cos(yaw), math.sin(yaw)
+        a_f, a_r = c * an + s * ae, -s * an + c * ae
+        # forward acceleration wants the nose down (pitch < 0), right wants roll right
+        pitch = _clip(-math.atan2(a_f, G), lean)
+        roll = _clip(math.atan2(a_r * math.cos(pitch), G), lean)
+        if sp.stick_rate is not None and self._last_cmd is not None:
+            t0, r0, p0 = self._last_cmd
+            step = sp.stick_rate * max(0.0, t - t0)
+            roll, pitch = r0 + _clip(roll - r0, step), p0 + _clip(pitch - p0, step)
+        self._last_cmd = (t, roll, pitch)
+        a_up = sp.climb_accel * (height - (-d)) - sp.climb_damping * (-vd)
+        thr = 0.5 * (1 + _clip(a_up / G, sp.throttle_swing))
+        return roll, pitch, thr
 
     def _manual(self, roll: float, pitch: float, thr: float) -> tuple[int, int, int, int]:
         """MANUAL_CONTROL fields as ArduPilot reads them (y roll, x = -pitch, z throttle)."""

@@ -37,6 +37,12 @@ def plot_attitude(result: Any, path: Path) -> Path | None:
     if len(t) < 2:
         return None
     f = result.figures
+    # the paper's Fig. 10 a/b bars apply where the scenario judges them (experiment 1)
+    fig10 = any(str(c.get("metric", "")).startswith("pilot_") and "error" in str(c["metric"])
+                for c in getattr(result, "criteria", []) or [])
+    top = max([0.3, *(abs(x) for k in ("roll_cmd", "pitch_cmd", "roll_fc", "pitch_fc")
+                      for x in tr.get(k, []) if math.isfinite(x))])
+    lim = min(1.2 * top, math.pi)
     fig, axes = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
     for ax, axis, paper in zip(axes, ("roll", "pitch"), (0.0555, 0.0440), strict=True):
         ax.plot(t, tr[f"{axis}_cmd"], color="tab:red", lw=1.4, label=f"desired {axis}")
@@ -44,15 +50,15 @@ def plot_attitude(result: Any, path: Path) -> Path | None:
                 label=f"{axis} (flight controller)")
         err = f.get(f"pilot_{axis}_max_error_rad")
         ax.set_ylabel(f"{axis} [rad]")
-        ax.set_ylim(-0.36, 0.36)
+        ax.set_ylim(-lim, lim)
         ax.grid(alpha=0.3)
         ax.legend(loc="upper right", fontsize=8)
         if isinstance(err, int | float):
-            ax.set_title(f"{axis}: max tracking error {err:.4f} rad (paper {paper} rad)",
-                         fontsize=10)
+            ref = f" (paper {paper} rad)" if fig10 else ""
+            ax.set_title(f"{axis}: max tracking error {err:.4f} rad{ref}", fontsize=10)
     axes[-1].set_xlabel("time in Stabilize [s]")
-    fig.suptitle(f"{result.scenario}: hand-flying in Stabilize (cf. paper Fig. 10 a/b)",
-                 fontsize=11)
+    what = "(cf. paper Fig. 10 a/b)" if fig10 else "(scripted aggressive pilot)"
+    fig.suptitle(f"{result.scenario}: hand-flying in Stabilize {what}", fontsize=11)
     return _save(fig, path)
 
 
@@ -153,7 +159,8 @@ def plot_energy(result: Any, path: Path) -> Path | None:
     f = result.figures
     paper = (getattr(result, "paper", None) or {}).get("table1") or []
     ours = [("ours: rolling", f.get("rolling_w_per_kg"), f.get("rolling_j_per_m_kg")),
-            ("ours: flying (steady, no drag)", f.get("flight_w_per_kg"),
+            ("ours: flying (manual)" if f.get("manual_flight_w_per_kg") is not None
+             else "ours: flying", f.get("flight_w_per_kg"),
              f.get("flight_j_per_m_kg"))]
     ours = [o for o in ours if isinstance(o[1], int | float)]
     if not ours:

@@ -15,6 +15,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
+from rqd.bench.plant import hover_power
 from rqd.cli import main
 from rqd.cli_sim import scenario_config
 from rqd.config import Config, ConfigError
@@ -96,6 +97,14 @@ def test_experiment_passes_fast(runs: dict[str, SimResult], name: str) -> None:
         assert f["flight_w_per_kg"] > 10 * f["rolling_w_per_kg"]
         assert f["time_ratio_excess"] == pytest.approx(
             f["flight_power_w"] / f["rolling_power_w"] - 1)
+        # G3: the scripted pilot flew 1.8 min hard in Stabilize, climbing and diving, at
+        # large lean angles, over a few hundred metres -- and that costs well over hover
+        assert f["pilot_phase"] == "done" and f["pilot_seconds"] >= 107.5
+        assert 0.7 < f["pilot_max_command_rad"] <= 0.8 + 1e-9
+        assert f["flight_distance_m"] > 200 and f["max_altitude_m"] > 2.0
+        hover = hover_power(scenario_config(None, {})[0].vehicle)
+        assert f["manual_flight_power_w"] > 1.25 * hover
+        assert f["flight_w_per_kg"] > 350
     if name == "exp7":
         assert f["overflight_clearance_m"] >= 0.3 and f["transitions"] == 3
 
@@ -165,8 +174,11 @@ def test_exp6_duration_is_a_variable() -> None:
     short = load_scenario("exp6")
     long = load_scenario("exp6", {"duration": 2880.0})
     roll = next(s for s in long.steps if s.verb == "roll")
-    assert roll.wait.seconds == 2880.0 and long.time_limit == 2880.0 + 180
-    assert short.vars["duration"] == 60.0
+    assert roll.wait.seconds == 2880.0 and long.time_limit == 2880.0 + 108.0 + 180
+    assert short.vars["duration"] == 60.0 and short.vars["flight_seconds"] == 108.0
+    g1 = load_scenario("exp6", {"duration": 2880.0, "flight_seconds": 15.0})
+    pilot = next(s for s in g1.steps if s.verb == "pilot")
+    assert pilot.pilot is not None and pilot.pilot.duration == 15.0
 
 
 def test_scenario_expressions_name_the_problem(tmp_path: Path) -> None:
@@ -336,3 +348,63 @@ def test_exp1_pilot_is_the_fcs_ground_station() -> None:
     cfg, _ = scenario_config(None, sc.config_overrides)
     assert cfg.fakes.fc_params["SYSID_MYGCS"] == 255
     assert cfg.links.fc.system_id != 255  # rqd keeps its own id
+
+
+COURSE = PilotSpec(duration=20.0, limit=0.8, ramp=1.0, course=((6.0, 0.0), (0.0, 0.0)),
+                   heights=(1.0, 2.0), speed=4.0, reach=0.5, stick_rate=4.0)
+
+
+def test_course_spec_needs_one_height_per_marker() -> None:
+    with pytest.raises(ValueError, match="heights: 1 values for 2 course markers"):
+        PilotSpec(course=((1.0, 0.0), (0.0, 0.0)), heights=(1.0,))
+    with pytest.raises(ValueError, match="limit"):
+        PilotSpec(limit=1.5)
+
+
+def _flying(spec: PilotSpec, angle_max: float) -> Pilot:
+    p = Pilot(spec, angle_max)
+    att = (0.0, 0.0, 0.0)
+    p.step(0.0, PilotObs(4, att, (0.0, 0.0, -1.5)))
+    p.step(0.6, PilotObs(4, att, (0.0, 0.0, -1.5)))
+    p.step(0.7, PilotObs(0, att, (0.0, 0.0, -1.5)))
+    assert p.phase == "fly"
+    return p
+
+
+def test_course_pilot_dashes_brakes_and_climbs() -> None:
+    p = _flying(COURSE, math.radians(46))
+    # at rest at home, the first marker 6 m north: full lean forward (nose down), after
+    # the stick has had time to travel (4 rad/s)
+    obs = PilotObs(0, (0.0, 0.0, 0.0), (0.0, 0.0, -1.5), (0.0, 0.0, 0.0))
+    for k in range(60):
+        roll, pitch, thr = p.command(2.0 + k * 0.02, obs)
+    assert pitch == pytest.approx(-0.8) and abs(roll) < 1e-9
+    assert thr < 0.5  # the first marker is at 1.0 m: dive
+    # rushing north at 6 m/s, 0.7 m short of the marker: brake hard (nose up)
+    near = PilotObs(0, (0.0, 0.0, 0.0), (5.3, 0.0, -1.0), (6.0, 0.0, 0.0))
+    for k in range(60):
+        roll, pitch, thr = p.command(4.0 + k * 0.02, near)
+    assert pitch == pytest.approx(0.8)
+    # at the marker: on to the next one (home, 2.0 m up): throttle punch
+    there = PilotObs(0, (0.0, 0.0, 0.0), (5.8, 0.0, -1.0), (0.0, 0.0, 0.0))
+    p.command(6.0, there)
+    assert p.legs == 1
+    assert p.command(6.02, there)[2] > 0.5
+    # the stick never moves faster than the thumb
+    q = _flying(COURSE, math.radians(46))
+    a = q.command(2.0, obs)[1]
+    b = q.command(2.02, obs)[1]
+    assert abs(b - a) <= 4.0 * 0.02 + 1e-9
+
+
+@given(st.floats(0.1, 19.9), st.floats(-30, 30), st.floats(-30, 30), st.floats(-8, 8),
+       st.floats(-3.1, 3.1))
+def test_course_commands_stay_within_limit_and_angle_max(t: float, n: float, e: float,
+                                                         v: float, yaw: float) -> None:
+    for am in (math.radians(30), math.radians(46)):
+        p = _flying(COURSE, am)
+        roll, pitch, thr = p.command(t, PilotObs(0, (0.0, 0.0, yaw), (n, e, -1.5), (v, -v, v)))
+        lim = min(0.8, am)
+        assert abs(roll) <= lim + 1e-9 and abs(pitch) <= lim + 1e-9 and 0.0 <= thr <= 1.0
+        x, y, z, _ = p._manual(roll, pitch, thr)
+        assert -1000 <= x <= 1000 and -1000 <= y <= 1000 and 0 <= z <= 1000

@@ -175,7 +175,8 @@ def test_power_model_parts(vehicle: Vehicle) -> None:
     area = math.pi * (pw.prop_diameter / 2) ** 2
     ideal = 3.0**1.5 / math.sqrt(2 * pw.air_density * area)
     assert pm.rotor_power(3.0, 2000.0) == pytest.approx(pw.rotor_idle_w
-                                                         + ideal / pw.rotor_efficiency)
+                                                         + ideal / pw.rotor_efficiency
+                                                         + pm.rotor_copper_w(2000.0))
     # servo: mechanical / efficiency + copper loss
     tau, w = 0.2, 10.0
     i = tau / vehicle.wheel.torque_constant

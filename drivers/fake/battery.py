@@ -8,8 +8,13 @@ Power (config ``vehicle.power``), all in W:
   avionics + flight controller + servo-driver idle
   + servo: mechanical output / servo_efficiency + copper loss I^2 R (I = tau_s / k_t)
   + rotors: per rotor, induced power from momentum theory |F|^1.5 / sqrt(2 rho A) over the
-    overall rotor efficiency, plus an idle draw while the rotor spins.
-The overall rotor efficiency lumps the propeller figure of merit, motor and ESC efficiency.
+    rotor efficiency, plus the copper loss I^2 R of motor, ESC and leads, plus an idle draw
+    while the rotor spins. The motor current is the shaft torque over the torque constant,
+    I = k_m w^2 / k_t (Eq. 1's drag torque; k_t = 60 / (2 pi K_v)), so the copper loss grows
+    with torque squared, i.e. with thrust squared: small at hover, a large share near full
+    thrust, which is why hard manual flying costs more than its mean thrust suggests.
+The rotor efficiency lumps the propeller figure of merit with the motor's iron and the ESC's
+switching losses (everything but copper).
 """
 
 from __future__ import annotations
@@ -34,12 +39,20 @@ class PowerModel:
     """1 / (sqrt(2 rho A) * rotor_efficiency) [W / N^1.5]."""
     rotor_idle_w: float
     rotor_idle_speed: float
+    copper_factor: float = 0.0
+    """Per-rotor copper loss per speed^4, R (k_m / k_t)^2 [W / (rad/s)^4]."""
+    rotor_torque_constant: float = math.inf
+    """Rotor motor k_t = 60 / (2 pi K_v) [N m/A]."""
+    rotor_drag_coefficient: float = 0.0
+    """k_m of Eq. 1 [N m/(rad/s)^2]."""
 
     @staticmethod
     def from_vehicle(vehicle: Vehicle) -> PowerModel:
         """Build the model from the vehicle config."""
         p: Power = vehicle.power
         area = math.pi * (p.prop_diameter / 2.0) ** 2
+        k_t = 60.0 / (2.0 * math.pi * p.motor_kv)
+        k_m = vehicle.rotor.k_m
         return PowerModel(
             base_w=p.avionics_w + p.flight_controller_w + p.servo_idle_w,
             servo_efficiency=p.servo_efficiency,
@@ -47,7 +60,10 @@ class PowerModel:
             torque_constant=vehicle.wheel.torque_constant,
             induced_factor=1.0 / (math.sqrt(2.0 * p.air_density * area) * p.rotor_efficiency),
             rotor_idle_w=p.rotor_idle_w,
-            rotor_idle_speed=p.rotor_idle_speed)
+            rotor_idle_speed=p.rotor_idle_speed,
+            copper_factor=p.rotor_resistance * (k_m / k_t) ** 2,
+            rotor_torque_constant=k_t,
+            rotor_drag_coefficient=k_m)
 
     def servo_power(self, servo_torque: float, servo_speed: float) -> float:
         """Servo electrical draw beyond idle [W] for torque [N m] at speed [rad/s]."""
@@ -55,12 +71,23 @@ class PowerModel:
         cur = servo_torque / self.torque_constant
         return max(mech, 0.0) / self.servo_efficiency + cur * cur * self.winding_resistance
 
+    def rotor_current(self, speed: float) -> float:
+        """One rotor's motor (phase) current [A] at signed speed [rad/s]: k_m w^2 / k_t."""
+        return self.rotor_drag_coefficient * speed * speed / self.rotor_torque_constant
+
+    def rotor_copper_w(self, speed: float) -> float:
+        """One rotor's copper loss [W] at signed speed [rad/s]: R (k_m w^2 / k_t)^2."""
+        w2 = speed * speed
+        return self.copper_factor * w2 * w2
+
     def rotor_power(self, thrust: float, speed: float) -> float:
         """One rotor's electrical draw [W] at signed thrust [N] and signed speed [rad/s]."""
         if abs(speed) < self.rotor_idle_speed:
             return 0.0
         f = abs(thrust)
-        return self.rotor_idle_w + f * math.sqrt(f) * self.induced_factor
+        w2 = speed * speed
+        return self.rotor_idle_w + f * math.sqrt(f) * self.induced_factor \
+            + self.copper_factor * w2 * w2
 
     def total(self, thrusts: tuple[float, ...], speeds: tuple[float, ...],
               servo_torque: float, servo_speed: float) -> float:

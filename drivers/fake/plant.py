@@ -544,11 +544,8 @@ class Plant:
             p = pm.base_w
             if ts != 0.0:
                 p += pm.servo_power(ts, wsv)
-            ids, idw, fac = pm.rotor_idle_speed, pm.rotor_idle_w, pm.induced_factor
             for f, ww in ((f0, w0), (f1, w1), (f2, w2), (f3, w3)):
-                if abs(ww) >= ids:
-                    af = abs(f)
-                    p += idw + af * math.sqrt(af) * fac
+                p += pm.rotor_power(f, ww)  # the one power model (drivers/fake/battery.py)
             self.battery.draw(p, self._e_n * h)
             self._e_n = 0
         self._n += 1

@@ -162,8 +162,18 @@ class Power(Model):
     servo_efficiency: float = Field(0.8, gt=0, le=1,
                                     description="Servo electronics efficiency, copper aside [-]")
     rotor_efficiency: float = Field(0.45, gt=0, le=1,
-                                    description="Overall rotor efficiency: induced power "
-                                                "(momentum theory) / electrical [-]")
+                                    description="Rotor efficiency at light load: induced "
+                                                "power (momentum theory) / electrical power "
+                                                "less the copper loss, i.e. figure of merit "
+                                                "x motor iron/ESC switching efficiency [-]")
+    motor_kv: float = Field(2550.0, gt=0, le=100000,
+                            description="Rotor motor speed constant K_v [rpm/V]; its torque "
+                                        "constant is k_t = 60 / (2 pi K_v) [N m/A]")
+    rotor_resistance: float = Field(0.0, ge=0, le=1.0,
+                                    description="Per rotor: motor winding (phase to phase) + "
+                                                "ESC conduction + leads; copper loss "
+                                                "I^2 R with I = k_m w^2 / k_t [ohm] "
+                                                "(0: no load-dependent loss)")
     rotor_idle_w: float = Field(1.0, ge=0, le=100,
                                 description="Per-rotor electrical draw spinning at idle [W]")
     prop_diameter: float = Field(0.127, gt=0, le=1, description="Propeller diameter [m]")
