@@ -246,7 +246,12 @@ def test_stabilize_manual_control_tracks_roll_pitch() -> None:
             assert not plant.on_ground()
             t0 = time.monotonic()
             last: tuple[float, float] = (0.0, 0.0)
+            # a host stall (the runner skips ahead) is not the FC's tracking: samples within
+            # 0.3 s of one are left out, as the benchmarks count stalls apart
+            stalls, skip_until = runner.stalls, 0.0
             while (t := time.monotonic() - t0) < 3.5:
+                if runner.stalls != stalls:
+                    stalls, skip_until = runner.stalls, t + 0.3
                 rc = 0.25 * math.sin(2 * math.pi * 0.5 * t)
                 pc = 0.2 * math.sin(2 * math.pi * 0.4 * t + 1.0)
                 gcs.mav.manual_control_send(1, int(-pc / amax * 1000), int(rc / amax * 1000),
@@ -254,7 +259,7 @@ def test_stabilize_manual_control_tracks_roll_pitch() -> None:
                 end = time.monotonic() + 0.02
                 while time.monotonic() < end:
                     a = gcs.recv_match(type="ATTITUDE", blocking=True, timeout=0.02)
-                    if a is not None and t > 0.7:
+                    if a is not None and t > 0.7 and t > skip_until:
                         errs.append((a.roll - last[0], a.pitch - last[1]))
                 last = (rc, pc)
             assert runner.error is None
