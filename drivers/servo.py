@@ -256,6 +256,18 @@ class OdriveBackend:
         return ServoSample(voltage=m.voltage)
 
 
+def fault_names(protocol: str, errors: int) -> tuple[str, ...]:
+    """The servo's error bits as names the core can act on, whatever the protocol: RMD-X
+    status-1 bits by their flag names (``stall``, ``over_temperature``, ...); an ODrive axis
+    error as ``axis_error_0x...``. Empty when there is none."""
+    if errors <= 0:
+        return ()
+    if protocol == "rmdx":
+        return tuple(str(b.name).lower() for b in rmdx.ErrorBits
+                     if b and b.name and errors & int(b))
+    return (f"axis_error_0x{errors:x}",)
+
+
 def make_backend(link: ServoLink, wheel: Wheel) -> RmdxBackend | OdriveBackend:
     """The backend ``link.protocol`` names."""
     if link.protocol == "rmdx":

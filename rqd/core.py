@@ -198,6 +198,8 @@ class Inputs:
     battery: Battery | None = None
     collision: bool = False
     """A contact or collision was detected since the last step."""
+    servo_faults: tuple[str, ...] = ()
+    """The servo's reported faults by name (empty: none)."""
     requests: tuple[Envelope, ...] = ()
     transition: TransitionStatus = TransitionStatus()
     roll: RollStatus = RollStatus()
@@ -491,7 +493,7 @@ class _Step:
             controller_aborted=ctrl_abort, wheel_speed=self.wheel_speed(),
             wheel_demand=i.roll.wheel_demand if tracking else 0.0,
             yaw_rate=0.0 if i.attitude is None else i.attitude.yaw_rate,
-            tracking=tracking, collision=i.collision,
+            tracking=tracking, collision=i.collision, servo_faults=i.servo_faults,
             mpc_failures=i.roll.mpc_failures if tracking else 0)
 
     def effective(self, mode: Mode, held: Posture | None = None) -> Mode:

@@ -20,7 +20,7 @@ from rqd.core import FlightAction
 from rqd.drivers.base import LinkState
 from rqd.drivers.fc import FcDriver
 from rqd.drivers.rotors import RotorDriver
-from rqd.drivers.servo import ServoDriver
+from rqd.drivers.servo import ServoDriver, fault_names
 from rqd.vehicle_io import (
     Actuation,
     AttitudeSample,
@@ -103,12 +103,13 @@ class DriverIO:
                                 b.remaining)
         st = self.servo.telemetry
         wheel = None
+        errs = int(st.errors.value) if st.errors is not None else 0
         if st.wheel_speed is not None:
             wheel = WheelSample(
                 st.wheel_speed.stamp, st.wheel_speed.value,
                 st.wheel_torque.value if st.wheel_torque is not None else math.nan,
                 st.temperature.value if st.temperature is not None else math.nan,
-                int(st.errors.value) if st.errors is not None else 0)
+                errs, fault_names(self.cfg.links.servo.protocol, errs))
         hb = tel.heartbeat
         landed = tel.landed.value.value if tel.landed is not None else "unknown"
         esc = tel.esc.value.rpm if tel.esc is not None else None

@@ -129,6 +129,8 @@ class Inputs:
     """Rolling along a path (the stall check's 'driving')."""
     collision: bool = False
     mpc_failures: int = 0
+    servo_faults: tuple[str, ...] = ()
+    """The servo's fault bits by name (over_temperature, stall, ...)."""
 
 
 Condition = Callable[[Inputs, Thresholds], "str | None"]
@@ -161,6 +163,12 @@ def _servo_lost(i: Inputs, th: Thresholds) -> str | None:
     if i.servo_ok:
         return None
     return f"servo link lost (age {secs(i.servo_age_s)} s > {secs(i.servo_limit_s)} s)"
+
+
+def _servo_fault(i: Inputs, th: Thresholds) -> str | None:
+    if not i.servo_faults:
+        return None
+    return f"servo reports {', '.join(i.servo_faults)}"
 
 
 def _pose_stale(i: Inputs, th: Thresholds) -> str | None:
@@ -283,6 +291,13 @@ SPECS: tuple[Spec, ...] = (
          Clear.WHEN_CLEARED,
          "Rolling: rotors stop and the vehicle holds (the servo's comm-loss protection stops the "
          "wheel). Clears when the link is back; then stop or roll leave the hold."),
+    Spec("servo_fault", _servo_fault,
+         {**_GROUND_WARN, M.TRANSITIONING: A.HOLD, M.ROLLING: A.HOLD},
+         Clear.WHEN_CLEARED,
+         "The servo cut or limits its output (over-temperature, stall, voltage, current): the "
+         "wheel holds and the rotors stop. Clears when the servo's fault bits clear (let it "
+         "cool or free the wheel; RMD-X clears latched faults on motor-off); then stop or "
+         "roll leave the hold."),
     Spec("pose_stale", _pose_stale,
          {M.LANDED: A.WARN, M.TAKING_OFF: A.LAND, M.FLYING: A.LAND, M.LANDING: A.WARN,
           M.TRANSITIONING: A.WARN, M.ROLLING: A.HOLD},

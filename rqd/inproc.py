@@ -21,7 +21,7 @@ from rqd.core import FlightAction, FlightSetpoint
 from rqd.drivers.fake.fc import FakeFC
 from rqd.drivers.fc import euler_frd_ned_to_flu_enu, ned_to_enu, quaternion_from_euler, yaw_enu_to_ned
 from rqd.drivers.rotors import rotor_command
-from rqd.drivers.servo import make_backend
+from rqd.drivers.servo import fault_names, make_backend
 from rqd.vehicle_io import (
     Actuation,
     AttitudeSample,
@@ -265,7 +265,8 @@ class InProcessServo:
             return None
         tau = self.link.direction * gear.wheel_torque(
             self.wheel, gear.torque_for_current(self.wheel, self.current))
-        return WheelSample(self.last_rx, self.omega, tau, self.temperature, self.errors)
+        return WheelSample(self.last_rx, self.omega, tau, self.temperature, self.errors,
+                           fault_names(self.link.protocol, self.errors))
 
     def health(self, now: float) -> LinkHealth:
         """Link state from the age of the last reply."""

@@ -138,6 +138,7 @@ class Tick:
                              snap.battery.remaining if math.isfinite(snap.battery.remaining)
                              else None) if snap.battery is not None else None),
             collision=snap.collision,
+            servo_faults=snap.wheel.faults if snap.wheel is not None else (),
             requests=tuple(requests),
             transition=prev.transition if prev is not None else TransitionStatus(),
             roll=prev.roll if prev is not None else RollStatus(),

@@ -66,6 +66,9 @@ class WheelSample(Stamped):
     """[degC]"""
     errors: int = 0
     """Servo error bits (protocol's own, see the servo driver)."""
+    faults: tuple[str, ...] = ()
+    """The servo's error bits by name (:func:`rqd.drivers.servo.fault_names`): the motor
+    reports a fault and cuts or limits its output."""
 
 
 @dataclass(frozen=True, slots=True)

@@ -21,7 +21,7 @@ from rqd.failsafe import SPECS, Action, Clear, Spec, Thresholds
 from rqd.modes import Mode
 
 TH = Thresholds.from_config(CFG)
-COVERED = {"fc_link_lost", "servo_link_lost", "pose_stale", "setpoint_stale", "battery_low",
+COVERED = {"fc_link_lost", "servo_link_lost", "servo_fault", "pose_stale", "setpoint_stale", "battery_low",
            "battery_critical", "tip_over", "stall", "transition_timeout",
            "transition_overshoot", "transition_aborted", "collision", "controller_failure"}
 
@@ -100,6 +100,31 @@ def test_servo_link_lost_while_rolling_stops_rotors_and_holds() -> None:
     d.step()
     r, out = d.req("roll", {"path": {"kind": "circle", "radius": 0.25, "speed": 0.18}})
     assert r.reply.ok and out.substate == "tracking"
+
+
+def test_servo_fault_while_rolling_holds_and_clears_with_the_bits() -> None:
+    d = to_rolling(Drive())
+    d.req("roll", {"path": {"kind": "circle", "radius": 0.25, "speed": 0.18}})
+    d.set(servo_faults=("over_temperature",))
+    out = d.step()
+    assert out.mode == "failsafe" and out.action is Action.HOLD
+    assert WheelStop() in out.commands and RotorsStop() in out.commands
+    ev = fs_events(d, "servo_fault")
+    assert ev and "over_temperature" in str(ev[-1]["message"])
+    r, _ = d.req("roll", {"path": {"kind": "circle", "radius": 0.25, "speed": 0.18}})
+    assert r.reply.error is not None and "servo_fault" in r.reply.error.message
+    d.set(servo_faults=())
+    d.step()
+    assert fs_events(d, "servo_fault", "cleared")
+    r, out = d.req("stop")
+    assert r.reply.ok
+
+
+def test_servo_fault_on_the_ground_warns_only() -> None:
+    d = to_landed(Drive())
+    d.set(servo_faults=("stall",))
+    out = d.step()
+    assert out.mode == "landed" and out.action is Action.WARN
 
 
 def test_servo_link_lost_during_transition_aborts() -> None:

@@ -101,13 +101,6 @@ def test_garbage_frames_are_dropped_not_fatal(sim_config: Config) -> None:
 
 @pytest.mark.parametrize("bit", [rmdx.ErrorBits.OVER_TEMPERATURE, rmdx.ErrorBits.STALL],
                          ids=["over_temperature", "stall"])
-@pytest.mark.xfail(strict=True, reason=(
-    "rqd does not react to the servo's error bits: WheelSample.errors reaches the snapshot "
-    "but rqd/core.py never reads it and rqd/failsafe.py has no servo_fault spec. Needed: "
-    "Inputs.servo_errors in rqd/failsafe.py with a 'servo_fault' Spec (condition: "
-    "errors & (STALL|OVER_TEMPERATURE|LOW_VOLTAGE|OVER_VOLTAGE) != 0; TRANSITIONING HOLD, "
-    "ROLLING HOLD, ground WARN; Clear.WHEN_CLEARED; message naming the bits), fed from "
-    "snap.wheel.errors in rqd/core.py/rqd/tick.py."))
 def test_servo_error_bits_raise_a_servo_failsafe(sim_config: Config,
                                                  bit: rmdx.ErrorBits) -> None:
     sim = _rolling_circle(sim_config)
