@@ -200,6 +200,8 @@ class Inputs:
     """A contact or collision was detected since the last step."""
     servo_faults: tuple[str, ...] = ()
     """The servo's reported faults by name (empty: none)."""
+    fc_mode: str = ""
+    """The flight controller's own flight mode (ArduCopter name, e.g. GUIDED, LAND)."""
     requests: tuple[Envelope, ...] = ()
     transition: TransitionStatus = TransitionStatus()
     roll: RollStatus = RollStatus()
@@ -396,6 +398,8 @@ _LEVEL: Mapping[Action, Literal["info", "warning", "error", "critical"]] = {
     Action.NONE: "info", Action.WARN: "warning", Action.HOLD: "error",
     Action.LIE_DOWN: "error", Action.LAND: "error", Action.DISARM: "critical"}
 _AIR_MODES = (Mode.TAKING_OFF, Mode.FLYING, Mode.LANDING)
+FC_LANDING_MODES = frozenset({"LAND", "RTL", "SMART_RTL"})
+"""ArduCopter modes in which the flight controller brings the vehicle down by itself."""
 
 
 def _trigger_of(req: Request) -> Trigger | None:
@@ -642,6 +646,12 @@ class _Step:
         if i.fc.ok and i.armed and self.s.mode is Mode.DISARMED and self.s.disarm_until is None:
             self.take(Trigger.FC_ARMED, "the flight controller reports armed")
         s = self.s
+        if s.mode in (Mode.FLYING, Mode.TAKING_OFF) and i.fc.ok and i.fc_mode in FC_LANDING_MODES:
+            self.event("warning", "fc_failsafe",
+                       f"the flight controller switched itself to {i.fc_mode} (its own failsafe "
+                       "or a pilot): rqd follows it and lands", fc_mode=i.fc_mode)
+            self.take(Trigger.FC_LANDING, f"the flight controller is in {i.fc_mode}")
+            s = self.s
         pose = i.pose
         if s.mode is Mode.TAKING_OFF and s.altitude is not None and pose is not None \
                 and i.landed in (LandedState.IN_AIR, LandedState.UNKNOWN) \

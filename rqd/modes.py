@@ -90,6 +90,8 @@ class Trigger(StrEnum):
     # reality
     FC_ARMED = "fc_armed"
     FC_DISARMED = "fc_disarmed"
+    FC_LANDING = "fc_landing"
+    """The flight controller switched itself to LAND or RTL (its own failsafe, a pilot)."""
     REACHED_ALTITUDE = "reached_altitude"
     TOUCHDOWN = "touchdown"
     PHASE_DONE = "phase_done"
@@ -324,6 +326,7 @@ TABLE: tuple[Row, ...] = (
     _noop(M.TAKING_OFF, T.TO_FLYING, "already taking off"),
     Row(M.TAKING_OFF, T.REACHED_ALTITUDE, M.FLYING),
     Row(M.TAKING_OFF, T.LAND, M.LANDING),
+    Row(M.TAKING_OFF, T.FC_LANDING, M.LANDING, note="the FC lands by itself: follow it"),
     Row(M.TAKING_OFF, T.STOP, M.FLYING, note="hold here"),
     Row(M.TAKING_OFF, T.GOTO, M.FLYING),
     Row(M.TAKING_OFF, T.DISARM, M.DISARMED, guards=(C.FORCED,)),
@@ -335,6 +338,7 @@ TABLE: tuple[Row, ...] = (
     Row(M.FLYING, T.VELOCITY, M.FLYING),
     Row(M.FLYING, T.STOP, M.FLYING, note="hold here"),
     Row(M.FLYING, T.LAND, M.LANDING),
+    Row(M.FLYING, T.FC_LANDING, M.LANDING, note="the FC lands by itself: follow it"),
     Row(M.FLYING, T.DISARM, M.DISARMED, guards=(C.FORCED,)),
     # -- landing ------------------------------------------------------------------------------
     _noop(M.LANDING, T.ARM, "already armed"),

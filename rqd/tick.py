@@ -139,6 +139,7 @@ class Tick:
                              else None) if snap.battery is not None else None),
             collision=snap.collision,
             servo_faults=snap.wheel.faults if snap.wheel is not None else (),
+            fc_mode=snap.fc_mode,
             requests=tuple(requests),
             transition=prev.transition if prev is not None else TransitionStatus(),
             roll=prev.roll if prev is not None else RollStatus(),

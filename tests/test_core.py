@@ -85,7 +85,8 @@ class Drive:
             tilt=Tilt(t, v["theta"], v["theta_rate"]) if v["tilt"] else None,
             wheel=WheelSpeed(t, v["omega"]),
             battery=Battery(t, v["voltage"], v["remaining"]) if v["battery"] else None,
-            collision=v["collision"], servo_faults=v.get("servo_faults", ()), requests=envs,
+            collision=v["collision"], servo_faults=v.get("servo_faults", ()),
+            fc_mode=v.get("fc_mode", ""), requests=envs,
             transition=v["transition"], roll=v["roll"])
 
     def envelope(self, verb: str, payload: Any = None) -> Envelope:

@@ -4,7 +4,6 @@ the real UDP link are in tests/test_faults_daemon.py."""
 
 from __future__ import annotations
 
-import pytest
 from fault_harness import FaultSim, with_config
 
 from rqd.config import Config
@@ -123,13 +122,6 @@ def test_fc_gcs_failsafe_fires_when_only_rqd_heartbeats_stop(sim_config: Config)
     assert ("mode", "fc_disarmed") in kinds
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "rqd ignores the flight controller's own flight mode: when the FC's GCS or battery "
-    "failsafe switches it to LAND/RTL, rqd stays 'flying' (and keeps its GUIDED setpoint) "
-    "until the FC disarms, and publishes nothing about it. Needed in rqd/core.py (and "
-    "rqd/modes.py): a reality trigger 'fc_mode' (snap.fc_mode in LAND/RTL while flying -> "
-    "landing, event kind 'fc_failsafe' with the mode), and the FC's STATUSTEXT forwarded as "
-    "events (Snapshot has no field for it: rqd/vehicle_io.py, rqd/driver_io.py)."))
 def test_fc_gcs_failsafe_is_reported_by_rqd(sim_config: Config) -> None:
     cfg = with_config(sim_config, fakes__fc_params={"FS_GCS_ENABLE": 4, "FS_GCS_TIMEOUT": 2.0})
     sim = FaultSim(cfg)

@@ -191,6 +191,8 @@ def _situation(row: Row) -> tuple[Drive, Any]:
             d.set(armed=True)
         case Trigger.FC_DISARMED:
             d.set(armed=False)
+        case Trigger.FC_LANDING:
+            d.set(fc_mode="LAND")
         case Trigger.REACHED_ALTITUDE:
             d.set(z=1.0)
         case Trigger.TOUCHDOWN:
