@@ -171,7 +171,8 @@ class RollStatus:
     mpc_failures: int = 0
     """Consecutive failed solves."""
     wheel_demand: float = 0.0
-    """|wheel torque demand| as a fraction of the servo's limit [-]."""
+    """How hard the wheel is pushed: |torque| of the servo's limit or |accel| of the MPC's
+    bound, the larger [-]."""
 
 
 @dataclass(frozen=True)

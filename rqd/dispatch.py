@@ -165,7 +165,10 @@ class Dispatcher:
                                     now)
         rt = allocation.yaw_thrusts(self.vehicle, tau)
         lim = wheel.servo_torque_limit(self.vehicle.wheel)
-        demand = abs(wc.servo_torque) / lim if lim > 0 else 0.0
+        # how hard it pushes: of the servo's limit, or of the MPC's own acceleration bound
+        # (which binds first: against a wall the MPC asks for all it may and nothing moves)
+        demand = max(abs(wc.servo_torque) / lim if lim > 0 else 0.0,
+                     abs(cmd.accel) / mcfg.accel_max)
         rstat = RollStatus(started_at=c.started_at, path_done=bool(hz.finished),
                            mpc_failures=self._mpc_failures, wheel_demand=demand)
         xr = hz.x[0]

@@ -82,14 +82,6 @@ def test_rolling_into_a_wall_stays_upright_and_armed_safe(sim_config: Config) ->
     assert all(abs(st["wheel"]["torque_cmd"]) <= 1.6 for st in sim.states)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "Rolling into a wall never fires 'stall': the stall condition needs wheel demand >= "
-    "failsafe.stall_demand (0.7) of the servo's torque limit (1.52 N m at the wheel), but the "
-    "rolling MPC's accel_max (1.0 m/s^2) caps the demand at ~0.32 N m (21 %), so the vehicle "
-    "pushes against the wall in rolling/tracking forever. Needed: the demand in "
-    "rqd/dispatch.py taken as a fraction of the controller's own saturation (accel_max x "
-    "effective mass x R_w), or a progress-based stall check in rqd/failsafe.py (reference "
-    "moving on while the wheel speed < stall_speed for stall_time)."))
 def test_stall_against_a_wall_holds(sim_config: Config) -> None:
     sim, t0 = _roll_into_wall(sim_config)
     assert "triggered" in sim.failsafe_events("stall", t0)

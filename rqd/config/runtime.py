@@ -35,8 +35,9 @@ class Failsafe(Model):
     hold_then_land: float = Field(5.0, gt=0, le=600,
                                   description="Flying hold before landing on link loss [s]")
     stall_demand: float = Field(0.7, gt=0, le=1,
-                                description="Wheel torque demand, as a fraction of the servo's "
-                                            "limit, that counts as pushing hard (stall check) [-]")
+                                description="Wheel demand that counts as pushing hard (stall "
+                                            "check), as a fraction of the servo's torque limit "
+                                            "or of the MPC's acceleration bound [-]")
     stall_yaw_rate: float = Field(0.1, gt=0, le=10,
                                   description="Yaw rate above which the vehicle counts as moving "
                                               "(stall check) [rad/s]")
