@@ -492,6 +492,7 @@ class _Step:
             remaining=None if i.battery is None else i.battery.remaining,
             theta=None if i.tilt is None else i.tilt.theta,
             transitioning=s.mode is Mode.TRANSITIONING,
+            lying=self.effective(s.mode) in (Mode.LANDED, Mode.DISARMED),
             to_roll=tr is not None and tr.to == "rolling" and s.mode is Mode.TRANSITIONING,
             aborting=tr is not None and tr.aborting,
             phase_elapsed_s=phase_elapsed, phase_timeout_s=phase_timeout,

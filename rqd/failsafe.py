@@ -114,6 +114,8 @@ class Inputs:
     theta: float | None = None
     transitioning: bool = False
     """A transition is under way (either direction)."""
+    lying: bool = False
+    """The mode expects the vehicle lying flat (landed, disarmed, or held flat)."""
     to_roll: bool = False
     """The transition under way heads toward upright."""
     aborting: bool = False
@@ -198,10 +200,10 @@ def _tip_over(i: Inputs, th: Thresholds) -> str | None:
     if i.theta is None:
         return None
     off = i.theta - math.pi / 2
-    # upright (not transitioning): any departure from upright; in a transition: only past
-    # upright, onto the far side
+    # past upright onto the far side (on its back): a tip-over in every mode; upright (not
+    # transitioning, not lying flat): any departure from upright
     far = off > th.tip_over_angle
-    fell = not i.transitioning and abs(off) > th.tip_over_angle
+    fell = not i.transitioning and not i.lying and abs(off) > th.tip_over_angle
     if far or fell:
         return (f"tipped over (theta {i.theta:.2f} rad, {abs(off):.2f} rad from upright > "
                 f"{th.tip_over_angle:.2f} rad)")
@@ -324,7 +326,8 @@ SPECS: tuple[Spec, ...] = (
          "side first. Arming is refused until the battery is replaced; clears on disarm.",
          delay=lambda th: th.battery_delay),
     Spec("tip_over", _tip_over,
-         {M.TRANSITIONING: A.DISARM, M.ROLLING: A.DISARM},
+         {M.DISARMED: A.WARN, M.LANDED: A.DISARM, M.TRANSITIONING: A.DISARM,
+          M.ROLLING: A.DISARM},
          Clear.ON_DISARM,
          "Disarms at once. Set the vehicle flat or upright, then arm; clears on disarm."),
     Spec("stall", _stall,

@@ -44,13 +44,6 @@ def test_push_past_upright_during_transition_aborts_back_flat(sim_config: Config
     assert sim.plant.theta() < 0.2  # flat, face down (not upside down)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "A harder push (6 rad/s) flips the vehicle onto its back during the stand-up; the abort "
-    "fails (core -> failsafe.hold) and rqd then holds in FAILSAFE, still armed, with no "
-    "tip_over failsafe: tip_over (rqd/failsafe.py SPECS) is watched only in TRANSITIONING "
-    "and ROLLING, and the failed abort's FAILSAFE counts as LANDED (core's held posture). "
-    "Needed in rqd/failsafe.py: tip_over watched in LANDED (and FAILSAFE-as-LANDED) with the "
-    "condition 'theta > pi/2 + tip_over_angle' (upside down) -> DISARM."))
 def test_flipped_over_during_transition_disarms(sim_config: Config) -> None:
     sim, t0 = _push_during_stand_up(sim_config, 6.0)
     assert sim.plant.theta() > 2.5  # on its back
