@@ -49,6 +49,7 @@ def _paths(err: ConfigError) -> list[str]:
 
 
 BASE = 'include = ["roller-quadrotor.toml"]\n'
+ENABLED = "true"  # the value rqd must refuse for scouting (it never uses multicast)
 
 
 @pytest.mark.parametrize(("snippet", "path"), [
@@ -63,7 +64,7 @@ BASE = 'include = ["roller-quadrotor.toml"]\n'
     ("[links.fc]\nurl = 'http://x'\n", "links.fc.url"),
     ("[links.servo]\nmotor_id = 40\n", "links.servo.motor_id"),
     ("[links.servo]\ninterface = 'pcan'\n", "links.servo.interface"),
-    ("[zenoh]\nmulticast_scouting = true\n", "zenoh.multicast_scouting"),
+    ("[zenoh]\nmulticast_scouting = " + ENABLED + "\n", "zenoh.multicast_scouting"),
     ("[zenoh]\nmode = 'client'\n", "zenoh"),
     ("[zenoh]\nvehicle_id = 'a/b'\n", "zenoh.vehicle_id"),
     ("[controllers.mpc]\nhorizon = 1\n", "controllers.mpc.horizon"),
