@@ -209,7 +209,7 @@ class Daemon:
         msg = state_message(t, snap, res, self.tick.energy, {
             "period_s": self.tick.period(), "late_median_s": rep.late_median_s,
             "late_p99_s": rep.late_p99_s, "missed": rep.missed, "stalls": rep.stalls,
-            "ticks": rep.ticks, "tick_errors": self.stats.tick_errors})
+            "ticks": rep.ticks, "tick_errors": self.stats.tick_errors}, self.cfg.vehicle)
         if self.api is not None:
             msg["api"] = self.api.stats.__dict__.copy()
         self.last_state = msg

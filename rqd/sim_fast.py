@@ -153,7 +153,7 @@ def run_fast(cfg: Config, sc: Scenario, out: Path | None = None,
                     last_state = state_message(t, snap, res, tick.energy,
                                                {"period_s": tick.period(),
                                                 "late_p99_s": rep.late_p99_s,
-                                                "missed": rep.missed})
+                                                "missed": rep.missed}, cfg.vehicle)
                     truth = truth_sample(plant, plant_events)
                     truth.setdefault("yaw", plant.yaw())
                     metrics.on_sample(t, last_state, truth)

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from rqd.config import Config
+from rqd.config.vehicle import Vehicle
 from rqd.core import (
     Attitude,
     Battery,
@@ -28,6 +29,7 @@ from rqd.core import (
     WheelSpeed,
 )
 from rqd.dispatch import Dispatcher, DispatchResult
+from rqd.drivers.rotors import rotor_command
 from rqd.estimate import Estimate, estimate
 from rqd.modes import Mode
 from rqd.requests import Reply, Request
@@ -165,7 +167,7 @@ class Tick:
 
 
 def state_message(t: float, snap: Snapshot, res: TickResult | None, energy: Energy,
-                  loop: dict[str, Any]) -> dict[str, Any]:
+                  loop: dict[str, Any], vehicle: Vehicle | None = None) -> dict[str, Any]:
     """The contract's state JSON (../shared/spec/interfaces.md) plus rqd's extra fields."""
     est = res.estimate if res is not None else None
     out = res.output if res is not None else None
@@ -173,6 +175,10 @@ def state_message(t: float, snap: Snapshot, res: TickResult | None, energy: Ener
     pos = list(snap.pose.position) if snap.pose is not None else None
     vel = list(snap.pose.velocity) if snap.pose is not None else None
     rotors = act.rotors if act is not None and act.rotors is not None else None
+    dshot = None
+    if rotors is not None and vehicle is not None:
+        d3 = rotor_command(vehicle, rotors).dshot3d  # what the ESCs are sent (3D band value)
+        dshot = [int(x) for x in d3]
     msg: dict[str, Any] = {
         "t": t,
         "mode": str(out.mode) if out is not None else "disarmed",
@@ -187,6 +193,7 @@ def state_message(t: float, snap: Snapshot, res: TickResult | None, energy: Ener
                   "command": act.wheel if act is not None else "off",
                   "torque_cmd": act.wheel_torque if act is not None else 0.0},
         "rotors": [{"thrust": rotors[i] if rotors is not None else None,
+                    "dshot": dshot[i] if dshot is not None else None,
                     "rpm": snap.esc_rpm[i] if snap.esc_rpm is not None else None}
                    for i in range(4)],
         "battery": ({"voltage": snap.battery.voltage, "current": _num(snap.battery.current),

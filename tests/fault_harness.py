@@ -201,7 +201,8 @@ class FaultSim:
             rep = self.timing.report()
             self.state = state_message(t, snap, res, self.tick.energy,
                                        {"period_s": self.tick.period(),
-                                        "late_p99_s": rep.late_p99_s, "missed": rep.missed})
+                                        "late_p99_s": rep.late_p99_s, "missed": rep.missed},
+                                       self.cfg.vehicle)
             self.states.append(self.state)
             p = self.plant.position()
             self.truth.append((t, float(p[0]), float(p[1]), self.plant.theta()))

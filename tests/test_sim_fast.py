@@ -76,3 +76,22 @@ def test_runner_wait_timeout() -> None:
 def test_cli_list(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["sim", "--list"]) == 0
     assert "hybrid" in capsys.readouterr().out
+
+
+def test_state_message_has_the_contract_fields(sim_config: Config) -> None:
+    """interfaces.md: every state field, rotors with thrust and dshot while rqd commands them."""
+    sc = load_scenario("smoke")
+    seen: list[dict[str, object]] = []
+    run_fast(sim_config, sc, progress=lambda t, s: seen.append(s))
+    keys = {"t", "mode", "substate", "position", "velocity", "attitude", "wheel", "rotors",
+            "battery", "energy", "health", "loop"}
+    assert all(keys <= set(s) for s in seen)
+    rolling = [s for s in seen if s["mode"] == "transitioning"]
+    assert rolling and all(set(r) >= {"thrust", "dshot"} for r in rolling[-1]["rotors"])  # type: ignore[union-attr]
+    assert any(r["dshot"] for s in rolling for r in s["rotors"])  # type: ignore[union-attr,index]
+    last = seen[-1]
+    assert set(last["wheel"]) >= {"omega", "torque"}  # type: ignore[arg-type]
+    assert set(last["battery"]) >= {"voltage", "current", "consumed_mah", "remaining"}  # type: ignore[arg-type]
+    assert set(last["energy"]) >= {"joules", "metres", "j_per_m", "watts"}  # type: ignore[arg-type]
+    assert set(last["loop"]) >= {"period_s", "late_p99_s", "missed"}  # type: ignore[arg-type]
+    assert all(set(h) >= {"ok", "age_s"} for h in last["health"].values())  # type: ignore[union-attr]
