@@ -531,7 +531,11 @@ class FcDriver(Driver):
                 raise DriverError(f"fc: nothing from the FC for {age:.2f} s (timeout "
                                   f"{self.timeout:g} s)")
             hb = self.telemetry.heartbeat
-            hb_age = now - (hb.stamp if hb is not None else self._connected_at)
+            # a heartbeat from before this connection does not count against it: after a
+            # reconnect the FC gets HEARTBEAT_LOSS to be heard again, or the link could never
+            # come back once it was lost for want of heartbeats
+            since = self._connected_at if hb is None else max(hb.stamp, self._connected_at)
+            hb_age = now - since
             if hb_age > hb_limit:
                 raise DriverError(f"fc: no HEARTBEAT for {hb_age:.2f} s (limit {hb_limit:g} s)")
             if self._setpoint is not None:

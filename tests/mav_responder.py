@@ -48,6 +48,8 @@ class MavResponder:
         self.url = f"udpout://127.0.0.1:{self.port}"
         self.state = ResponderState()
         self.heartbeat_period = heartbeat_period
+        self.no_heartbeat = threading.Event()
+        """Set: keep streaming telemetry but send no HEARTBEAT (a fault hook)."""
         self.never_ack = set(never_ack or ())
         self.actuator_result = actuator_result
         self.silent = threading.Event()
@@ -181,7 +183,7 @@ class MavResponder:
                 now = time.monotonic()
                 self._physics(now - last_phys)
                 last_phys = now
-                if now - last_hb >= self.heartbeat_period:
+                if now - last_hb >= self.heartbeat_period and not self.no_heartbeat.is_set():
                     last_hb = now
                     base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (
                         mav.MAV_MODE_FLAG_SAFETY_ARMED if self.state.armed else 0)

@@ -204,6 +204,25 @@ async def test_unplugged_link_goes_lost_within_timeout_and_comes_back() -> None:
         r.stop()
 
 
+async def test_link_comes_back_after_heartbeats_only_stop() -> None:
+    """Telemetry flows but HEARTBEAT stops: the link drops after the heartbeat-loss limit;
+    when heartbeats return the reconnected link is ok again (a heartbeat from before the
+    reconnect must not fail the new connection at once). 1 Hz heartbeats, as ArduPilot's."""
+    with MavResponder(heartbeat_period=1.0) as r:
+        d = FcDriver(_cfg(r.url), time.monotonic)
+        await d.start()
+        try:
+            await d.wait_state(LinkState.OK, timeout=5.0)
+            r.no_heartbeat.set()
+            await until(lambda: d.health().reconnects >= 1, 10.0, "the link dropped")
+            r.no_heartbeat.clear()
+            await until(lambda: d.connected and d.state is LinkState.OK, 20.0, "back")
+            await asyncio.sleep(4.0)  # longer than the heartbeat-loss limit: it stays up
+            assert d.state is LinkState.OK
+        finally:
+            await d.stop()
+
+
 async def test_command_never_acked_is_a_timeout_not_a_hang() -> None:
     with MavResponder(heartbeat_period=0.1, never_ack={400, 176}) as r:
         d = FcDriver(_cfg(r.url, command_timeout=0.6), time.monotonic)
