@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import socket
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -85,7 +86,20 @@ async def test_commands_state_and_systemd(sim_config: Config, tmp_path: Path) ->
     sock_path = str(tmp_path / "notify.sock")
     srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     srv.bind(sock_path)
-    srv.setblocking(False)
+    srv.settimeout(0.05)
+    # drain the notify socket all along, as systemd does (a datagram queue holds only ~10)
+    msgs: list[str] = []
+    draining = threading.Event()
+
+    def drain() -> None:
+        while not draining.is_set():
+            try:
+                msgs.append(srv.recv(4096).decode())
+            except (TimeoutError, OSError):
+                continue
+
+    reader = threading.Thread(target=drain, daemon=True)
+    reader.start()
     io = StandInIO()
     d = Daemon(_cfg(sim_config, port, tmp_path), io, clock=RelativeClock(MonotonicClock()),
                log_path=tmp_path / "log.mcap",
@@ -116,13 +130,7 @@ async def test_commands_state_and_systemd(sim_config: Config, tmp_path: Path) ->
         assert refused["ok"] is False and refused["error"]["code"] == "refused"
         status = await asyncio.to_thread(client.command, "status", None, timeout=5)
         assert status["ok"] is True and status["mode"] == "landed"
-        await asyncio.sleep(0.3)
-        msgs = []
-        while True:
-            try:
-                msgs.append(srv.recv(4096).decode())
-            except BlockingIOError:
-                break
+        await asyncio.sleep(0.5)
         assert any(m.startswith("READY=1") for m in msgs)
         assert "WATCHDOG=1" in msgs
         assert any(m.startswith("STATUS=mode landed") for m in msgs)
@@ -131,6 +139,8 @@ async def test_commands_state_and_systemd(sim_config: Config, tmp_path: Path) ->
             client.close()
         d.supervisor.stop("test over")
         reason = await asyncio.wait_for(task, 10)
+        draining.set()
+        reader.join(2)
         srv.close()
     assert reason == "test over"
     assert io.stopped
