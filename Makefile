@@ -5,7 +5,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.rqd-installed
 
-.PHONY: all venv sim test lint bench wheel-check clean
+.PHONY: all venv sim test lint bench fuzz wheel-check clean
 
 all: test
 
@@ -36,8 +36,20 @@ lint: $(STAMP)
 	ln -s "$$PWD/controllers" $(TYPECHECK)/rqd/controllers
 	cd $(TYPECHECK) && $(CURDIR)/$(BIN)/mypy --config-file $(CURDIR)/pyproject.toml -p rqd
 
+# the MPC's peers (CasADi/IPOPT, cvxpy) come with the bench extra
 bench: $(STAMP)
+	$(BIN)/python -m pip install -q -e '.[bench]'
 	$(BIN)/rqd bench $(ARGS)
+
+# every harness of tests/test_faults_fuzz.py at FUZZ_EXAMPLES inputs, one at a time, niced
+# (CI runs a short pass of each inside `make test`; 100 000 each takes about 2 hours here)
+FUZZ_EXAMPLES ?= 100000
+fuzz: $(STAMP)
+	@rc=0; for t in $$($(BIN)/python -m pytest tests/test_faults_fuzz.py --collect-only -q \
+	    -p no:cacheprovider | grep '::' | sed 's/\[.*//' | sort -u); do \
+	  s=$$(date +%s); RQD_FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) nice -n 10 $(BIN)/python -m pytest \
+	    "$$t" -q -p no:cacheprovider --hypothesis-show-statistics || rc=1; \
+	  echo "== $$t: $$(( $$(date +%s) - s )) s"; done; exit $$rc
 
 # Build a wheel and import it in a fresh venv (no editable paths involved).
 wheel-check: $(STAMP)

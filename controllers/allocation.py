@@ -105,14 +105,19 @@ def yaw_thrusts(vehicle: Vehicle, torque: float) -> RotorThrusts:
     of :func:`mixer.rolling_wrench`) with zero net sideways force and tipping moment."""
     if not math.isfinite(torque):
         return RotorThrusts(np.zeros(4), ("bad input",), 0.0)
-    f = -torque / (4.0 * vehicle.geometry.arm) * np.array([1.0, 1.0, -1.0, -1.0])
+    f = -torque / (4.0 * vehicle.geometry.arm) * _COUPLE
     return _scale_into_limits(vehicle, f)
+
+
+_COUPLE = np.array([1.0, 1.0, -1.0, -1.0])  # the pure couple's thrust pattern
+_COUPLE.flags.writeable = False
 
 
 def _scale_into_limits(vehicle: Vehicle, f: F64) -> RotorThrusts:
     fmax, frev = _limits(vehicle)
-    ratio = np.where(f > 0, f / fmax, np.where(f < 0, -f / frev, 0.0))
-    worst = float(np.max(ratio))
+    # on Python floats: numpy's per-call cost dominates on four numbers (same arithmetic)
+    ratio = [x / fmax if x > 0 else (-x / frev if x < 0 else 0.0) for x in f.tolist()]
+    worst = max(ratio)
     if worst <= 1.0:
         return RotorThrusts(f, ())
     s = 1.0 / worst

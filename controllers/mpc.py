@@ -19,8 +19,9 @@ e = x - x_ref in the world frame, Jacobian of Eq. 14 at the reference; its value
 the reference yaw, so every step updates Ax and OSQP refactorises. Both are discretised
 exactly for piecewise-constant (v_r, w_r) (matrix exponential, batched Taylor series).
 
-Chosen by measurement (``python -m rqd.bench.mpc``: closed-loop 0.25 m circle at 0.18 m/s,
-50 Hz loop, mocap-like noise, 10 s, this 2-core machine, per-step median / closed-loop RMS):
+Chosen by measurement of the OSQP step (``python -m rqd.bench.mpc``: closed-loop 0.25 m
+circle at 0.18 m/s, 50 Hz loop, mocap-like noise, 10 s, this 2-core machine, per-step median /
+closed-loop RMS, before the explicit step below existed):
 N = 20: path frame 162 us / 0.652 mm (109 us / 0.649 mm unpolished), world frame 289 us /
 0.647 mm; N = 50: 310 us / 0.581 mm (206 us / 0.579 mm) vs 545 us / 0.578 mm. Same tracking,
 the path frame about 1.8x faster (no refactorisation on arcs), so it is the default. In the
@@ -33,6 +34,23 @@ polished point need ~15-20 iterations), rho = 1 with adaptive rho, check_termina
 A corridor's rows are soft (slack s_k >= 0, cost rho s + rho s^2 with rho =
 ``corridor_weight``, an exact penalty), and the reference is pulled into the corridor
 (:func:`rqd.controllers.corridor.project_reference`) so the QP does not fight its own rows.
+
+Explicit step: while no input or speed bound is active the QP is an equality-constrained
+least-squares problem (the plain QP has q = 0 and the dynamics' right-hand side is
+[e_0, 0, ..., 0]), so its exact minimiser and the dynamics' multipliers are linear maps of the
+measured error, z = Z e_0, y = Y e_0. (Z, Y) come from one banded LU of the KKT system (its
+stage-wise ordering has bandwidth ~14), made once the dynamics have stayed the same for two
+steps and kept while they do: on a line or arc at constant speed in the path frame, never in
+the world frame on an arc. Each step then computes z, checks every bound row (they are unit
+rows on du_k and e_v,k), and answers at once if all hold: that z minimises over a larger set,
+so it is the QP's exact answer, closer to the optimum than an eps-terminated OSQP solve (the
+test of independent solves uses the Riccati LQ answer for exactly this case). Otherwise, or
+with corridor rows in the problem, OSQP solves as below, warm-started from the last answer of
+either kind. Status.iterations is 0 for an explicit step (``explicit_steps`` counts them).
+Measured (``python -m rqd.bench.mpc``, 10 s, the same loaded 2-core machine, peers side by
+side): 94 % of the circle's steps explicit, median 54 us at N = 20 and 59 us at N = 50 (was
+~210 / ~390 us in a run of the OSQP-only code beside the same peers), RMS 0.652 / 0.580 mm
+against IPOPT's 0.619 / 0.564 mm.
 
 Yaw errors are wrapped to [-pi, pi). Two problems are built once, each of fixed sparsity: the
 plain one, and the same plus the corridor rows and slacks, solved only while some corridor row
@@ -56,6 +74,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import osqp
+import scipy.linalg as sla
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
@@ -66,7 +85,7 @@ from rqd.controllers.corridor import ROWS, CorridorSpec, halfplanes, project_ref
 from rqd.controllers.paths import Horizon
 
 F64 = NDArray[np.float64]
-_Maps = tuple[NDArray[np.intp], NDArray[np.intp], F64]  # gather indices and weights
+_Maps = tuple[NDArray[np.intp], NDArray[np.intp], F64, F64]  # gather indices, weights
 NX, NU = 4, 2
 _GOOD = ("solved", "solved inaccurate")
 OSQP_INF = 1e30  # OSQP_INFTY: OSQP treats bounds at or beyond it as absent
@@ -274,6 +293,50 @@ class _Qp:
         self._wrapper = wrapper
         self._h = wrapper._solver
         self._shift_cache: dict[float, tuple[_Maps, _Maps]] = {}
+        # the bound rows as views (filled in place every step)
+        self.lo_u = self.l[lay.r_u:lay.r_v].reshape(n, NU)
+        self.hi_u = self.u[lay.r_u:lay.r_v].reshape(n, NU)
+        self.lo_v = self.l[lay.r_v:lay.r_c]
+        self.hi_v = self.u[lay.r_v:lay.r_c]
+        self.lo_b = self.l[lay.r_u:lay.r_c]
+        self.hi_b = self.u[lay.r_u:lay.r_c]
+        # z's entries the input and speed rows select (those rows are unit rows): du_k, e_v,k+1
+        self.bound_z = np.concatenate([np.arange(lay.iu, lay.isl),
+                                       lay.ie + NX * np.arange(1, n + 1) + 2]).astype(np.intp)
+        self.n_eq = NX * (n + 1)  # the dynamics rows (l == u)
+
+    def explicit_maps(self) -> tuple[F64, F64]:
+        """(Z (nz, NX), Y (n_eq, NX)): the minimiser of the QP without its inequality rows
+        and the dynamics rows' multipliers (OSQP's sign: P z + A'y = 0), as linear maps of
+        e_0. Only for the plain QP, whose q is 0 and whose equality right-hand side is
+        [e_0, 0, ..., 0]. The equality-constrained KKT system [[P, A_eq'], [A_eq, 0]] ordered
+        stage by stage (y_k, e_k, du_k) is banded (bandwidth ~14), so one banded LU solves it
+        in O(N) (~0.1-0.3 ms, once per stretch of constant dynamics)."""
+        lay, n, n_eq, nz = self.lay, self.lay.n, self.n_eq, self.nz
+        stage = 2 * NX + NU
+        pos_z = np.empty(nz, dtype=np.intp)
+        k = np.arange(n + 1)
+        pos_z[lay.ie:lay.iu] = (stage * k[:, None] + NX + np.arange(NX)).ravel()
+        pos_z[lay.iu:lay.isl] = (stage * k[:n, None] + 2 * NX + np.arange(NU)).ravel()
+        pos_y = (stage * k[:, None] + np.arange(NX)).ravel().astype(np.intp)
+        rows = np.asarray(self.a.rows)
+        cols = np.asarray(self.a.cols)
+        eq = rows < n_eq
+        pi = pos_y[rows[eq]]
+        pj = pos_z[cols[eq]]
+        vals = self.a.values[eq]
+        dim = nz + n_eq
+        pd = self.p.diagonal()
+        ii = np.concatenate([pos_z, pi, pj])
+        jj = np.concatenate([pos_z, pj, pi])
+        vv = np.concatenate([pd, vals, vals])
+        bw = int(np.max(np.abs(ii - jj)))
+        ab = np.zeros((2 * bw + 1, dim))
+        np.add.at(ab, (bw + ii - jj, jj), vv)
+        rhs = np.zeros((dim, NX))
+        rhs[pos_y[:NX], np.arange(NX)] = 1.0
+        sol = sla.solve_banded((bw, bw), ab, rhs, check_finite=False)
+        return np.ascontiguousarray(sol[pos_z]), np.ascontiguousarray(sol[pos_y])
 
     def set_dynamics(self, a_d: F64, b_d: F64, version: int) -> None:
         """Load (A_k, B_k) into the equality rows (as -A_k, -B_k)."""
@@ -328,7 +391,7 @@ class _Qp:
             i0[sl] = (start + width * k0[:, None] + np.arange(width)).ravel()
             i1[sl] = (start + width * k1[:, None] + np.arange(width)).ravel()
             f[sl] = np.repeat(fr, width)
-        return i0.astype(np.intp), i1.astype(np.intp), f
+        return i0.astype(np.intp), i1.astype(np.intp), 1.0 - f, f
 
     def _shift_maps(self, shift: float) -> tuple[_Maps, _Maps]:
         key = round(shift, 3)
@@ -360,8 +423,8 @@ def _fit(v: F64, size: int) -> F64:
 
 
 def _apply(v: F64, maps: _Maps) -> F64:
-    i0, i1, f = maps
-    return np.asarray((1.0 - f) * v[i0] + f * v[i1], dtype=np.float64)
+    i0, i1, g, f = maps  # g = 1 - f
+    return np.asarray(g * v[i0] + f * v[i1], dtype=np.float64)
 
 
 class RollingMpc:
@@ -400,6 +463,12 @@ class RollingMpc:
                                   cfg.formulation)
         self._dyn = (a_d, b_d)
         self._dyn_version = 0
+        self._neg_umax = -self._umax
+        # the plain QP's explicit solution (see _explicit), valid for the dynamics of _exp_key
+        self._exp_key: bytes | None = None
+        self._exp_maps: tuple[F64, F64] | None = None
+        self.explicit_steps = 0
+        """Steps answered by the explicit solution (no bound active), for benchmarks."""
         self.reset(None)
 
     # --- interface ------------------------------------------------------------------------
@@ -453,7 +522,7 @@ class RollingMpc:
     def _compute(self, x: F64, ref: Horizon, t: float,
                  t0: float) -> tuple[MpcCommand, Status]:
         cfg, n, lay = self.cfg, self.n, self.lay
-        if not (np.isfinite(x).all() and math.isfinite(t)):
+        if not (all(map(math.isfinite, x.tolist())) and math.isfinite(t)):
             return self._brake(float(x[2]) if math.isfinite(x[2]) else 0.0,
                                "bad input: measurement or time not finite", t0)
         if (ref.x.shape != (n + 1, NX) or ref.u.shape != (n, NU)
@@ -468,7 +537,8 @@ class RollingMpc:
         # dynamics: they depend on (v_r, w_r) in the path frame, (v_r, yaw_r) in the world one
         key = xr[:n, 2].tobytes() + (ur[:, 1] if cfg.formulation == "path"
                                      else xr[:n, 3]).tobytes()
-        if key != self._dyn_key:
+        steady = key == self._dyn_key  # same dynamics as the previous step
+        if not steady:
             self._dyn = error_dynamics(xr[:n, 2], ur[:, 1], xr[:n, 3], cfg.dt, cfg.formulation)
             self._dyn_version += 1
             self._dyn_key = key
@@ -479,28 +549,36 @@ class RollingMpc:
         lo, hi = qp.l, qp.u
         lo[0:NX] = e0
         hi[0:NX] = e0
-        umax = self._umax
-        lo[lay.r_u:lay.r_v] = (-umax - ur).ravel()
-        hi[lay.r_u:lay.r_v] = (umax - ur).ravel()
-        lo[lay.r_v:lay.r_c] = -cfg.speed_max - xr[1:, 2]
-        hi[lay.r_v:lay.r_c] = cfg.speed_max - xr[1:, 2]
-        qp.push()
-        if self._prev_x is not None and self._prev_t is not None and self._prev_y is not None:
-            qp.warm_start(self._prev_x, self._prev_y, max(0.0, (t - self._prev_t) / cfg.dt))
-        status, iters, stime, z, y = qp.solve()
-        if status not in _GOOD or z.shape != (qp.nz,) or not np.all(np.isfinite(z)):
-            held = self._previous_plan(t)
-            if held is not None:
-                return held, Status(ok=False, reason=f"solver: {status}; holding previous plan",
-                                    solve_time_s=stime, iterations=iters)
-            cmd, st = self._brake(float(x[2]), f"solver: {status}; braking", t0)
-            return cmd, Status(ok=False, reason=st.reason, solve_time_s=stime, iterations=iters)
+        np.subtract(self._neg_umax, ur, out=qp.lo_u)
+        np.subtract(self._umax, ur, out=qp.hi_u)
+        np.subtract(-cfg.speed_max, xr[1:, 2], out=qp.lo_v)
+        np.subtract(cfg.speed_max, xr[1:, 2], out=qp.hi_v)
+        sol = None if qp.corridor else self._explicit(qp, key, steady, e0)
+        if sol is not None:
+            z, y = sol
+            status, iters, stime = "solved", 0, time.perf_counter() - t0
+        else:
+            qp.push()
+            if (self._prev_x is not None and self._prev_t is not None
+                    and self._prev_y is not None):
+                qp.warm_start(self._prev_x, self._prev_y, max(0.0, (t - self._prev_t) / cfg.dt))
+            status, iters, stime, z, y = qp.solve()
+            if status not in _GOOD or z.shape != (qp.nz,) or not np.isfinite(z).all():
+                held = self._previous_plan(t)
+                if held is not None:
+                    return held, Status(ok=False,
+                                        reason=f"solver: {status}; holding previous plan",
+                                        solve_time_s=stime, iterations=iters)
+                cmd, st = self._brake(float(x[2]), f"solver: {status}; braking", t0)
+                return cmd, Status(ok=False, reason=st.reason, solve_time_s=stime,
+                                   iterations=iters)
         self._prev_x = z
         self._prev_y = y
         self._prev_t = t
         du = z[lay.iu:lay.isl].reshape(n, NU)
-        plan = np.minimum(np.maximum(ur + du, -umax), umax)
-        a_cmd, w_cmd = float(plan[0, 0]), float(plan[0, 1])
+        plan = np.minimum(np.maximum(ur + du, self._neg_umax), self._umax)
+        pl = plan[:2].tolist() if n > 1 else [plan[0].tolist()]
+        a_cmd, w_cmd = pl[0]
         self._prev_plan = plan
         sat: list[str] = []
         if abs(a_cmd) >= cfg.accel_max * (1 - 1e-3):
@@ -515,12 +593,41 @@ class RollingMpc:
         self._prev_speed = v1
         e0l = e0.tolist()
         reason = "ok" if status == "solved" else f"solver: {status}"
-        yaw_acc = float((plan[1, 1] - plan[0, 1]) / cfg.dt) if n > 1 else 0.0
+        yaw_acc = (pl[1][1] - w_cmd) / cfg.dt if n > 1 else 0.0
         return (MpcCommand(accel=a_cmd, yaw_rate=w_cmd, speed=v1, yaw_accel=yaw_acc,
                            error=(e0l[0], e0l[1], e0l[2], e0l[3]),
                            plan=plan),
                 Status(ok=True, reason=reason, solve_time_s=stime, iterations=iters,
                        saturated=tuple(sat)))
+
+    def _explicit(self, qp: _Qp, key: bytes, steady: bool,
+                  e0: F64) -> tuple[F64, F64] | None:
+        """The plain QP's exact answer when none of its bounds is active, else None.
+
+        Without the inequality rows the QP is an equality-constrained least-squares problem
+        whose minimiser (and multipliers) are linear in e_0: z = Z e_0, y = Y e_0. If that z
+        satisfies every input and speed bound it is also the minimiser with them (it
+        minimises over a larger set), so no iteration is needed: this is the common case
+        while tracking. (Z, Y) cost one banded LU (:meth:`_Qp.explicit_maps`), made once the
+        dynamics have stayed the same for two steps (a line or arc at constant speed in the
+        path frame; in the world frame only on a line, its dynamics turn with the reference on
+        an arc) and kept while they stay so."""
+        if key != self._exp_key:
+            if not steady:
+                return None
+            self._exp_maps = qp.explicit_maps()
+            self._exp_key = key
+        maps = self._exp_maps
+        if maps is None:
+            return None
+        z = maps[0] @ e0
+        zb = z[qp.bound_z]
+        if not ((qp.lo_b <= zb).all() and (zb <= qp.hi_b).all()):
+            return None
+        y = np.zeros(qp.m)
+        y[:qp.n_eq] = maps[1] @ e0
+        self.explicit_steps += 1
+        return z, y
 
     def _previous_plan(self, t: float) -> MpcCommand | None:
         """The last good plan's input at time t, if it is younger than half the horizon."""

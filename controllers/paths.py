@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
+from itertools import pairwise
 from typing import Annotated, Any, Literal
 
 import numpy as np
@@ -176,6 +178,11 @@ class SpeedProfile:
     decel: float
     length: float
 
+    @cached_property
+    def phases(self) -> tuple[float, float, float, float, float, float]:
+        """:meth:`_phases`, computed once (the profile is frozen)."""
+        return self._phases()
+
     def _phases(self) -> tuple[float, float, float, float, float, float]:
         """(t1, a1, t2, t3, d3, vpeak): ramp time and signed accel, cruise time, stop time."""
         v0, vc, a, d, big_l = self.v0, self.cruise, self.accel, self.decel, self.length
@@ -195,11 +202,20 @@ class SpeedProfile:
         vp = math.sqrt(max(vp2, v0 * v0))
         return (vp - v0) / a, a, 0.0, vp / d, d, vp
 
-    def sample(self, tau: F64) -> tuple[F64, F64, F64]:
-        """(s, v, a) at times tau [s] since the start (clamped at 0)."""
+    def sample(self, tau: F64, ordered: bool = False) -> tuple[F64, F64, F64]:
+        """(s, v, a) at times tau [s] since the start (clamped at 0). ``ordered``: tau is
+        non-decreasing (a horizon), which allows the cruise-only shortcut (same values)."""
         tau = np.maximum(np.asarray(tau, dtype=float), 0.0)
-        t1, a1, t2, t3, d3, vp = self._phases()
+        t1, a1, t2, t3, d3, vp = self.phases
         v0 = self.v0
+        if ordered and tau.shape[0] and tau[0] >= t1 and tau[-1] < t1 + t2:
+            # the whole of tau cruises: the general expressions below reduce to these
+            # (each evaluated the same way, so the values are the same to the bit)
+            s1 = v0 * t1 + 0.5 * a1 * t1 * t1
+            sc = s1 + vp * (tau - t1)
+            if math.isfinite(self.length):
+                sc = np.minimum(sc, self.length)
+            return sc, np.full(tau.shape, v0 + a1 * t1), np.zeros(tau.shape)
         s1 = v0 * t1 + 0.5 * a1 * t1 * t1
         s2 = s1 + vp * (t2 if math.isfinite(t2) else 0.0)
         # phase 1
@@ -223,10 +239,10 @@ class SpeedProfile:
             s = np.minimum(s, self.length)
         return s, v, acc
 
-    @property
+    @cached_property
     def duration(self) -> float:
         """Time to the stop [s] (inf for an endless path)."""
-        t1, _, t2, t3, _, _ = self._phases()
+        t1, _, t2, t3, _, _ = self.phases
         return t1 + t2 + t3
 
 
@@ -254,29 +270,46 @@ class Path:
         lengths = np.array([s.length for s in segments])
         self._starts = np.concatenate([[0.0], np.cumsum(lengths)[:-1]])
         self.length = float(np.sum(lengths))
+        self._steps: dict[tuple[int, float], F64] = {}  # dt * arange(n + 1) per horizon
 
-    def sample(self, times: F64) -> tuple[F64, F64, F64]:
-        """(x (n, 4), u (n, 2), curvature (n,)) at absolute times [s]."""
-        s, v, a = self.profile.sample(np.asarray(times, dtype=float) - self.t0)
-        idx = np.clip(np.searchsorted(self._starts, s, side="right") - 1, 0,
-                      len(self.segments) - 1)
+    def sample(self, times: F64, ordered: bool = False) -> tuple[F64, F64, F64]:
+        """(x (n, 4), u (n, 2), curvature (n,)) at absolute times [s]; ``ordered``: the times
+        are non-decreasing (see :meth:`SpeedProfile.sample`)."""
+        s, v, a = self.profile.sample(np.asarray(times, dtype=float) - self.t0, ordered)
         n = s.shape[0]
         x = np.empty((n, 4))
         kap = np.empty(n)
-        for i in np.unique(idx):
-            m = idx == i
-            seg = self.segments[int(i)]
-            px, py, yaw = _seg_points(seg, s[m] - self._starts[int(i)])
-            x[m, 0], x[m, 1], x[m, 3] = px, py, yaw
-            kap[m] = seg.curvature
+        last = len(self.segments) - 1
+        if last == 0:  # a circle or a line
+            seg = self.segments[0]
+            x[:, 0], x[:, 1], x[:, 3] = _seg_points(seg, s - self._starts[0])
+            kap.fill(seg.curvature)
+        else:
+            idx = np.clip(np.searchsorted(self._starts, s, side="right") - 1, 0, last)
+            # runs of one segment are slices (one run per segment for ordered times)
+            cuts = np.flatnonzero(np.diff(idx)) + 1
+            bounds = [0, *cuts.tolist(), n]
+            for j0, j1 in pairwise(bounds):
+                i = int(idx[j0])
+                seg = self.segments[i]
+                sl = slice(j0, j1)
+                x[sl, 0], x[sl, 1], x[sl, 3] = _seg_points(seg, s[sl] - self._starts[i])
+                kap[sl] = seg.curvature
         x[:, 2] = v
-        u = np.column_stack([a, v * kap])
+        u = np.empty((n, 2))
+        u[:, 0] = a
+        np.multiply(v, kap, out=u[:, 1])
         return x, u, kap
 
     def horizon(self, t: float, n: int, dt: float) -> Horizon:
         """Reference states at t + k dt (k = 0..n) and inputs for k = 0..n-1."""
-        times = np.asarray(t + dt * np.arange(n + 1), dtype=np.float64)
-        x, u, kap = self.sample(times)
+        steps = self._steps.get((n, dt))
+        if steps is None:
+            if len(self._steps) > 8:
+                self._steps.clear()
+            steps = self._steps[(n, dt)] = np.asarray(dt * np.arange(n + 1), dtype=np.float64)
+        times = np.asarray(t + steps, dtype=np.float64)
+        x, u, kap = self.sample(times, ordered=True)
         return Horizon(t=times, x=x, u=u[:n], curvature=kap, finished=self.finished(t))
 
     def finished(self, t: float) -> bool:

@@ -90,6 +90,8 @@ from rqd.drivers.base import (
     Measurement,
     deadline,
 )
+from rqd.drivers.mavlink_signing import SigningHop, signing_of
+from rqd.secret_files import SecretFileError
 
 F64 = NDArray[np.float64]
 
@@ -106,6 +108,8 @@ COPTER_MODE_NUMBERS: dict[str, int] = {v: k for k, v in COPTER_MODES.items()}
 HEARTBEAT_LOSS = 3.0
 """No HEARTBEAT this long [s] also drops the link, even while other messages flow (ArduPilot
 sends it at 1 Hz; MAVSDK itself gives a system up after 3 s)."""
+VISION_IN_FLIGHT = 4
+"""External poses waiting for the sending thread at most (more are dropped)."""
 ACTUATOR_SET = 0
 """param7 of DO_SET_ACTUATOR: the actuator set rqd drives (the Lua script's RQD_SET)."""
 N_ACTUATORS = 4
@@ -254,7 +258,10 @@ def _num(d: dict[str, Any], key: str, name: str) -> float:
     v = d.get(key)
     if isinstance(v, bool) or not isinstance(v, int | float):
         raise ValueError(f"{name}.{key}: expected a number, got {v!r}")
-    return float(v)
+    f = float(v)
+    if not math.isfinite(f):
+        raise ValueError(f"{name}.{key}: not finite ({v})")
+    return f
 
 
 def _arr(d: dict[str, Any], key: str, name: str, n: int = 4) -> list[float]:
@@ -396,6 +403,10 @@ class FcDriver(Driver):
         self._action: Any = None
         self._offboard: Any = None
         self._direct: Any = None
+        self._mocap: Any = None
+        self.vision_sent = 0
+        self._vision_busy = 0
+        self._vision_dropped = 0
         self._subs: list[tuple[Any, Callable[[Any], None]]] = []  # (handle, unsubscribe)
         self._setpoint: Setpoint | None = None
         self._act_pending: str | None = None
@@ -404,6 +415,8 @@ class FcDriver(Driver):
         self._act_sent = 0
         self._act_dropped = 0
         self._connected_at = 0.0
+        self._hop: SigningHop | None = None
+        """MAVLink signing between MAVSDK and the FC (``cfg.signing``), else None."""
 
     # ---- lifecycle ------------------------------------------------------------------------
     async def start(self) -> None:
@@ -442,13 +455,23 @@ class FcDriver(Driver):
         cfg = self.cfg
 
         def build() -> Any:
+            hop = None
+            if cfg.signing is not None:  # MAVSDK cannot sign: it talks raw:// to the hop
+                hop = SigningHop(cfg.url, signing_of(cfg.signing),
+                                 on_problem=lambda text: self._signing_problem(session, text))
+                hop.open()
             conf = Configuration.create_manual(cfg.system_id, cfg.component_id, True)
             m = Mavsdk(conf)
             try:
-                m.add_any_connection_with_handle(cfg.url)
+                m.add_any_connection_with_handle("raw://" if hop is not None else cfg.url)
+                if hop is not None:
+                    hop.attach(m)
             except Exception:
+                if hop is not None:
+                    hop.close()
                 m.destroy()
                 raise
+            self._hop = hop
             return m
 
         t0 = loop.time()
@@ -456,6 +479,8 @@ class FcDriver(Driver):
             self._mavsdk = await self._run("open " + cfg.url, build, timeout=self.connect_timeout)
         except (MavsdkConnectionError, OSError) as e:
             raise DriverError(f"fc: cannot open {cfg.url}: {e}") from None
+        except SecretFileError as e:
+            raise DriverError(f"fc: signing: {e}") from None
         # leave a margin inside the base's connect deadline so our own error names the cause
         wait = max(0.05, self.connect_timeout - (loop.time() - t0) - 0.1)
         found: asyncio.Future[Any] = loop.create_future()
@@ -468,7 +493,9 @@ class FcDriver(Driver):
             with contextlib.suppress(Exception):
                 self._mavsdk.cancel_first_autopilot(handle)
         if system is None:
-            raise DriverError(f"fc: no autopilot heartbeat on {cfg.url} within {wait:.2f} s")
+            why = self._hop.diagnosis() if self._hop is not None else ""
+            raise DriverError(f"fc: no autopilot heartbeat on {cfg.url} within {wait:.2f} s"
+                              + (f"; {why}" if why else ""))
         sysid = system.get_system_id()
         if sysid != cfg.target_system:
             raise DriverError(f"fc: autopilot has system id {sysid}, config expects "
@@ -488,6 +515,8 @@ class FcDriver(Driver):
         s = self._system
         self._tel, self._action = Telemetry(s), Action(s)
         self._offboard, self._direct = Offboard(s), MavlinkDirect(s)
+        from mavsdk.plugins.mocap import Mocap
+        self._mocap = Mocap(s)
         tel, direct = self._tel, self._direct
 
         def hand(handler: Callable[[Any], object]) -> Callable[[Any, Any], None]:
@@ -550,10 +579,11 @@ class FcDriver(Driver):
         self._session += 1  # late callbacks of the old session are ignored
         m, subs = self._mavsdk, self._subs
         self._mavsdk = self._system = self._tel = self._action = None
-        self._offboard = self._direct = None
+        self._offboard = self._direct = self._mocap = None
         self._subs = []
         self._act_busy = False
         self._act_pending = None
+        hop, self._hop = self._hop, None
         if m is None:
             return
 
@@ -561,11 +591,27 @@ class FcDriver(Driver):
             for h, unsub in subs:
                 with contextlib.suppress(Exception):
                     unsub(h)
+            if hop is not None:
+                hop.close()
             m.destroy()
 
         if self._pool is not None:
             await deadline(asyncio.get_running_loop().run_in_executor(self._pool, teardown),
                             self.connect_timeout, "fc: close")
+
+    # ---- MAVLink signing ---------------------------------------------------------------------
+    def _signing_problem(self, session: int, text: str) -> None:
+        """The hop's thread: rejected traffic becomes a link error (health.last_error)."""
+        loop = self._loop
+        if loop is None or session != self._session:
+            return
+        with contextlib.suppress(RuntimeError):
+            loop.call_soon_threadsafe(self._count_error, text)
+
+    @property
+    def signing_stats(self) -> dict[str, int] | None:
+        """MAVLink signing counters of the current connection (None when signing is off)."""
+        return None if self._hop is None else self._hop.stats.as_dict()
 
     # ---- incoming (event-loop thread) -------------------------------------------------------
     def _on_msg(self, session: int, handler: Callable[[Any], object], data: Any) -> None:
@@ -791,6 +837,53 @@ class FcDriver(Driver):
         if exc is not None and loop is not None:
             with contextlib.suppress(RuntimeError):
                 loop.call_soon_threadsafe(self._count_error, f"send failed: {exc}")
+
+    # ---- external navigation ----------------------------------------------------------------
+    def send_vision(self, t: float, position_enu: Sequence[float],
+                    q_enu_flu: Sequence[float]) -> bool:
+        """Forward an external pose (motion capture) to the FC's EKF as
+        VISION_POSITION_ESTIMATE: position [m, ENU], attitude quaternion [w, x, y, z] body FLU
+        -> world ENU, ``t`` [s] the capture time on this driver's clock. Non-blocking: handed
+        to the sending thread, at most VISION_IN_FLIGHT waiting there (more are dropped and
+        counted: a stuck link must not queue poses). Returns True when handed over."""
+        moc, tx = self._mocap, self._tx
+        if moc is None or tx is None:
+            return False
+        p = [float(c) for c in position_enu]
+        q = [float(c) for c in q_enu_flu]
+        if len(p) != 3 or len(q) != 4 or not all(math.isfinite(c) for c in p + q):
+            raise ValueError(f"vision pose must be 3 + 4 finite numbers, got {p} / {q}")
+        if self._vision_busy >= VISION_IN_FLIGHT:
+            self._vision_dropped += 1
+            return False
+        from mavsdk.plugins.mocap import AngleBody, Covariance, PositionBody, VisionPositionEstimate
+
+        n, e, d = fr.enu_to_ned((p[0], p[1], p[2]))
+        roll, pitch, yaw = fr.euler_from_quat(fr.quat_enu_flu_to_ned_frd((q[0], q[1], q[2], q[3])))
+        est = VisionPositionEstimate(
+            time_usec=max(0, int(t * 1e6)), position_body=PositionBody(n, e, d),
+            angle_body=AngleBody(roll, pitch, yaw),
+            pose_covariance=Covariance([math.nan]), reset_counter=0)
+        self._vision_busy += 1
+        fut = tx.submit(moc.set_vision_position_estimate, est)
+        fut.add_done_callback(self._vision_done)
+        return True
+
+    def _vision_done(self, fut: concurrent.futures.Future[Any]) -> None:
+        """(the sending thread) Hand the outcome to the loop, which owns the counters."""
+        exc = fut.exception() if not fut.cancelled() else None
+        loop = self._loop
+        if loop is None:
+            return
+        with contextlib.suppress(RuntimeError):
+            loop.call_soon_threadsafe(self._vision_finished, exc)
+
+    def _vision_finished(self, exc: BaseException | None) -> None:
+        self._vision_busy = max(0, self._vision_busy - 1)
+        if exc is not None:
+            self._count_error(f"vision send failed: {exc}")
+        else:
+            self.vision_sent += 1
 
     async def start_offboard(self) -> None:
         """Enter GUIDED and follow the setpoint (set one first)."""

@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import math
 from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -20,7 +21,15 @@ from typing import Any
 import zenoh
 
 from rqd.config.zenoh import Zenoh
-from rqd.zenoh_session import alive_key, build_config, cmd_key, event_key, mocap_key, state_key
+from rqd.zenoh_session import (
+    alive_key,
+    build_config,
+    cmd_key,
+    event_key,
+    mocap_key,
+    operator_key,
+    state_key,
+)
 
 log = logging.getLogger(__name__)
 
@@ -107,6 +116,10 @@ class ZenohApi:
         self._entities: list[Any] = []
         self._state_pub: Any = None
         self._event_pub: Any = None
+        self.operators: set[str] = set()
+        """Operator names whose liveliness token is up (rqd/op/<name>/alive)."""
+        self._operators_gone_at = math.inf
+        """When the last operator's token went (inf: none was ever seen)."""
 
     @property
     def session(self) -> zenoh.Session | None:
@@ -131,6 +144,8 @@ class ZenohApi:
             s.declare_queryable(cmd_key(self.vid, "*"), self._on_query_thread),
             s.declare_subscriber(mocap_key(self.vid), self._on_mocap_thread),
             s.liveliness().declare_token(alive_key(self.vid)),
+            s.liveliness().declare_subscriber(operator_key("*"), self._on_operator_thread,
+                                              history=True),
             self._state_pub, self._event_pub,
         ]
 
@@ -178,7 +193,33 @@ class ZenohApi:
         except RuntimeError:
             pass
 
+    def _on_operator_thread(self, sample: Any) -> None:
+        loop = self._loop
+        if loop is None or loop.is_closed():
+            return
+        try:
+            parts = str(sample.key_expr).split("/")
+            up = sample.kind == zenoh.SampleKind.PUT
+            loop.call_soon_threadsafe(self._operator, parts[2] if len(parts) == 4 else "?", up)
+        except RuntimeError:
+            pass
+
     # -- on the loop --------------------------------------------------------------------
+    def _operator(self, name: str, up: bool) -> None:
+        if up:
+            self.operators.add(name)
+        else:
+            self.operators.discard(name)
+            if not self.operators:
+                self._operators_gone_at = self.clock()
+
+    def operator_link(self, now: float) -> tuple[bool, float]:
+        """(an operator is there, seconds since the last one went: 0 while one is, inf when
+        none was ever seen)."""
+        if self.operators:
+            return True, 0.0
+        return False, max(0.0, now - self._operators_gone_at)
+
     def _accept(self, query: Any) -> None:
         now = self.clock()
         verb = str(query.key_expr).rsplit("/", 1)[-1]

@@ -197,6 +197,15 @@ def calibrate_rotors(path: str | Path, vehicle: Vehicle, *, rotors: int = 4,
     ``settle`` [s]: how long a motor output must have been steady (within ``pwm_tol`` us)
     before its ESC RPM counts. Raises CalibrationError naming what is missing or wrong.
     """
+    try:
+        return _calibrate_rotors(path, vehicle, rotors=rotors, settle=settle, pwm_tol=pwm_tol)
+    except KeyError as e:  # a damaged FMT: a message without a field it must have
+        raise CalibrationError(f"{path}: a logged message lacks its field {e.args[0]!r} (a "
+                               "damaged or foreign FMT definition?)") from None
+
+
+def _calibrate_rotors(path: str | Path, vehicle: Vehicle, *, rotors: int,
+                      settle: float, pwm_tol: int) -> RotorCalibration:
     p = Path(path)
     _check_dataflash(p)
     data = _load(p)

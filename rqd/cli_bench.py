@@ -25,14 +25,18 @@ SECTIONS: dict[str, str] = {
     "loop": "rqd.bench.loop",
     "zenoh": "rqd.bench.zenoh",
     "footprint": "rqd.bench.footprint",
+    "fleet": "rqd.bench.fleet",
 }
+# run only when named (rqd bench soak): 30 min (--quick: 60 s)
+EXTRA_SECTIONS: dict[str, str] = {"soak": "rqd.bench.soak"}
 
 
 def register(sub: Any) -> None:
     """Add ``bench``."""
     p = sub.add_parser("bench", help="performance benchmark: prints tables, writes JSON")
     p.add_argument("sections", nargs="*", metavar="SECTION",
-                   help=f"which to run (default all): {', '.join(SECTIONS)}")
+                   help=f"which to run (default all but {', '.join(EXTRA_SECTIONS)}): "
+                        f"{', '.join({**SECTIONS, **EXTRA_SECTIONS})}")
     p.add_argument("--quick", action="store_true", help="fewer samples (a smoke run)")
     p.add_argument("--out", default="bench.json", metavar="FILE", help="JSON results file")
     p.set_defaults(func=run)
@@ -40,11 +44,13 @@ def register(sub: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the chosen sections."""
+    known = {**SECTIONS, **EXTRA_SECTIONS}
+    everything = not args.sections
     chosen = args.sections or list(SECTIONS)
-    unknown = [s for s in chosen if s not in SECTIONS]
+    unknown = [s for s in chosen if s not in known]
     if unknown:
         print(f"rqd bench: unknown section(s) {', '.join(unknown)}; known: "
-              f"{', '.join(SECTIONS)}", file=sys.stderr)
+              f"{', '.join(known)}", file=sys.stderr)
         return 2
     results: dict[str, Any] = {"machine": {"python": platform.python_version(),
                                            "machine": platform.machine(),
@@ -53,14 +59,18 @@ def run(args: argparse.Namespace) -> int:
     failed = False
     for name in chosen:
         try:
-            mod = importlib.import_module(SECTIONS[name])
+            mod = importlib.import_module(known[name])
         except ImportError as e:
             print(f"[{name}] not available: {e}", file=sys.stderr)
             results["sections"][name] = {"error": f"not available: {e}"}
             continue
         t0 = time.monotonic()
         try:
-            res = mod.run(quick=args.quick)
+            if name == "footprint" and everything and not args.quick:
+                # the 10-minute hold when named; a minute in the full run (under 10 minutes)
+                res = mod.run(quick=False, hold=mod.HOLD_IN_ALL_S)
+            else:
+                res = mod.run(quick=args.quick)
         except Exception as e:  # a broken section must not hide the others
             print(f"[{name}] failed: {type(e).__name__}: {e}", file=sys.stderr)
             results["sections"][name] = {"error": f"{type(e).__name__}: {e}"}

@@ -12,6 +12,7 @@ from typing import Any
 from rqd.client import Client
 from rqd.config import ConfigError, load_config
 from rqd.config.zenoh import Zenoh
+from rqd.secret_files import SecretFileError
 
 
 def add_common(p: argparse.ArgumentParser) -> None:
@@ -87,7 +88,12 @@ def cmd(args: argparse.Namespace) -> int:
     except ConfigError as e:
         print(f"rqd cmd: {e}", file=sys.stderr)
         return 2
-    with Client(z, connect=connect_arg(args)) as c:
+    try:
+        c = Client(z, connect=connect_arg(args))
+    except SecretFileError as e:
+        print(f"rqd cmd: {e}", file=sys.stderr)
+        return 2
+    with c:
         reply = c.command(args.verb, payload, timeout=args.timeout)
     print(json.dumps(reply, indent=None))
     return 0 if reply.get("ok") is True else 1
@@ -136,7 +142,12 @@ def watch(args: argparse.Namespace) -> int:
 
     end = None if args.duration is None else time.monotonic() + args.duration
     tty = sys.stdout.isatty()
-    with Client(z, connect=connect_arg(args)) as c:
+    try:
+        client = Client(z, connect=connect_arg(args))
+    except SecretFileError as e:
+        print(f"rqd watch: {e}", file=sys.stderr)
+        return 2
+    with client as c:
         c.on_state(on_state)
         if args.events:
             c.on_event(on_event)

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from rqd.config import ConfigError, load_config
+from rqd.secret_files import SecretFileError, check_config_secrets
 
 
 def register(sub: Any) -> None:
@@ -45,9 +46,13 @@ def run(args: argparse.Namespace) -> int:
     """Run until stopped."""
     try:
         cfg = load_config(args.config)
+        check_config_secrets(cfg)  # before any driver starts
     except ConfigError as e:
         for p in e.problems:
             print(f"rqd run: {args.config}: {p}", file=sys.stderr)
+        return 2
+    except SecretFileError as e:
+        print(f"rqd run: {args.config}: {e}", file=sys.stderr)
         return 2
     setup_logging(cfg.logging.level)
     reason = asyncio.run(_main(cfg, Path(args.log) if args.log else None))

@@ -2,8 +2,10 @@
 
 ``--fast`` runs in one process in virtual time; ``--realtime`` (the default) runs the daemon
 against the fakes over the real protocols on loopback and serves Zenoh, so ``rqd cmd status``
-and ``rqd watch`` work from a second terminal. Exit 0 when the scenario passes, 1 when not,
-2 on bad usage.
+and ``rqd watch`` work from a second terminal. ``--vehicles N`` runs N vehicles in one world
+(:mod:`rqd.sim_fleet`; default scenario ``fleet``), real time through one ``rqd router`` so
+that ``rqd fleet watch --connect ROUTER`` follows them. Exit 0 when the scenario passes (every
+vehicle), 1 when not, 2 on bad usage.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -23,8 +26,12 @@ from rqd.scenario import list_scenarios, load_scenario, parse_sets
 def register(sub: Any) -> None:
     """Add ``sim``."""
     p = sub.add_parser("sim", help="run a scenario on fake hardware (default: hybrid)")
-    p.add_argument("--scenario", default="hybrid", metavar="NAME",
-                   help="a bundled scenario (see --list), a scenario file, or 'all'")
+    p.add_argument("--scenario", default=None, metavar="NAME",
+                   help="a bundled scenario (see --list), a scenario file, or 'all' (default: "
+                        "hybrid; with --vehicles: fleet)")
+    p.add_argument("--vehicles", type=int, default=None, metavar="N",
+                   help="N vehicles (rq1..rqN) in one world, each its own daemon and fakes, "
+                        "each an obstacle to the others; placed by the scenario's [fleet] table")
     p.add_argument("--list", action="store_true", help="list the scenarios and exit")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--realtime", action="store_true",
@@ -99,6 +106,10 @@ class _Progress:
 
 def run(args: argparse.Namespace) -> int:
     """Run one scenario or all of them."""
+    if args.vehicles is not None:
+        return run_fleet(args)
+    if args.scenario is None:
+        args.scenario = "hybrid"
     if args.list:
         for name in list_scenarios():
             sc = load_scenario(name)
@@ -154,3 +165,99 @@ def run(args: argparse.Namespace) -> int:
         print()
         print(all_table(results))
     return 0 if all(r["passed"] for r in results) else 1
+
+
+class _FleetProgress:
+    """Mode changes per vehicle (a terminal: one line with every vehicle's mode)."""
+
+    def __init__(self, vids: list[str], quiet: bool) -> None:
+        self.quiet, self.tty = quiet, sys.stderr.isatty()
+        self.modes = dict.fromkeys(vids, "")
+        self.t = dict.fromkeys(vids, 0.0)
+        self.last = 0.0
+        self.lock = threading.Lock()
+
+    def __call__(self, vid: str, t: float, s: dict[str, Any]) -> None:
+        if self.quiet:
+            return
+        mode = f"{s.get('mode')}/{s.get('substate')}".rstrip("/")
+        with self.lock:
+            changed = mode != self.modes[vid]
+            self.modes[vid], self.t[vid] = mode, t
+            now = time.monotonic()
+            if self.tty:
+                if now - self.last > 0.2:
+                    self.last = now
+                    line = "  ".join(f"{v} {self.t[v]:5.1f}s {m}" for v, m in self.modes.items())
+                    print(f"\r\x1b[K{line}"[:200], end="", file=sys.stderr, flush=True)
+            elif changed:
+                print(f"{vid} t={t:6.2f}s {mode}", file=sys.stderr, flush=True)
+
+    def done(self) -> None:
+        if self.tty and not self.quiet:
+            print(file=sys.stderr)
+
+
+def run_fleet(args: argparse.Namespace) -> int:
+    """``rqd sim --vehicles N``: one report per vehicle, a fleet table, exit 0 if all pass."""
+    from rqd.sim_fleet import fleet_table, plan, run_fleet_fast, run_fleet_realtime
+
+    if args.list or args.scenario == "all":
+        print("rqd sim: --vehicles runs one scenario (not --list or 'all')", file=sys.stderr)
+        return 2
+    try:
+        sets = parse_sets(args.set)
+        sc = load_scenario(args.scenario or "fleet", sets)
+        base, cfg_path = _config(args, sc.config_overrides)
+        seed0 = base.fakes.seed
+
+        def config_of(sc_i: Any, i: int) -> Any:
+            return scenario_config(args.config, sc_i.config_overrides, seed0 + i)[0]
+
+        members = plan(args.vehicles, sc, config_of)
+    except ConfigError as e:
+        for p in e.problems:
+            print(f"rqd sim: {e.source}: {p}", file=sys.stderr)
+        return 2
+    except ValueError as e:
+        print(f"rqd sim: {e}", file=sys.stderr)
+        return 2
+    mode = "fast" if args.fast else "realtime"
+    out = Path(args.out or f"out/sim/fleet-{sc.name}-{args.vehicles}")
+    out.mkdir(parents=True, exist_ok=True)
+    prog = _FleetProgress([m.vid for m in members], args.quiet)
+    if mode == "fast":
+        res = run_fleet_fast(sc, members, out, progress=prog)
+    else:
+        res = run_fleet_realtime(sc, members, out, progress=prog,
+                                 announce=lambda m: print(m, file=sys.stderr, flush=True))
+    prog.done()
+    reps = []
+    for m, r in zip(members, res.results, strict=True):
+        rep = report_dict(r, mode, cfg_path, m.cfg.fakes.seed, m.sc.experiment,
+                          m.sc.description)
+        rep["vehicle"] = m.vid
+        try:
+            from rqd.plots import write_plots
+            rep["plots"] = [str(p) for p in write_plots(out / m.vid, r)]
+        except ImportError:
+            rep["plots"] = []
+        write_report(out / m.vid, rep)
+        reps.append(rep)
+    fleet = {"scenario": sc.name, "mode": mode, "vehicles": len(members),
+             "passed": res.passed, "failure": res.failure, "wall_time_s": res.wall_time,
+             "pairs": res.pairs,
+             "members": [{"vehicle": m.vid, "scenario": m.sc.name, "offset": list(m.offset),
+                          "start_yaw": m.sc.start.yaw, "passed": r.passed,
+                          "report": str(out / m.vid / "report.json")}
+                         for m, r in zip(members, res.results, strict=True)]}
+    (out / "fleet.json").write_text(json.dumps(fleet, indent=1, default=str))
+    if args.json:
+        print(json.dumps({**fleet, "reports": reps}, default=str))
+    else:
+        for m, rep in zip(members, reps, strict=True):
+            print(f"[{m.vid}] " + summary_table(rep))
+            print()
+        print(fleet_table(res))
+        print(f"  reports: {out}/rq*/report.json, {out / 'fleet.json'}")
+    return 0 if res.passed else 1

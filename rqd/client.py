@@ -7,6 +7,9 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
+import re
+import socket
 import threading
 from collections.abc import Callable
 from typing import Any
@@ -14,7 +17,23 @@ from typing import Any
 import zenoh
 
 from rqd.config.zenoh import Zenoh
-from rqd.zenoh_session import alive_key, cmd_key, event_key, key, open_session, state_key
+from rqd.zenoh_session import (
+    alive_key,
+    cmd_key,
+    event_key,
+    key,
+    open_session,
+    operator_key,
+    state_key,
+)
+
+
+def operator_name(z: Zenoh) -> str:
+    """This operator's name in ``rqd/op/<name>/alive``: the Zenoh user name when there is one,
+    else ``<host>-<pid>`` (characters a key chunk cannot hold become ``_``)."""
+    user = z.usrpwd.user if z.usrpwd is not None and z.usrpwd.user else None
+    raw = user or f"{socket.gethostname()}-{os.getpid()}"
+    return re.sub(r"[^A-Za-z0-9_.-]", "_", raw)[:64] or "operator"
 
 
 def default_connect(z: Zenoh) -> tuple[str, ...]:
@@ -28,12 +47,19 @@ def default_connect(z: Zenoh) -> tuple[str, ...]:
 class Client:
     """A Zenoh peer that talks to one or more rqd daemons."""
 
-    def __init__(self, z: Zenoh, connect: tuple[str, ...] | None = None) -> None:
+    def __init__(self, z: Zenoh, connect: tuple[str, ...] | None = None, *,
+                 operator: bool = True) -> None:
         self.z = z
         self.session: zenoh.Session = open_session(
             z, mode="peer", connect=connect if connect is not None else default_connect(z),
             listen=())
         self._subs: list[Any] = []
+        self.operator = operator_name(z) if operator else None
+        """The name this client holds an operator token under (rqd/op/<name>/alive), which
+        vehicles with ``failsafe.operator_required`` watch; None: it holds none."""
+        if self.operator is not None:
+            self._subs.append(self.session.liveliness().declare_token(
+                operator_key(self.operator)))
 
     def __enter__(self) -> Client:
         return self

@@ -176,6 +176,10 @@ class TimingReport:
     stalls: int
 
 
+PERCENTILE_EVERY = 25
+"""Ticks between re-sorts of the lateness window (half a second at 50 Hz)."""
+
+
 class LoopTiming:
     """Lateness statistics of a periodic loop: median/p99 over a window, missed deadlines
     (woke after the next deadline had passed) and host stalls (lateness above a threshold;
@@ -189,6 +193,10 @@ class LoopTiming:
         self.missed = 0
         self.stalls = 0
         self.late_max = 0.0
+        self._pct: tuple[int, float, float] | None = None
+        """(ticks when computed, median, p99): the percentiles are re-sorted at most every
+        PERCENTILE_EVERY ticks (sorting the window at every state publish cost ~3 % of a fast
+        simulation)."""
 
     def record(self, deadline: float, woke: float) -> None:
         """One wake-up at ``woke`` for ``deadline``."""
@@ -203,9 +211,12 @@ class LoopTiming:
             self.missed += 1
 
     def report(self) -> TimingReport:
-        """Figures so far."""
-        xs = sorted(self._late)
-        med = xs[len(xs) // 2] if xs else 0.0
-        p99 = xs[min(len(xs) - 1, int(len(xs) * 0.99))] if xs else 0.0
-        return TimingReport(self.period, self.ticks, med, p99, self.late_max, self.missed,
-                            self.stalls)
+        """Figures so far (the percentiles at most PERCENTILE_EVERY ticks old)."""
+        pct = self._pct
+        if pct is None or self.ticks - pct[0] >= PERCENTILE_EVERY or self.ticks < pct[0]:
+            xs = sorted(self._late)
+            med = xs[len(xs) // 2] if xs else 0.0
+            p99 = xs[min(len(xs) - 1, int(len(xs) * 0.99))] if xs else 0.0
+            pct = self._pct = (self.ticks, med, p99)
+        return TimingReport(self.period, self.ticks, pct[1], pct[2], self.late_max,
+                            self.missed, self.stalls)

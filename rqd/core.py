@@ -57,6 +57,7 @@ from rqd.modes import (
     choose,
     phrase,
     rows_for,
+    secs,
 )
 from rqd.requests import (
     ArmRequest,
@@ -193,14 +194,21 @@ class Inputs:
     """The flight controller's armed state."""
     landed: LandedState = LandedState.UNKNOWN
     pose: Pose | None = None
+    pose_problem: str = ""
+    """Why ``pose`` is None, when the pose source says (the estimator's verdict)."""
     attitude: Attitude | None = None
     tilt: Tilt | None = None
     wheel: WheelSpeed | None = None
     battery: Battery | None = None
     collision: bool = False
     """A contact or collision was detected since the last step."""
+    collision_what: str = ""
+    """What the detector saw (for the event)."""
     servo_faults: tuple[str, ...] = ()
     """The servo's reported faults by name (empty: none)."""
+    operator: Link | None = None
+    """Some operator's liveliness token is there (``age_s``: since the last one went); None
+    when operators are not watched (``failsafe.operator_required`` off)."""
     fc_mode: str = ""
     """The flight controller's own flight mode (ArduCopter name, e.g. GUIDED, LAND)."""
     requests: tuple[Envelope, ...] = ()
@@ -448,7 +456,7 @@ class _Step:
             fc=LinkFact(i.fc.ok, i.fc.age_s, c.links.fc.timeout),
             servo=LinkFact(i.servo.ok, i.servo.age_s, c.links.servo.timeout),
             pose_age_s=None if i.pose is None else max(0.0, self.now - i.pose.t),
-            pose_limit_s=c.failsafe.pose_timeout,
+            pose_limit_s=c.failsafe.pose_timeout, pose_problem=i.pose_problem,
             theta=None if i.tilt is None else i.tilt.theta,
             flat_tolerance=c.failsafe.flat_tolerance,
             upright_tolerance=c.failsafe.upright_tolerance,
@@ -457,6 +465,14 @@ class _Step:
             stopped_speed=c.failsafe.stall_speed,
             aborting=s.transition is not None and s.transition.aborting,
             held=s.held, forced=forced, has_z=has_z)
+
+    def operator_lost(self) -> str | None:
+        op = self.inp.operator
+        if op is None or op.ok:
+            return None
+        if math.isinf(op.age_s):
+            return "no operator connected (no liveliness token under rqd/op/*/alive)"
+        return f"operator link lost (the last operator left {secs(op.age_s)} s ago)"
 
     def airborne(self) -> bool:
         lands = self.inp.landed
@@ -487,7 +503,7 @@ class _Step:
             fc_ok=i.fc.ok, fc_age_s=i.fc.age_s, fc_limit_s=c.links.fc.timeout,
             servo_ok=i.servo.ok, servo_age_s=i.servo.age_s, servo_limit_s=c.links.servo.timeout,
             pose_age_s=None if i.pose is None else max(0.0, now - i.pose.t),
-            setpoint_age_s=stream,
+            pose_problem=i.pose_problem, setpoint_age_s=stream,
             voltage=None if i.battery is None else i.battery.voltage,
             remaining=None if i.battery is None else i.battery.remaining,
             theta=None if i.tilt is None else i.tilt.theta,
@@ -499,7 +515,9 @@ class _Step:
             controller_aborted=ctrl_abort, wheel_speed=self.wheel_speed(),
             wheel_demand=i.roll.wheel_demand if tracking else 0.0,
             yaw_rate=0.0 if i.attitude is None else i.attitude.yaw_rate,
-            tracking=tracking, collision=i.collision, servo_faults=i.servo_faults,
+            tracking=tracking, collision=i.collision, collision_what=i.collision_what,
+            servo_faults=i.servo_faults,
+            operator_lost=self.operator_lost(),
             mpc_failures=i.roll.mpc_failures if tracking else 0)
 
     def effective(self, mode: Mode, held: Posture | None = None) -> Mode:

@@ -13,6 +13,7 @@ itself, so a hung loop trips it; a tick that raises stops the vehicle safely and
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import math
 import time
@@ -23,7 +24,9 @@ from typing import Any, Protocol
 from rqd.api import CommandRequest, ZenohApi, error_reply
 from rqd.clock import Clock, LoopTiming, MonotonicClock, RelativeClock
 from rqd.config import Config
-from rqd.core import Envelope
+from rqd.controllers.estimator import parse_mocap
+from rqd.core import Envelope, Link
+from rqd.fusion import MocapArrival
 from rqd.recorder import Recorder, pose_message
 from rqd.requests import VERBS, RequestError, parse_request
 from rqd.sdnotify import Notifier
@@ -45,6 +48,11 @@ class VehicleIO(Protocol):
     def take_errors(self) -> list[str]: ...
 
 
+MOCAP_MAX_BYTES = 4096
+"""A mocap pose is ~150 bytes of JSON; anything above this is refused unparsed."""
+MOCAP_ERROR_EVENT_PERIOD = 5.0
+"""At most one event per this many seconds about refused mocap payloads [s]."""
+
 SAFE = Actuation(wheel="hold", rotors=(0.0, 0.0, 0.0, 0.0))
 
 
@@ -58,6 +66,9 @@ class LoopStats:
     requests: int = 0
     refused_parse: int = 0
     tick_time_max: float = 0.0
+    mocap_refused: int = 0
+    last_mocap_error: str = ""
+    mocap_forwarded: int = 0
 
 
 @dataclass
@@ -149,13 +160,46 @@ class Daemon:
                                     {"id": env.id, "verb": req.verb, "args": req.payload})
         return envs
 
+    _next_mocap_event: float = -math.inf
+
+    def _mocap(self, now: float) -> list[MocapArrival]:
+        """Mocap samples that arrived since the last tick, parsed; refused ones counted and
+        reported (an event at most every MOCAP_ERROR_EVENT_PERIOD s). The newest is forwarded
+        to the flight controller when the tick says (``TickResult.forward``)."""
+        if self.api is None:
+            return []
+        raw = self.api.take_mocap()
+        if not self.tick.fusion.enabled:
+            return []
+        out: list[MocapArrival] = []
+        for arrival, payload in raw:
+            try:
+                if len(payload) > MOCAP_MAX_BYTES:
+                    raise ValueError(f"mocap: payload of {len(payload)} bytes (limit "
+                                     f"{MOCAP_MAX_BYTES})")
+                out.append((arrival, parse_mocap(json.loads(payload))))
+            except (ValueError, UnicodeDecodeError, RecursionError) as e:
+                self.stats.mocap_refused += 1
+                self.stats.last_mocap_error = str(e)[:200]
+                if now >= self._next_mocap_event:
+                    self._next_mocap_event = now + MOCAP_ERROR_EVENT_PERIOD
+                    self._event({"t": now, "level": "warning", "kind": "mocap_refused",
+                                 "message": f"mocap payload refused ({self.stats.mocap_refused} "
+                                            f"so far): {self.stats.last_mocap_error}"})
+        return out
+
     def step(self, now: float) -> TickResult | None:
         """One tick (public for tests): never raises; on an internal error commands SAFE."""
         t = now
         snap = self.io.snapshot(t)
         envs = self._requests(now)
+        mocap = self._mocap(now)
+        operator = None
+        if self.cfg.failsafe.operator_required:
+            ok, age = self.api.operator_link(now) if self.api is not None else (False, math.inf)
+            operator = Link(ok, age)
         try:
-            res = self.tick.step(t, snap, envs)
+            res = self.tick.step(t, snap, envs, mocap, operator)
         except Exception as e:  # the loop must survive, and the vehicle be made safe
             self.stats.tick_errors += 1
             self.stats.last_error = f"{type(e).__name__}: {e}"
@@ -168,6 +212,11 @@ class Daemon:
             return None
         heading = res.estimate.heading if res.estimate is not None else 0.0
         self.io.apply(res.actuation, heading, t)
+        fwd = getattr(self.io, "external_pose", None)
+        if fwd is not None:
+            for sample in res.forward:
+                fwd(sample, t)
+                self.stats.mocap_forwarded += 1
         for r in res.output.replies:
             req = self._pending.pop(r.request_id, None)
             if req is not None:
@@ -212,6 +261,12 @@ class Daemon:
             "ticks": rep.ticks, "tick_errors": self.stats.tick_errors}, self.cfg.vehicle)
         if self.api is not None:
             msg["api"] = self.api.stats.__dict__.copy()
+            msg["api"]["operators"] = sorted(self.api.operators)
+            if self.tick.fusion.enabled:
+                st = self.stats
+                msg["api"].update(mocap_refused=st.mocap_refused,
+                                  mocap_forwarded=st.mocap_forwarded,
+                                  last_mocap_error=st.last_mocap_error)
         self.last_state = msg
         if self.api is not None:
             self.api.publish_state(msg)

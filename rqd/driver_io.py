@@ -16,6 +16,7 @@ from collections.abc import Callable
 from typing import Any
 
 from rqd.config import Config
+from rqd.controllers.estimator import MocapSample
 from rqd.core import FlightAction
 from rqd.drivers.base import LinkState
 from rqd.drivers.fc import FcDriver
@@ -150,6 +151,13 @@ class DriverIO:
         elif a.kind == "land":
             self._offboard = False
             self._background("land", self.fc.land)
+
+    def external_pose(self, sample: MocapSample, now: float) -> None:
+        """Forward a mocap pose (arrived at ``now`` [s]) to the flight controller's EKF."""
+        try:
+            self.fc.send_vision(now, sample.position, sample.orientation)
+        except ValueError as e:
+            self.errors.append(f"vision: {e}")
 
     def apply(self, act: Actuation, heading: float, now: float) -> None:
         """Hand one tick's actuation to the drivers (non-blocking)."""

@@ -72,6 +72,7 @@ class Thresholds:
     battery_critical_remaining: float
     battery_delay: float
     tip_over_angle: float
+    operator_timeout: float
     stall_time: float
     stall_speed: float
     stall_demand: float
@@ -90,6 +91,7 @@ class Thresholds:
                    battery_low_remaining=f.battery_low_remaining,
                    battery_critical_remaining=f.battery_critical_remaining,
                    battery_delay=f.battery_delay, tip_over_angle=f.tip_over_angle,
+                   operator_timeout=f.operator_timeout,
                    stall_time=f.stall_time, stall_speed=f.stall_speed,
                    stall_demand=f.stall_demand, stall_yaw_rate=f.stall_yaw_rate,
                    overshoot_limit=cfg.controllers.transition.overshoot_limit,
@@ -107,6 +109,8 @@ class Inputs:
     servo_age_s: float = 0.0
     servo_limit_s: float = 0.1
     pose_age_s: float | None = 0.0
+    pose_problem: str = ""
+    """Why there is no pose, when the pose source says (e.g. the estimator's verdict)."""
     setpoint_age_s: float | None = None
     """Age of the streamed velocity setpoint; None when no stream is expected."""
     voltage: float | None = None
@@ -130,9 +134,12 @@ class Inputs:
     tracking: bool = False
     """Rolling along a path (the stall check's 'driving')."""
     collision: bool = False
+    collision_what: str = ""
     mpc_failures: int = 0
     servo_faults: tuple[str, ...] = ()
     """The servo's fault bits by name (over_temperature, stall, ...)."""
+    operator_lost: str | None = None
+    """Why no operator is there (None: one is, or operators are not watched)."""
 
 
 Condition = Callable[[Inputs, Thresholds], "str | None"]
@@ -167,6 +174,10 @@ def _servo_lost(i: Inputs, th: Thresholds) -> str | None:
     return f"servo link lost (age {secs(i.servo_age_s)} s > {secs(i.servo_limit_s)} s)"
 
 
+def _operator_lost(i: Inputs, th: Thresholds) -> str | None:
+    return i.operator_lost
+
+
 def _servo_fault(i: Inputs, th: Thresholds) -> str | None:
     if not i.servo_faults:
         return None
@@ -175,7 +186,7 @@ def _servo_fault(i: Inputs, th: Thresholds) -> str | None:
 
 def _pose_stale(i: Inputs, th: Thresholds) -> str | None:
     if i.pose_age_s is None:
-        return "no pose received"
+        return i.pose_problem or "no pose received"
     if i.pose_age_s > th.pose_timeout:
         return f"pose stale (age {i.pose_age_s:.2f} s > {th.pose_timeout:.2f} s)"
     return None
@@ -243,7 +254,9 @@ def _transition_aborted(i: Inputs, th: Thresholds) -> str | None:
 
 
 def _collision(i: Inputs, th: Thresholds) -> str | None:
-    return "collision detected" if i.collision else None
+    if not i.collision:
+        return None
+    return i.collision_what or "collision detected"
 
 
 def _controller(i: Inputs, th: Thresholds) -> str | None:
@@ -349,6 +362,16 @@ SPECS: tuple[Spec, ...] = (
           M.TRANSITIONING: A.HOLD, M.ROLLING: A.HOLD},
          Clear.ON_MODE_CHANGE,
          "Stops and holds (a transition aborts). stop, roll, goto or land leave the hold."),
+    Spec("operator_lost", _operator_lost,
+         {**_GROUND_WARN, M.TAKING_OFF: A.HOLD, M.FLYING: A.HOLD, M.LANDING: A.WARN,
+          M.TRANSITIONING: A.WARN, M.ROLLING: A.HOLD},
+         Clear.WHEN_CLEARED,
+         "With failsafe.operator_required, no operator's liveliness token for "
+         "failsafe.operator_timeout s: rolling stops and holds; flying holds, then lands after "
+         "failsafe.hold_then_land s; a transition finishes to its side first (then holds "
+         "upright, or stays landed). Clears when an operator is back; then stop, roll, goto "
+         "or land leave the hold.",
+         delay=lambda th: th.operator_timeout, escalate={M.FLYING: A.LAND, M.TAKING_OFF: A.LAND}),
     Spec("controller_failure", _controller,
          {M.ROLLING: A.HOLD}, Clear.ON_MODE_CHANGE,
          "The rolling MPC keeps failing: stops and holds. stop or roll leave the hold."),

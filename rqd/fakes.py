@@ -5,6 +5,12 @@ plant stepped in real time by one thread, the servo's loops ticked under the sam
 ``rqd fakes`` runs this for any client (MAVSDK, MAVProxy, python-can, ``rqd run``). For
 simulation reports it also publishes the plant's ground truth on the Zenoh key
 ``rqd/<vid>/sim/truth`` (never used by the daemon: only by the scenario runner's metrics).
+When the config's pose comes from motion capture (``estimator.pose_source = "mocap"``) it is
+also the motion-capture system: poses with the sensor model of ``[fakes.sensors]``
+(:mod:`rqd.drivers.fake.mocap`) on ``rqd/<vid>/mocap``, from a Zenoh peer that connects to
+the daemon's endpoints (its ``zenoh.listen``, loopback for a wildcard address, and
+``zenoh.connect``), stamped at capture with this process's monotonic clock (a steady sender
+clock that is not the daemon's: ``mocap_clock = "unsynced"``).
 """
 
 from __future__ import annotations
@@ -17,6 +23,7 @@ from typing import Any
 
 from rqd.config import Config
 from rqd.drivers.fake.fc_link import FcUdpServer, RealTimeRunner, build_fc
+from rqd.drivers.fake.mocap import MocapSensor, mocap_payload
 from rqd.drivers.fake.plant import Plant
 from rqd.drivers.fake.servo import FakeRmdx
 from rqd.drivers.fake.socketcand import DeviceHost, SocketcandServer
@@ -24,6 +31,9 @@ from rqd.drivers.fake.world import World
 from rqd.scenario import Start
 
 TRUTH_RATE = 50.0  # Hz
+MOCAP_POLL_RATE = 500.0
+"""How often the mocap thread looks at the plant [Hz] (captures at the sensor's own rate; the
+delivery time is quantised to this)."""
 
 
 def truth_key(vid: str) -> str:
@@ -65,6 +75,9 @@ class FakeHardware:
     servo: FakeRmdx = field(init=False)
     _session: Any = field(init=False, default=None)
     _truth_thread: threading.Thread | None = field(init=False, default=None)
+    _mocap_thread: threading.Thread | None = field(init=False, default=None)
+    mocap: MocapSensor | None = field(init=False, default=None)
+    mocap_published: int = field(init=False, default=0)
     _stop: threading.Event = field(default_factory=threading.Event)
 
     def __post_init__(self) -> None:
@@ -80,6 +93,15 @@ class FakeHardware:
         host.lock = self.runner.lock  # one lock over the one plant
         self.can_server = SocketcandServer(host, port=cfg.fakes.servo_port,
                                            channel=cfg.links.servo.channel)
+        if cfg.estimator.pose_source == "mocap":
+            self.mocap = MocapSensor(cfg.fakes.sensors, seed=cfg.fakes.seed,
+                                     stamp_clock=time.monotonic)
+
+    def mocap_connect(self) -> tuple[str, ...]:
+        """Where the mocap publisher connects: the daemon's endpoints."""
+        z = self.cfg.zenoh
+        eps = [e.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]") for e in z.listen]
+        return tuple(dict.fromkeys([*eps, *z.connect]))
 
     def endpoints(self) -> dict[str, Any]:
         """Where clients connect (the first line of ``rqd fakes``)."""
@@ -93,13 +115,39 @@ class FakeHardware:
         """Start the servo server and the real-time plant thread."""
         self.can_server.start()
         self.runner.start()
-        if self.truth_listen:
+        if self.truth_listen or self.mocap is not None:
             from rqd.zenoh_session import open_session
-            self._session = open_session(self.cfg.zenoh, mode="peer",
-                                         listen=(self.truth_listen,), connect=())
+            self._session = open_session(
+                self.cfg.zenoh, mode="peer",
+                listen=(self.truth_listen,) if self.truth_listen else (),
+                connect=self.mocap_connect() if self.mocap is not None else ())
+        if self.truth_listen:
             self._truth_thread = threading.Thread(target=self._truth, name="fake-truth",
                                                   daemon=True)
             self._truth_thread.start()
+        if self.mocap is not None:
+            self._mocap_thread = threading.Thread(target=self._mocap, name="fake-mocap",
+                                                  daemon=True)
+            self._mocap_thread.start()
+
+    def _mocap(self) -> None:
+        from rqd.zenoh_session import mocap_key
+
+        assert self.mocap is not None
+        pub = self._session.declare_publisher(mocap_key(self.cfg.zenoh.vehicle_id))
+        period = 1.0 / MOCAP_POLL_RATE
+        nxt = time.monotonic()
+        while not self._stop.is_set():
+            with self.runner.lock:
+                got = self.mocap.poll(self.plant)
+            for _, s in got:
+                pub.put(json.dumps(mocap_payload(s)))
+                self.mocap_published += 1
+            nxt += period
+            now = time.monotonic()
+            if nxt < now:
+                nxt = now
+            time.sleep(max(0.0, nxt - now))
 
     def _truth(self) -> None:
         pub = self._session.declare_publisher(truth_key(self.cfg.zenoh.vehicle_id))
@@ -122,8 +170,9 @@ class FakeHardware:
     def stop_all(self) -> None:
         """Stop everything and release the ports."""
         self._stop.set()
-        if self._truth_thread is not None:
-            self._truth_thread.join(2.0)
+        for th in (self._truth_thread, self._mocap_thread):
+            if th is not None:
+                th.join(2.0)
         if self._session is not None:
             self._session.close()
         self.runner.stop()

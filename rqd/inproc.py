@@ -17,8 +17,10 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from rqd.config import Config
 from rqd.controllers import wheel as gear
+from rqd.controllers.estimator import MocapSample
 from rqd.core import FlightAction, FlightSetpoint
 from rqd.drivers.fake.fc import FakeFC
+from rqd.drivers.fake.mocap import vision_message
 from rqd.drivers.fc import euler_frd_ned_to_flu_enu, ned_to_enu, quaternion_from_euler, yaw_enu_to_ned
 from rqd.drivers.rotors import rotor_command
 from rqd.drivers.servo import fault_names, make_backend
@@ -126,6 +128,10 @@ class InProcessFc:
                 self.fc.time_boot_ms(now), 1, 1, MAV_FRAME_LOCAL_NED, MASK_VELOCITY,
                 0, 0, 0, n, e, d, 0, 0, 0, yaw, 0)
         self._send(msg, now)
+
+    def vision(self, sample: MocapSample, now: float) -> None:
+        """VISION_POSITION_ESTIMATE, as the MAVSDK driver's mocap forwarding sends it."""
+        self._send(vision_message(sample, max(0, int(now * 1e6))), now)
 
     def rotors(self, thrusts: tuple[float, float, float, float], now: float) -> None:
         """MAV_CMD_DO_SET_ACTUATOR through the rotor chain (every control tick)."""

@@ -173,6 +173,8 @@ class Facts:
     """The posture FAILSAFE was entered in."""
     forced: bool = False
     has_z: bool = False
+    pose_problem: str = ""
+    """Why there is no pose, when the pose source says (e.g. the estimator's verdict)."""
 
     @property
     def posture(self) -> Posture:
@@ -207,7 +209,7 @@ def check(cond: Cond, f: Facts) -> str | None:
             return _link("servo", f.servo)
         case Cond.POSE_FRESH:
             if f.pose_age_s is None:
-                return "no pose received yet"
+                return f.pose_problem or "no pose received yet"
             if f.pose_age_s > f.pose_limit_s:
                 return f"pose stale (age {secs(f.pose_age_s)} s > {secs(f.pose_limit_s)} s)"
             return None

@@ -9,10 +9,17 @@ over the same spot, all clipped to ``limit``) while holding its altitude with th
 then flips back to GUIDED and hands the vehicle back to rqd.
 
 An aggressive pilot (experiment 6's manual flight, the paper's run G3): with ``course`` set,
-the pilot races from marker to marker (plan-view offsets from where it took over, cycled),
-as fast as ``speed`` and the lean ``limit`` allow, braking hard into each marker and punching
-the throttle to each marker's height (``heights``): back-and-forth dashes, climbs and dives
-at large lean angles, as a human flies to empty a pack. The sines, if any, add on top.
+the pilot races from marker to marker (plan-view offsets from where it took over, cycled;
+north/east or forward/right of the nose, ``course_frame``), as fast as ``speed`` and the lean
+``limit`` allow, braking hard into each marker (and, with ``stop_speed``, turning back only
+once stopped on it, or circling it for ``orbit_seconds`` with ``orbit_radius``) and punching
+the throttle to each marker's height (``heights``; with ``climb_speed`` racing there and
+braking as late as the thrust allows): back-and-forth dashes, climbs and dives at large
+lean angles, as a human flies to empty a pack. With ``thrust_g`` (the vehicle's thrust over
+weight, as the pilot knows it by feel) the pilot leans no further than full thrust still
+holds the height at. The sticks act in the frame of the heading the flight controller holds
+(the pilot leaves yaw alone), as ArduPilot's Stabilize reads them. The sines, if any, add on
+top.
 
 :class:`Pilot` is pure (time and observations come in, MAVLink field values go out); the
 transports are :class:`rqd.sim_fast` (messages handed to the fake FC in-process) and
@@ -43,6 +50,13 @@ ENGAGE_SECONDS = 0.5  # s of hover throttle before the mode switch
 SWITCH_RESEND = 0.5  # s between mode-switch messages until the heartbeat shows the mode
 SWITCH_TIMEOUT = 5.0  # s to see the mode switch before the pilot gives up
 G = 9.80665  # m/s^2, only to scale the pilot's own corrections (a human's feel, not physics)
+LEAN_FLOOR = 0.35  # rad, the least lean a course pilot keeps to steer with while climbing
+ORBIT_RADIAL_GAIN = 8.0  # 1/s^2, circling: pull per metre outside the circle
+ORBIT_RADIAL_DAMPING = 4.0  # 1/s, circling: pull per m/s outward
+ORBIT_GAIN = 3.0  # 1/s, circling: accel along the circle per m/s of speed error
+ORBIT_LEAD = 0.12  # s, circling: the accel is aimed this far ahead (the FC's lag)
+STOP_GAIN = 3.0  # 1/s, turn-back markers: speed per metre to go, near the marker
+CLIMB_NEAR_GAIN = 2.0  # 1/s, racing heights: climb rate per metre to go, near the height
 
 
 class Sine(Model):
@@ -65,6 +79,9 @@ class PilotSpec(Model):
     course: tuple[tuple[float, float], ...] = Field(
         (), max_length=64, description="Aggressive flying: markers raced to in turn, "
                                        "(north, east) from where the pilot took over [m]")
+    course_frame: Literal["world", "heading"] = Field(
+        "world", description="Course offsets: (north, east), or (forward, right) of the "
+                             "heading the pilot took over at")
     heights: tuple[float, ...] = Field(
         (), max_length=64, description="Height of each course marker [m] (empty: altitude)")
     speed: float = Field(4.0, gt=0, le=30, description="Course: top ground speed [m/s]")
@@ -72,12 +89,29 @@ class PilotSpec(Model):
                               description="Course: accel per m/s of speed error [1/s]")
     reach: float = Field(0.5, gt=0, le=10, description="Course: a marker counts as reached "
                                                        "this close [m]")
+    stop_speed: float | None = Field(None, gt=0, le=30,
+                                     description="Course: a marker counts as reached only "
+                                                 "when this slow [m/s] (a turn-back point; "
+                                                 "None: at any speed)")
     brake: float = Field(0.8, gt=0, le=1.0, description="Course: braking deceleration as a "
                                                          "fraction of g tan(limit) [-]")
     stick_rate: float | None = Field(None, gt=0, le=100,
                                      description="Course: fastest change of the roll/pitch "
                                                  "command, a thumb's speed [rad/s] "
                                                  "(None: no limit)")
+    orbit_radius: float | None = Field(
+        None, gt=0.05, le=20, description="Course: at each marker, circle it this close [m] "
+                                          "(clockwise, then counter-clockwise at the next; "
+                                          "None: fly on at once)")
+    orbit_speed: float = Field(2.5, gt=0, le=30, description="Course: speed round a marker "
+                                                             "[m/s]")
+    orbit_seconds: float = Field(3.0, gt=0, le=600,
+                                 description="Course: time circling each marker [s]")
+    thrust_g: float | None = Field(None, gt=1.0, le=10,
+                                   description="Course: the vehicle's full thrust over its "
+                                               "weight as the pilot knows it by feel [-]; "
+                                               "the lean is kept where that thrust still "
+                                               "gives the climb wanted (None: limit only)")
     ramp: float = Field(2.0, ge=0, le=60, description="Envelope rise and fall time [s]")
     roll: tuple[Sine, ...] = ()
     pitch: tuple[Sine, ...] = ()
@@ -88,6 +122,18 @@ class PilotSpec(Model):
     hold_damping: float = Field(1.2, ge=0, le=10,
                                 description="Position hold: accel per m/s [1/s]")
     hold_limit: float = Field(0.06, ge=0, le=0.3, description="Largest hold correction [rad]")
+    climb_speed: float | None = Field(
+        None, gt=0, le=20, description="Course: race from height to height as fast as this "
+                                       "climb rate [m/s] allows, braking as late as the "
+                                       "thrust lets it (None: the height hold's P and D)")
+    descent_speed: float = Field(2.0, gt=0, le=20,
+                                 description="Course, with climb_speed: fastest descent [m/s]")
+    climb_brake: float = Field(0.5, gt=0, le=1.0,
+                               description="Course, with climb_speed: vertical braking as a "
+                                           "fraction of what the thrust could do [-]")
+    climb_gain: float = Field(6.0, gt=0, le=50,
+                              description="Course, with climb_speed: vertical accel per m/s "
+                                          "of climb-rate error [1/s]")
     climb_accel: float = Field(3.0, ge=0, le=20, description="Height hold P [1/s^2]")
     climb_damping: float = Field(2.5, ge=0, le=20, description="Height hold D [1/s]")
     throttle_swing: float = Field(0.8, gt=0, le=1.0,
@@ -184,6 +230,10 @@ class Pilot:
     legs: int = 0
     """Course markers reached so far."""
     _last_cmd: tuple[float, float, float] | None = None
+    _yaw_ref: float | None = None
+    """Course: the heading [rad] the FC held when the pilot took over (the sticks' frame)."""
+    _orbit_since: float | None = None
+    """Course: fly time [s] the circling of the present marker began (None: not circling)."""
     """Course: (fly time [s], roll, pitch [rad]) last commanded, for the stick rate."""
 
     @property
@@ -225,28 +275,50 @@ class Pilot:
         assert obs.position is not None and self._home is not None and self._alt is not None
         n, e, d = obs.position
         vn, ve, vd = obs.velocity
-        lean = min(sp.limit, self.angle_max)
-        a_max = G * math.tan(lean)
         k = self.legs % len(sp.course)
-        tn, te = self._home[0] + sp.course[k][0], self._home[1] + sp.course[k][1]
-        if self.phase == "fly" and 0 < t < sp.duration - sp.ramp \
-                and math.hypot(tn - n, te - e) < sp.reach:
+        tn, te = self._marker(k)
+        flying = self.phase == "fly" and 0 < t < sp.duration - sp.ramp
+        orbit = sp.orbit_radius
+        if flying and orbit is not None and self._orbit_since is None \
+                and math.hypot(tn - n, te - e) < orbit + sp.reach:
+            self._orbit_since = t
+        done = self._orbit_since is not None and t - self._orbit_since >= sp.orbit_seconds \
+            if orbit is not None else math.hypot(tn - n, te - e) < sp.reach and (
+                sp.stop_speed is None or math.hypot(vn, ve) < sp.stop_speed)
+        if flying and done:
             self.legs += 1
+            self._orbit_since = None
             k = self.legs % len(sp.course)
-            tn, te = self._home[0] + sp.course[k][0], self._home[1] + sp.course[k][1]
+            tn, te = self._marker(k)
         height = sp.heights[k] if sp.heights else self._alt
-        if 0 < t < sp.duration - sp.ramp:
-            dn, de = tn - n, te - e
-            dist = math.hypot(dn, de)
-            v_want = min(sp.speed, math.sqrt(2 * sp.brake * a_max * dist))
-            wn, we = (v_want * dn / dist, v_want * de / dist) if dist > 1e-6 else (0.0, 0.0)
-        else:  # before and at the end: brake to a hover where it is
-            wn = we = 0.0
-        an, ae = sp.speed_gain * (wn - vn), sp.speed_gain * (we - ve)
+        a_up = self._vertical(height - (-d), -vd)
+        lean = min(sp.limit, self.angle_max)
+        if sp.thrust_g is not None and G + a_up > 0:
+            # no more lean than full thrust can carry while giving the climb wanted (a
+            # pilot levels out to stop a sink), but never so little that it cannot steer
+            lean = min(lean, max(LEAN_FLOOR, math.acos(min(1.0, (G + a_up) / (sp.thrust_g * G)))))
+        a_max = G * math.tan(lean)
+        if flying and orbit is not None and self._orbit_since is not None:
+            an, ae = self._orbit(tn, te, n, e, vn, ve, orbit)
+        else:
+            if 0 < t < sp.duration - sp.ramp:
+                dn, de = tn - n, te - e
+                dist = math.hypot(dn, de)
+                v_want = min(sp.speed, math.sqrt(2 * sp.brake * a_max * dist))
+                if sp.stop_speed is not None:  # stopping on the marker: settle onto it
+                    v_want = min(v_want, STOP_GAIN * dist)
+                wn, we = (v_want * dn / dist, v_want * de / dist) if dist > 1e-6 else (0.0, 0.0)
+            else:  # before and at the end: brake to a hover where it is
+                wn = we = 0.0
+            an, ae = sp.speed_gain * (wn - vn), sp.speed_gain * (we - ve)
         a = math.hypot(an, ae)
         if a > a_max:
             an, ae = an * a_max / a, ae * a_max / a
-        yaw = obs.attitude[2] if obs.attitude is not None else 0.0
+        # the sticks act in the frame of the heading the flight controller holds (the pilot
+        # leaves the yaw stick alone, so that is the heading it took over at), not of the
+        # nose, which swings about it in hard flying
+        yaw = self._yaw_ref if self._yaw_ref is not None else \
+            obs.attitude[2] if obs.attitude is not None else 0.0
         c, s = math.cos(yaw), math.sin(yaw)
         a_f, a_r = c * an + s * ae, -s * an + c * ae
         # forward acceleration wants the nose down (pitch < 0), right wants roll right
@@ -257,9 +329,57 @@ class Pilot:
             step = sp.stick_rate * max(0.0, t - t0)
             roll, pitch = r0 + _clip(roll - r0, step), p0 + _clip(pitch - p0, step)
         self._last_cmd = (t, roll, pitch)
-        a_up = sp.climb_accel * (height - (-d)) - sp.climb_damping * (-vd)
         thr = 0.5 * (1 + _clip(a_up / G, sp.throttle_swing))
         return roll, pitch, thr
+
+    def _marker(self, k: int) -> tuple[float, float]:
+        """Course marker k (north, east) [m]: its offsets are from where the pilot took
+        over, north/east or (course_frame "heading") forward/right of the heading then."""
+        sp = self.spec
+        assert self._home is not None
+        a, b = sp.course[k]
+        if sp.course_frame == "heading":
+            yaw = self._yaw_ref or 0.0
+            a, b = a * math.cos(yaw) - b * math.sin(yaw), a * math.sin(yaw) + b * math.cos(yaw)
+        return self._home[0] + a, self._home[1] + b
+
+    def _orbit(self, cn: float, ce: float, n: float, e: float, vn: float, ve: float,
+               radius: float) -> tuple[float, float]:
+        """Course: the (north, east) acceleration [m/s^2] circling the marker at (cn, ce)
+        [m] at ``radius`` [m] and orbit_speed: the pull toward the centre that the speed
+        along the circle needs, plus corrections of speed and radius, aimed ahead by what
+        the turn does while the flight controller follows (a pilot leads a tight turn)."""
+        sp = self.spec
+        rn, re_ = n - cn, e - ce
+        rho = math.hypot(rn, re_)
+        un, ue = (rn / rho, re_ / rho) if rho > 1e-6 else (1.0, 0.0)
+        turn = 1.0 if self.legs % 2 == 0 else -1.0  # clockwise seen from above first
+        tn, te = -turn * ue, turn * un  # along the circle
+        v_t, v_r = vn * tn + ve * te, vn * un + ve * ue
+        pull = v_t * v_t / max(rho, 0.5 * radius) + ORBIT_RADIAL_GAIN * (rho - radius) \
+            + ORBIT_RADIAL_DAMPING * v_r
+        push = min(sp.speed_gain, ORBIT_GAIN) * (sp.orbit_speed - v_t)
+        an, ae = -un * pull + tn * push, -ue * pull + te * push
+        lead = turn * ORBIT_LEAD * v_t / max(rho, 0.5 * radius)  # rad, the turn's rotation
+        c, s = math.cos(lead), math.sin(lead)
+        return c * an - s * ae, s * an + c * ae
+
+    def _vertical(self, dh: float, v_up: float) -> float:
+        """Course: the up acceleration [m/s^2] wanted with the marker's height dh [m] above
+        and climbing at v_up [m/s]: the height hold's P and D, or (climb_speed set) a race
+        to the height braking as late as it can: a climb is braked by cutting the throttle
+        (g), a descent by the thrust left over the weight ((thrust_g - 1) g, or 1 g)."""
+        sp = self.spec
+        if sp.climb_speed is None:
+            return sp.climb_accel * dh - sp.climb_damping * v_up
+        spare = (sp.thrust_g - 1.0) * G if sp.thrust_g is not None else G
+        if dh >= 0:
+            v_want = min(sp.climb_speed, math.sqrt(2 * sp.climb_brake * G * dh),
+                         CLIMB_NEAR_GAIN * dh)
+        else:
+            v_want = -min(sp.descent_speed, math.sqrt(2 * sp.climb_brake * spare * -dh),
+                          CLIMB_NEAR_GAIN * -dh)
+        return sp.climb_gain * (v_want - v_up)
 
     def _manual(self, roll: float, pitch: float, thr: float) -> tuple[int, int, int, int]:
         """MANUAL_CONTROL fields as ArduPilot reads them (y roll, x = -pitch, z throttle)."""
@@ -286,6 +406,8 @@ class Pilot:
             if obs.mode == want:
                 self.phase = "fly"
                 self.fly_t0 = now
+                if obs.attitude is not None:
+                    self._yaw_ref = obs.attitude[2]
             else:
                 return self._switching(now, want, man)
         if self.phase == "fly":

@@ -76,7 +76,7 @@ class Router:
 def zenohd_config(z: Zenoh) -> dict[str, Any]:
     """The same router as a zenohd config (nested JSON, for ``zenohd -c FILE``)."""
     out: dict[str, Any] = {}
-    for path, value in config_dict(z, mode="router").items():
+    for path, value in config_dict(z, mode="router", secrets=False).items():
         node = out
         *parents, leaf = path.split("/")
         for p in parents:

@@ -13,12 +13,14 @@ names numbers that any value written ``"${expr}"`` uses (+ - * / and parentheses
 can change them: ``rqd sim --scenario exp6 --set duration=2880``. A criterion may carry the
 paper's figure (``paper``), an ``aim`` past the paper's bar (reported as met or not), ``gate =
 false`` (reported, never fails the run) or ``op = "report"`` (a figure with no bar). ``[paper]``
-holds reference data for reports (experiment 6's Table 1).
+holds reference data for reports (experiment 6's Table 1). ``[fleet]`` says where the
+vehicles of ``rqd sim --vehicles N`` start (:class:`Fleet`) and what the fleet must meet.
 """
 
 from __future__ import annotations
 
 import ast
+import math
 import operator
 import re
 import tomllib
@@ -105,6 +107,52 @@ class Criterion(Model):
         return x == self.value
 
 
+class FleetVehicle(Model):
+    """One vehicle of a fleet run, by its place in the fleet (the first is rq1)."""
+
+    offset: Vec2 | None = Field(None, description="Its start in the shared world [m] "
+                                                  "(default: its index times Fleet.spacing)")
+    yaw: float | None = Field(None, ge=-2 * math.pi, le=2 * math.pi,
+                              description="Its start heading [rad] (default: the scenario's "
+                                          "plus its index times Fleet.yaw_step)")
+    scenario: str | None = Field(None, description="Another scenario for this vehicle "
+                                                   "(bundled name or file)")
+
+
+def _fleet_criteria() -> tuple[Criterion, ...]:
+    return (Criterion(metric="vehicle_contacts", op="<=", value=0,
+                      label="no contact with another vehicle"),
+            Criterion(metric="min_vehicle_gap_m", op="report",
+                      label="closest gap to another vehicle [m]"))
+
+
+class Fleet(Model):
+    """Where the vehicles of ``rqd sim --vehicles N`` start and what they must meet. Each
+    vehicle flies the scenario in its own frame (its start is its frame's origin, as a real
+    flight controller's is where it boots); the frames are placed in one shared world, whose
+    boxes are every vehicle's world boxes, and each vehicle is a moving obstacle to all."""
+
+    spacing: Vec2 = Field((0.0, 2.0), description="Vehicle i (from 0) starts at i * spacing "
+                                                  "in the shared world [m]")
+    yaw_step: float = Field(0.0, ge=-2 * math.pi, le=2 * math.pi,
+                            description="... turned by i * yaw_step from the start yaw [rad]")
+    vehicles: tuple[FleetVehicle, ...] = Field((), max_length=256,
+                                               description="Per-vehicle overrides, by index")
+    criteria: tuple[Criterion, ...] = Field(default_factory=_fleet_criteria,
+                                            description="Judged per vehicle on its fleet "
+                                                        "figures (vehicle_contacts, "
+                                                        "min_vehicle_distance_m, "
+                                                        "min_vehicle_gap_m)")
+
+    def placement(self, i: int, start_yaw: float) -> tuple[Vec2, float]:
+        """Vehicle ``i``'s (offset [m], start yaw [rad])."""
+        over = self.vehicles[i] if i < len(self.vehicles) else FleetVehicle()
+        off = over.offset if over.offset is not None else (i * self.spacing[0],
+                                                           i * self.spacing[1])
+        yaw = over.yaw if over.yaw is not None else start_yaw + i * self.yaw_step
+        return off, yaw
+
+
 class Scenario(Model):
     """A whole scenario."""
 
@@ -122,6 +170,8 @@ class Scenario(Model):
                                    description="Values a '${expr}' string uses (rqd sim --set)")
     paper: dict[str, Any] = Field(default_factory=dict,
                                   description="The paper's reference figures (reports, tables)")
+    fleet: Fleet = Field(default_factory=Fleet,
+                         description="rqd sim --vehicles N: where the vehicles start")
 
 
 def scenario_dir() -> Path:

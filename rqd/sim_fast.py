@@ -18,9 +18,11 @@ from typing import Any
 from rqd.clock import LoopTiming
 from rqd.config import Config
 from rqd.drivers.fake.fc import FakeFC
+from rqd.drivers.fake.mocap import MocapSensor
 from rqd.drivers.fake.plant import Plant
 from rqd.drivers.fake.servo import FakeRmdx
 from rqd.fakes import place, truth_sample
+from rqd.fusion import MocapArrival
 from rqd.inproc import InProcessFc, InProcessPilot, InProcessServo, apply, snapshot
 from rqd.metrics import Metrics
 from rqd.pilot import Pilot, angle_max_of
@@ -75,121 +77,173 @@ def build_plant(cfg: Config, sc: Scenario) -> Plant:
     return plant
 
 
+class FastVehicle:
+    """One vehicle of a fast run, advanced one plant step at a time (:meth:`advance`): its
+    plant, fake FC and servo, tick, script runner and metrics. :func:`run_fast` runs one;
+    :mod:`rqd.sim_fleet` steps several together in one virtual time."""
+
+    def __init__(self, cfg: Config, sc: Scenario, out: Path | None = None,
+                 progress: Callable[[float, dict[str, Any]], None] | None = None,
+                 plant: Plant | None = None) -> None:
+        self.wall0 = time.perf_counter()
+        self.cfg, self.sc, self.progress = cfg, sc, progress
+        self.plant = plant if plant is not None else build_plant(cfg, sc)
+        self.fake_fc = FakeFC(cfg, self.plant, now=0.0)
+        self.fake_servo = FakeRmdx(cfg.links.servo.motor_id, cfg.vehicle.wheel, self.plant)
+        self.fc = InProcessFc(cfg, self.fake_fc)
+        self.servo = InProcessServo(cfg, self.fake_servo)
+        self.tick = Tick(cfg)
+        self.mocap = (MocapSensor(cfg.fakes.sensors, seed=cfg.fakes.seed)
+                      if self.tick.fusion.enabled else None)
+        """Motion capture of the plant, when the pose comes from it (estimator.pose_source)."""
+        self.arrived: list[MocapArrival] = []
+        self.runner = ScriptRunner(sc)
+        self.metrics = Metrics(cfg, sc)
+        self.rec: Recorder | None = None
+        if out is not None and cfg.logging.enabled:
+            self.rec = Recorder(out / "log.mcap", cfg.logging.chunk_seconds)
+            self.rec.start()
+        self.h = 1.0 / cfg.fakes.plant_rate
+        self.state_dt = 1.0 / cfg.zenoh.state_rate
+        self.timing = LoopTiming(1.0 / cfg.loop.rolling_rate, cfg.loop.stall_threshold)
+        self.t = 0.0
+        self.next_ctrl = 0.0
+        self.next_state = 0.0
+        self.last_state: dict[str, Any] | None = None
+        self.events: list[dict[str, Any]] = []
+        self.contacts: list[dict[str, Any]] = []
+        """Every event of the plant (collisions name the box or vehicle touched)."""
+        self.pending: dict[int, Any] = {}
+        self.n = 0
+        self.ready_at: float | None = None
+        self.plant_events: list[dict[str, Any]] = []
+        self.pilot: InProcessPilot | None = None
+        self.running = True
+
+    def advance(self) -> bool:
+        """One plant step; False (and nothing done) once the run is over."""
+        if not self.running:
+            return False
+        if not (self.t < self.sc.time_limit and not self.runner.finished) or (
+                self.ready_at is None and self.t > READY_TIMEOUT):
+            self.running = False
+            return False
+        self._step()
+        return True
+
+    def _step(self) -> None:
+        cfg, t, rec, runner, tick = self.cfg, self.t, self.rec, self.runner, self.tick
+        fc, servo, plant = self.fc, self.servo, self.plant
+        if t + 1e-9 >= self.next_ctrl:
+            self.timing.record(self.next_ctrl, t)
+            fc.heartbeat(t)
+            snap = snapshot(t, fc, servo)
+            envs = []
+            if self.ready_at is None and _ready(self.last_state):
+                self.ready_at = t
+                self.metrics.ready_at = t
+            step = runner.poll(t, self.last_state) if self.ready_at is not None else None
+            if step is not None and step.pilot is not None:
+                self.pilot = InProcessPilot(Pilot(step.pilot, angle_max_of(cfg)), fc)
+                self.metrics.pilot = self.pilot.pilot
+                if rec:
+                    rec.write("/request", t, {"verb": "pilot",
+                                              "args": step.pilot.model_dump(mode="json")})
+            elif step is not None:
+                try:
+                    req = parse_request(step.verb, step.args,
+                                        speed_max=cfg.controllers.mpc.speed_max)
+                    env = tick.envelope(req)
+                    envs.append(env)
+                    self.pending[env.id] = step
+                    if rec:
+                        rec.write("/request", t, {"verb": step.verb, "args": step.args})
+                except RequestError as e:
+                    runner.on_reply(t, e.reply().to_json())
+            res = tick.step(t, snap, envs, self.arrived)
+            self.arrived = []
+            for sample in res.forward:
+                fc.vision(sample, t)
+            for r in res.output.replies:
+                if r.request_id in self.pending:
+                    self.pending.pop(r.request_id)
+                    runner.on_reply(t, r.reply.to_json())
+                    if rec:
+                        rec.write("/request", t, {"verb": r.verb, "reply": r.reply.to_json()})
+            heading = res.estimate.heading if res.estimate is not None else 0.0
+            apply(res.actuation, heading, t, fc, servo)
+            for ev in res.output.events:
+                self.events.append(ev.to_json())
+                if rec:
+                    rec.write("/event", t, ev.to_json())
+            if t + 1e-9 >= self.next_state:
+                self.next_state += self.state_dt
+                rep = self.timing.report()
+                self.last_state = state_message(t, snap, res, tick.energy,
+                                                {"period_s": tick.period(),
+                                                 "late_p99_s": rep.late_p99_s,
+                                                 "missed": rep.missed}, cfg.vehicle)
+                truth = truth_sample(plant, self.plant_events)
+                truth.setdefault("yaw", plant.yaw())
+                self.metrics.on_sample(t, self.last_state, truth)
+                self.plant_events = []
+                if rec:
+                    rec.write("/state", t, self.last_state)
+                    rec.write("/pose", t, pose_message(t, plant.position(), plant.attitude()))
+                    rec.write("/controller", t, res.dispatch.controller)
+                if self.progress is not None:
+                    self.progress(t, self.last_state)
+            self.next_ctrl += tick.period()
+        if self.pilot is not None:
+            self.pilot.tick(t)
+            if self.pilot.pilot.finished:
+                p = self.pilot.pilot
+                runner.on_reply(t, {"ok": True} if p.phase == "done" else
+                                {"ok": False, "error": {"code": "pilot",
+                                                        "message": p.failure}})
+                self.pilot = None
+        fc.on_tick(self.fake_fc.tick(t), t)
+        servo.tick(t)
+        if self.mocap is not None:
+            self.arrived.extend(self.mocap.poll(plant))
+        plant.step(self.h)
+        for ce in plant.drain_events():
+            contact = {"kind": str(ce.kind), "t": ce.t, "detail": ce.detail}
+            self.plant_events.append(contact)
+            self.contacts.append(contact)
+        self.n += 1
+        self.t = self.n * self.h
+
+    def close(self) -> None:
+        """Close the flight log."""
+        if self.rec:
+            self.rec.close()
+            self.rec = None
+
+    def result(self) -> SimResult:
+        """What the run produced (call once it is over)."""
+        runner = self.runner
+        if self.ready_at is None:
+            runner.failed = "links never came up (fc and servo ok, pose and battery known)"
+        if not runner.finished and not runner.failed:
+            runner.failed = f"time limit {self.sc.time_limit:g} s reached at step {runner.index}"
+        figures = self.metrics.figures(runner, self.events)
+        crit = self.metrics.judge(figures)
+        passed = not runner.failed and all(c["pass"] for c in crit)
+        sc = self.sc
+        return SimResult(sc.name, passed, self.t, time.perf_counter() - self.wall0, figures,
+                         crit, runner.summary(), runner.failed, self.events,
+                         self.metrics.trace, self.metrics.modes, dict(sc.paper),
+                         list(sc.world.boxes))
+
+
 def run_fast(cfg: Config, sc: Scenario, out: Path | None = None,
              progress: Callable[[float, dict[str, Any]], None] | None = None) -> SimResult:
     """Run ``sc`` in virtual time; write ``log.mcap`` into ``out`` when given."""
-    wall0 = time.perf_counter()
-    plant = build_plant(cfg, sc)
-    fake_fc = FakeFC(cfg, plant, now=0.0)
-    fake_servo = FakeRmdx(cfg.links.servo.motor_id, cfg.vehicle.wheel, plant)
-    fc = InProcessFc(cfg, fake_fc)
-    servo = InProcessServo(cfg, fake_servo)
-    tick = Tick(cfg)
-    runner = ScriptRunner(sc)
-    metrics = Metrics(cfg, sc)
-    rec: Recorder | None = None
-    if out is not None and cfg.logging.enabled:
-        rec = Recorder(out / "log.mcap", cfg.logging.chunk_seconds)
-        rec.start()
-    h = 1.0 / cfg.fakes.plant_rate
-    state_dt = 1.0 / cfg.zenoh.state_rate
-    timing = LoopTiming(1.0 / cfg.loop.rolling_rate, cfg.loop.stall_threshold)
-    t = 0.0
-    next_ctrl = 0.0
-    next_state = 0.0
-    last_state: dict[str, Any] | None = None
-    events: list[dict[str, Any]] = []
-    pending: dict[int, Any] = {}
-    n = 0
-    ready_at: float | None = None
-    plant_events: list[dict[str, Any]] = []
-    pilot: InProcessPilot | None = None
+    v = FastVehicle(cfg, sc, out, progress)
     try:
-        while t < sc.time_limit and not runner.finished:
-            if ready_at is None and t > READY_TIMEOUT:
-                break
-            if t + 1e-9 >= next_ctrl:
-                timing.record(next_ctrl, t)
-                fc.heartbeat(t)
-                snap = snapshot(t, fc, servo)
-                envs = []
-                if ready_at is None and _ready(last_state):
-                    ready_at = t
-                    metrics.ready_at = t
-                step = runner.poll(t, last_state) if ready_at is not None else None
-                if step is not None and step.pilot is not None:
-                    pilot = InProcessPilot(Pilot(step.pilot, angle_max_of(cfg)), fc)
-                    metrics.pilot = pilot.pilot
-                    if rec:
-                        rec.write("/request", t, {"verb": "pilot",
-                                                  "args": step.pilot.model_dump(mode="json")})
-                elif step is not None:
-                    try:
-                        req = parse_request(step.verb, step.args,
-                                            speed_max=cfg.controllers.mpc.speed_max)
-                        env = tick.envelope(req)
-                        envs.append(env)
-                        pending[env.id] = step
-                        if rec:
-                            rec.write("/request", t, {"verb": step.verb, "args": step.args})
-                    except RequestError as e:
-                        runner.on_reply(t, e.reply().to_json())
-                res = tick.step(t, snap, envs)
-                for r in res.output.replies:
-                    if r.request_id in pending:
-                        pending.pop(r.request_id)
-                        runner.on_reply(t, r.reply.to_json())
-                        if rec:
-                            rec.write("/request", t, {"verb": r.verb, "reply": r.reply.to_json()})
-                heading = res.estimate.heading if res.estimate is not None else 0.0
-                apply(res.actuation, heading, t, fc, servo)
-                for ev in res.output.events:
-                    events.append(ev.to_json())
-                    if rec:
-                        rec.write("/event", t, ev.to_json())
-                if t + 1e-9 >= next_state:
-                    next_state += state_dt
-                    rep = timing.report()
-                    last_state = state_message(t, snap, res, tick.energy,
-                                               {"period_s": tick.period(),
-                                                "late_p99_s": rep.late_p99_s,
-                                                "missed": rep.missed}, cfg.vehicle)
-                    truth = truth_sample(plant, plant_events)
-                    truth.setdefault("yaw", plant.yaw())
-                    metrics.on_sample(t, last_state, truth)
-                    plant_events = []
-                    if rec:
-                        rec.write("/state", t, last_state)
-                        rec.write("/pose", t, pose_message(t, plant.position(), plant.attitude()))
-                        rec.write("/controller", t, res.dispatch.controller)
-                    if progress is not None:
-                        progress(t, last_state)
-                next_ctrl += tick.period()
-            if pilot is not None:
-                pilot.tick(t)
-                if pilot.pilot.finished:
-                    p = pilot.pilot
-                    runner.on_reply(t, {"ok": True} if p.phase == "done" else
-                                    {"ok": False, "error": {"code": "pilot",
-                                                            "message": p.failure}})
-                    pilot = None
-            fc.on_tick(fake_fc.tick(t), t)
-            servo.tick(t)
-            plant.step(h)
-            for ce in plant.drain_events():
-                plant_events.append({"kind": str(ce.kind), "t": ce.t, "detail": ce.detail})
-            n += 1
-            t = n * h
+        while v.advance():
+            pass
     finally:
-        if rec:
-            rec.close()
-    if ready_at is None:
-        runner.failed = "links never came up (fc and servo ok, pose and battery known)"
-    if not runner.finished and not runner.failed:
-        runner.failed = f"time limit {sc.time_limit:g} s reached at step {runner.index}"
-    figures = metrics.figures(runner, events)
-    crit = metrics.judge(figures)
-    passed = not runner.failed and all(c["pass"] for c in crit)
-    return SimResult(sc.name, passed, t, time.perf_counter() - wall0, figures, crit,
-                     runner.summary(), runner.failed, events, metrics.trace, metrics.modes,
-                     dict(sc.paper), list(sc.world.boxes))
+        v.close()
+    return v.result()

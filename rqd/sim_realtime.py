@@ -18,6 +18,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -53,13 +54,17 @@ def _toml_value(v: Any) -> str:
 
 
 def write_run_config(cfg: Config, out: Path, fc_port: int, servo_port: int,
-                     zenoh_port: int) -> Path:
-    """A config for this run: the given config with fresh loopback ports and logs in ``out``."""
+                     zenoh_port: int, router: str | None = None) -> Path:
+    """A config for this run: the given config with fresh loopback ports and logs in ``out``;
+    the daemon a Zenoh peer listening on ``zenoh_port``, or a client of ``router``."""
     data = cfg.model_dump(mode="json", exclude_none=True)
     data["links"]["fc"]["url"] = f"udpout://127.0.0.1:{fc_port}"
     data["links"]["servo"].update(interface="socketcand", host="127.0.0.1", port=servo_port)
     data["fakes"].update(fc_port=fc_port, servo_port=servo_port)
-    data["zenoh"].update(listen=[f"tcp/127.0.0.1:{zenoh_port}"], connect=[], mode="peer")
+    if router is None:
+        data["zenoh"].update(listen=[f"tcp/127.0.0.1:{zenoh_port}"], connect=[], mode="peer")
+    else:
+        data["zenoh"].update(listen=[], connect=[router], mode="client")
     data["logging"]["directory"] = str(out)
     lines: list[str] = []
 
@@ -80,11 +85,11 @@ def write_run_config(cfg: Config, out: Path, fc_port: int, servo_port: int,
     return p
 
 
-def _spawn(args: list[str], log: Path) -> subprocess.Popen[str]:
+def _spawn(args: list[str], log: Path, module: str = "rqd") -> subprocess.Popen[str]:
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    return subprocess.Popen([sys.executable, "-m", "rqd", *args], stdout=subprocess.PIPE,
-                            stderr=open(log, "w"), text=True, env=env,
-                            start_new_session=True)
+    with open(log, "w") as err:
+        return subprocess.Popen([sys.executable, "-m", module, *args], stdout=subprocess.PIPE,
+                                stderr=err, text=True, env=env, start_new_session=True)
 
 
 def _stop(p: subprocess.Popen[str] | None, timeout: float = 10.0) -> int | None:
@@ -163,6 +168,93 @@ def _newer_than(states: StateWaiter, seen: int) -> Callable[[dict[str, Any]], bo
     return lambda _s: states.count > seen
 
 
+@dataclass
+class Drive:
+    """One vehicle's script played over Zenoh (the loop of a real-time run)."""
+
+    cfg: Config
+    sc: Scenario
+    client: Client
+    vid: str
+    states: StateWaiter
+    truth: _Truth
+    fc_port: int
+    procs: list[tuple[str, subprocess.Popen[str], Path]]
+    """(name, process, log) that must keep running."""
+    logs: str
+    progress: Callable[[float, dict[str, Any]], None] | None = None
+    ready: Callable[[], None] | None = None
+    """Called once the vehicle is ready, before the first step (a fleet's start line)."""
+    runner: ScriptRunner = field(init=False)
+    metrics: Metrics = field(init=False)
+    t_sim: float = 0.0
+    loop_stats: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.runner = ScriptRunner(self.sc)
+        self.metrics = Metrics(self.cfg, self.sc)
+
+    def run(self) -> None:
+        """Play the script to its end; RuntimeError names what broke."""
+        states, runner, metrics, sc = self.states, self.runner, self.metrics, self.sc
+        first = states.wait(lambda s: _ready(s), READY_TIMEOUT)
+        if first is None:
+            raise RuntimeError(f"{self.vid}: the daemon's links did not come up within "
+                               f"{READY_TIMEOUT:g} s; see {self.logs}")
+        if self.ready is not None:
+            self.ready()
+            first = states.latest or first
+        metrics.ready_at = float(first["t"])
+        t_start = float(first["t"])
+        seen = states.count
+        pilot: MavlinkPilot | None = None
+        try:
+            while not runner.finished:
+                for name, proc, log in self.procs:
+                    if proc.poll() is not None:
+                        raise RuntimeError(f"{self.vid}: the {name} exited with "
+                                           f"{proc.returncode}; see {log}")
+                s = states.wait(_newer_than(states, seen), 1.0)
+                if s is None:
+                    continue
+                seen = states.count
+                self.t_sim = t_sim = float(s["t"])
+                if t_sim - t_start > sc.time_limit:
+                    runner.failed = (f"time limit {sc.time_limit:g} s reached at step "
+                                     f"{runner.index}")
+                    break
+                tr = self.truth.take()
+                if tr is not None:
+                    metrics.on_sample(t_sim, s, tr)
+                if self.progress is not None:
+                    self.progress(t_sim, s)
+                if pilot is not None and pilot.finished:
+                    p = pilot.pilot
+                    pilot.stop()
+                    runner.on_reply(t_sim, {"ok": True} if p.phase == "done" else
+                                    {"ok": False, "error": {"code": "pilot",
+                                                            "message": p.failure or pilot.error}})
+                    pilot = None
+                step = runner.poll(t_sim, s)
+                if step is not None and step.pilot is not None:
+                    # the RC pilot: a ground station on the fake FC's UDP port, system id 255
+                    sysid = int(self.cfg.fakes.fc_params.get("SYSID_MYGCS", 255))
+                    pilot = MavlinkPilot(step.pilot, self.fc_port, angle_max_of(self.cfg),
+                                         sysid=sysid)
+                    metrics.pilot = pilot.pilot
+                    pilot.start()
+                elif step is not None:
+                    reply = self.client.command(step.verb, step.args, vehicle=self.vid,
+                                                timeout=COMMAND_TIMEOUT)
+                    runner.on_reply(float(states.latest["t"]) if states.latest else t_sim,
+                                    reply)
+            if states.latest is not None:
+                self.loop_stats = states.latest.get("loop", {})
+        finally:
+            if pilot is not None:
+                pilot.stop()
+
+
 def run_realtime(cfg: Config, sc: Scenario, out: Path,
                  progress: Callable[[float, dict[str, Any]], None] | None = None,
                  free_ports: bool = False,
@@ -179,13 +271,9 @@ def run_realtime(cfg: Config, sc: Scenario, out: Path,
     run_cfg = write_run_config(cfg, out, fc_port, servo_port, z_port)
     fakes = daemon = None
     client: Client | None = None
-    runner = ScriptRunner(sc)
-    metrics = Metrics(cfg, sc)
+    drive: Drive | None = None
     events: list[dict[str, Any]] = []
     failure = ""
-    t_sim = 0.0
-    loop_stats: dict[str, Any] = {}
-    pilot: MavlinkPilot | None = None
     try:
         fakes = _spawn(["fakes", "--config", str(run_cfg), "--scenario", sc.name,
                         "--truth", f"tcp/127.0.0.1:{truth_port}"],
@@ -203,72 +291,38 @@ def run_realtime(cfg: Config, sc: Scenario, out: Path,
         client.on_event(events.append)
         truth = _Truth()
         sub = client.session.declare_subscriber(truth_key(z.vehicle_id), truth)
-        first = states.wait(lambda s: _ready(s), READY_TIMEOUT)
-        if first is None:
-            raise RuntimeError(f"the daemon's links did not come up within {READY_TIMEOUT:g} s"
-                               f"; see {out / 'daemon.log'} and {out / 'fakes.log'}")
-        metrics.ready_at = float(first["t"])
-        t_start = float(first["t"])
-        seen = states.count
-        while not runner.finished:
-            if daemon.poll() is not None:
-                raise RuntimeError(f"the daemon exited with {daemon.returncode}; see "
-                                   f"{out / 'daemon.log'}")
-            if fakes.poll() is not None:
-                raise RuntimeError(f"the fakes exited with {fakes.returncode}")
-            s = states.wait(_newer_than(states, seen), 1.0)
-            if s is None:
-                continue
-            seen = states.count
-            t_sim = float(s["t"])
-            if t_sim - t_start > sc.time_limit:
-                runner.failed = f"time limit {sc.time_limit:g} s reached at step {runner.index}"
-                break
-            tr = truth.take()
-            if tr is not None:
-                metrics.on_sample(t_sim, s, tr)
-            if progress is not None:
-                progress(t_sim, s)
-            if pilot is not None and pilot.finished:
-                p = pilot.pilot
-                pilot.stop()
-                runner.on_reply(t_sim, {"ok": True} if p.phase == "done" else
-                                {"ok": False, "error": {"code": "pilot",
-                                                        "message": p.failure or pilot.error}})
-                pilot = None
-            step = runner.poll(t_sim, s)
-            if step is not None and step.pilot is not None:
-                # the RC pilot: a ground station on the fake FC's UDP port, system id 255
-                sysid = int(cfg.fakes.fc_params.get("SYSID_MYGCS", 255))
-                pilot = MavlinkPilot(step.pilot, fc_port, angle_max_of(cfg), sysid=sysid)
-                metrics.pilot = pilot.pilot
-                pilot.start()
-            elif step is not None:
-                reply = client.command(step.verb, step.args, timeout=COMMAND_TIMEOUT)
-                runner.on_reply(float(states.latest["t"]) if states.latest else t_sim, reply)
+        drive = Drive(cfg, sc, client, z.vehicle_id, states, truth, fc_port,
+                      [("daemon", daemon, out / "daemon.log"),
+                       ("fakes", fakes, out / "fakes.log")],
+                      f"{out / 'daemon.log'} and {out / 'fakes.log'}", progress)
+        drive.run()
         sub.undeclare()
-        if states.latest is not None:
-            loop_stats = states.latest.get("loop", {})
     except RuntimeError as e:
         failure = str(e)
     finally:
-        if pilot is not None:
-            pilot.stop()
         if client is not None:
             client.close()
         rc_daemon = _stop(daemon)
         rc_fakes = _stop(fakes)
+    return finish(drive, cfg, sc, failure, rc_daemon, rc_fakes, events, out,
+                  time.monotonic() - wall0)
+
+
+def finish(drive: Drive | None, cfg: Config, sc: Scenario, failure: str,
+           rc_daemon: int | None, rc_fakes: int | None, events: list[dict[str, Any]],
+           out: Path, wall: float) -> SimResult:
+    """The result of one vehicle's real-time run."""
+    runner = drive.runner if drive is not None else ScriptRunner(sc)
+    metrics = drive.metrics if drive is not None else Metrics(cfg, sc)
     if not failure and rc_daemon not in (0, None):
         failure = f"the daemon did not stop cleanly (exit {rc_daemon}); see {out / 'daemon.log'}"
     failure = failure or runner.failed
     figures = metrics.figures(runner, events)
     figures["daemon_exit"] = rc_daemon
     figures["fakes_exit"] = rc_fakes
-    figures["daemon_loop"] = loop_stats
+    figures["daemon_loop"] = drive.loop_stats if drive is not None else {}
     crit = metrics.judge(figures)
     passed = not failure and all(c["pass"] for c in crit)
-    return SimResult(sc.name, passed, t_sim, time.monotonic() - wall0, figures, crit,
-                     runner.summary(), failure, events, metrics.trace, metrics.modes,
-                     dict(sc.paper), list(sc.world.boxes))
-
-
+    return SimResult(sc.name, passed, drive.t_sim if drive is not None else 0.0, wall,
+                     figures, crit, runner.summary(), failure, events, metrics.trace,
+                     metrics.modes, dict(sc.paper), list(sc.world.boxes))

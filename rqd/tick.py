@@ -10,8 +10,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from rqd.collision import CollisionDetector, Impact
 from rqd.config import Config
 from rqd.config.vehicle import Vehicle
+from rqd.controllers.estimator import MocapSample
 from rqd.core import (
     Attitude,
     Battery,
@@ -31,6 +33,7 @@ from rqd.core import (
 from rqd.dispatch import Dispatcher, DispatchResult
 from rqd.drivers.rotors import rotor_command
 from rqd.estimate import Estimate, estimate
+from rqd.fusion import Fused, Fusion, MocapArrival
 from rqd.modes import Mode
 from rqd.requests import Reply, Request
 from rqd.vehicle_io import Actuation, Snapshot
@@ -78,6 +81,9 @@ class TickResult:
     output: Output
     dispatch: DispatchResult
     estimate: Estimate | None
+    fused: Fused = field(default_factory=lambda: Fused(None))
+    forward: tuple[MocapSample, ...] = ()
+    """Mocap poses to forward to the flight controller's EKF this tick."""
 
     @property
     def actuation(self) -> Actuation:
@@ -92,6 +98,8 @@ class Tick:
     cfg: Config
     core: Core = field(init=False)
     dispatcher: Dispatcher = field(init=False)
+    fusion: Fusion = field(init=False)
+    collision: CollisionDetector = field(init=False)
     state: State = field(init=False)
     energy: Energy = field(default_factory=Energy)
     last: TickResult | None = None
@@ -100,6 +108,8 @@ class Tick:
     def __post_init__(self) -> None:
         self.core = Core(self.cfg)
         self.dispatcher = Dispatcher(self.cfg)
+        self.fusion = Fusion(self.cfg)
+        self.collision = CollisionDetector(self.cfg.failsafe)
         self.state = self.core.initial_state(0.0)
 
     def new_request_id(self) -> int:
@@ -118,18 +128,24 @@ class Tick:
         return 1.0 / max(lp.flight_rate, 20.0)
 
     def inputs(self, snap: Snapshot, est: Estimate | None,
-               requests: Sequence[Envelope]) -> Inputs:
-        """The core's inputs from a snapshot."""
+               requests: Sequence[Envelope], fused: Fused | None = None,
+               operator: Link | None = None, impact: Impact | None = None) -> Inputs:
+        """The core's inputs from a snapshot (and the pose source's verdict)."""
         prev = self.last.dispatch if self.last is not None else None
         att = snap.attitude
         pose = snap.pose
+        problem = ""
+        core_pose = (Pose(pose.t, est.x, est.y, pose.position[2], est.heading)
+                     if pose is not None and est is not None else None)
+        if fused is not None and fused.ekf_in_charge and est is not None:
+            core_pose = Pose(est.t, est.x, est.y, est.z, est.heading) if fused.pose_ok else None
+            problem = fused.problem
         return Inputs(
             fc=Link(snap.fc.ok, snap.fc.age_s),
             servo=Link(snap.servo.ok, snap.servo.age_s),
             armed=snap.armed,
             landed=_LANDED.get(snap.landed, LandedState.UNKNOWN),
-            pose=(Pose(pose.t, pose.position[0], pose.position[1], pose.position[2],
-                       est.heading) if pose is not None and est is not None else None),
+            pose=core_pose, pose_problem=problem,
             attitude=(Attitude(att.t, est.roll, est.pitch, est.yaw, est.yaw_rate)
                       if att is not None and est is not None else None),
             tilt=(Tilt(att.t, est.theta, est.theta_rate)
@@ -139,22 +155,33 @@ class Tick:
             battery=(Battery(snap.battery.t, snap.battery.voltage,
                              snap.battery.remaining if math.isfinite(snap.battery.remaining)
                              else None) if snap.battery is not None else None),
-            collision=snap.collision,
+            collision=snap.collision or impact is not None,
+            collision_what=impact.describe() if impact is not None else "",
             servo_faults=snap.wheel.faults if snap.wheel is not None else (),
+            operator=operator,
             fc_mode=snap.fc_mode,
             requests=tuple(requests),
             transition=prev.transition if prev is not None else TransitionStatus(),
             roll=prev.roll if prev is not None else RollStatus(),
         )
 
-    def step(self, now: float, snap: Snapshot,
-             requests: Sequence[Envelope] = ()) -> TickResult:
-        """One tick at ``now`` [s]."""
-        est = estimate(snap, self.cfg.vehicle.geometry.wheel_radius)
-        self.state, out = self.core.step(now, self.inputs(snap, est, requests), self.state)
+    def step(self, now: float, snap: Snapshot, requests: Sequence[Envelope] = (),
+             mocap: Sequence[MocapArrival] = (), operator: Link | None = None) -> TickResult:
+        """One tick at ``now`` [s]; ``mocap``: the samples that arrived since the last one;
+        ``operator``: whether an operator is there (None: not watched)."""
+        self.fusion.mocap(mocap)
+        fused = self.fusion.step(now, snap,
+                                 estimate(snap, self.cfg.vehicle.geometry.wheel_radius),
+                                 self.state.mode is Mode.ROLLING)
+        est = fused.estimate
+        driving = (self.state.mode is Mode.ROLLING and self.last is not None
+                   and self.last.actuation.wheel == "torque")
+        impact = self.collision.step(now, est.speed if est is not None else None, driving)
+        self.state, out = self.core.step(
+            now, self.inputs(snap, est, requests, fused, operator, impact), self.state)
         disp = self.dispatcher.step(now, est, out.commands)
         self.energy.update(now, snap, est)
-        self.last = TickResult(now, out, disp, est)
+        self.last = TickResult(now, out, disp, est, fused, self.fusion.forward())
         return self.last
 
     def replies(self, result: TickResult) -> dict[int, Reply]:
@@ -175,6 +202,8 @@ def state_message(t: float, snap: Snapshot, res: TickResult | None, energy: Ener
     pos = list(snap.pose.position) if snap.pose is not None else None
     vel = list(snap.pose.velocity) if snap.pose is not None else None
     rotors = act.rotors if act is not None and act.rotors is not None else None
+    if est is not None and res is not None and res.fused.ekf_in_charge:
+        pos = [est.x, est.y, pos[2] if pos is not None else est.z]
     dshot = None
     if rotors is not None and vehicle is not None:
         d3 = rotor_command(vehicle, rotors).dshot3d  # what the ESCs are sent (3D band value)
@@ -203,11 +232,20 @@ def state_message(t: float, snap: Snapshot, res: TickResult | None, energy: Ener
         "health": {name: {"ok": h.ok, "state": h.state, "age_s": _num(h.age_s)}
                    for name, h in (("fc", snap.fc), ("servo", snap.servo),
                                    ("rotors", snap.rotors))},
+        "pose_source": ("estimator" if res is not None and res.fused.ekf_in_charge
+                        else "fc"),
         "armed": snap.armed,
         "fc_mode": snap.fc_mode,
         "failsafes": list(out.failsafes) if out is not None else [],
         "loop": loop,
     }
+    h = res.fused.health if res is not None else None
+    if h is not None:
+        ages = h.ages
+        msg["health"]["estimator"] = {
+            "ok": h.ok, "state": h.verdict, "age_s": _num(ages.get("mocap", math.inf)),
+            "reasons": list(h.reasons), "position_std": _num(h.position_std),
+            "yaw_std": _num(h.yaw_std), "latency": _num(h.latency)}
     if res is not None:
         msg["reference"] = res.dispatch.reference
         msg["controller"] = res.dispatch.controller

@@ -19,6 +19,7 @@ from typing import Any
 from rqd.clock import LoopTiming
 from rqd.config import Config
 from rqd.drivers.fake.fc import FakeFC
+from rqd.drivers.fake.mocap import MocapSensor
 from rqd.drivers.fake.plant import Plant
 from rqd.drivers.fake.servo import FakeRmdx
 from rqd.drivers.fake.world import World
@@ -159,6 +160,10 @@ class FaultSim:
         self.fc = InProcessFc(cfg, self.fcw)
         self.servo = InProcessServo(cfg, self.wire)
         self.tick = Tick(cfg)
+        self.mocap = (MocapSensor(cfg.fakes.sensors, seed=cfg.fakes.seed)
+                      if self.tick.fusion.enabled else None)
+        """The motion capture (when the config's pose comes from it); ``mocap.faults``."""
+        self._arrived: list[Any] = []
         self.h = 1.0 / cfg.fakes.plant_rate
         self.state_dt = 1.0 / cfg.zenoh.state_rate
         self.timing = LoopTiming(1.0 / cfg.loop.rolling_rate, cfg.loop.stall_threshold)
@@ -188,7 +193,10 @@ class FaultSim:
         snap = snapshot(t, self.fc, self.servo)
         envs = [env for env, _ in self._pending]
         self._pending = []
-        res = self.tick.step(t, snap, envs)
+        res = self.tick.step(t, snap, envs, self._arrived)
+        self._arrived = []
+        for sample in res.forward:
+            self.fc.vision(sample, t)
         if self.keep_results:
             self.results.append(res)
         for r in res.output.replies:
@@ -217,6 +225,8 @@ class FaultSim:
             hook(self)
         self.fc.on_tick(self.fcw.filter(self.fake_fc.tick(t)), t)
         self.servo.tick(t)
+        if self.mocap is not None:
+            self._arrived.extend(self.mocap.poll(self.plant))
         self.plant.step(self.h)
         for ce in self.plant.drain_events():
             self.plant_events.append({"kind": str(ce.kind), "t": ce.t, "detail": ce.detail})
@@ -331,6 +341,18 @@ def _brief(s: dict[str, Any] | None) -> str:
         return "no state yet"
     return (f"mode={s['mode']}/{s['substate']} failsafes={s['failsafes']} "
             f"theta={s.get('theta')} health={ {k: v['state'] for k, v in s['health'].items()} }")
+
+
+GPS_FC_PARAMS = {"VISO_TYPE": 0, "EK3_SRC1_POSXY": 3, "EK3_SRC1_POSZ": 1, "EK3_SRC1_YAW": 1}
+"""Fake-FC parameters for tests that fly the fake FC without rqd's mocap path: its EKF then
+takes the plant's position (as from GPS) instead of external navigation."""
+
+
+def without_extnav(cfg: Config) -> Config:
+    """``cfg`` with the fake FC's position from the plant (see :data:`GPS_FC_PARAMS`)."""
+    d = cfg.model_dump(mode="json", exclude_none=True)
+    d["fakes"]["fc_params"].update(GPS_FC_PARAMS)
+    return Config.model_validate(d)
 
 
 def with_config(cfg: Config, **sections: dict[str, Any]) -> Config:

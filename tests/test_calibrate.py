@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fakeplant_stub import make_plant
+from fault_harness import GPS_FC_PARAMS
 from hypothesis import given
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mav
@@ -47,6 +48,7 @@ def true_config(tmp_path: Path) -> tuple[Config, Path]:
     base = load_config("configs/sim.toml").model_dump(mode="json")
     base["vehicle"]["dshot"].update(p1=TRUE_P[0], p2=TRUE_P[1], p3=TRUE_P[2])
     base["vehicle"]["rotor"]["k_f"] = TRUE_KF
+    base["fakes"]["fc_params"].update(GPS_FC_PARAMS)  # flown without rqd's mocap path
     cfg = parse_config(base)
     path = tmp_path / "true.toml"
     path.write_text("include = [\"sim.toml\"]\n[vehicle.dshot]\n"

@@ -86,7 +86,7 @@ class Drive:
             wheel=WheelSpeed(t, v["omega"]),
             battery=Battery(t, v["voltage"], v["remaining"]) if v["battery"] else None,
             collision=v["collision"], servo_faults=v.get("servo_faults", ()),
-            fc_mode=v.get("fc_mode", ""), requests=envs,
+            fc_mode=v.get("fc_mode", ""), requests=envs, operator=v.get("operator"),
             transition=v["transition"], roll=v["roll"])
 
     def envelope(self, verb: str, payload: Any = None) -> Envelope:

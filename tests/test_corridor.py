@@ -47,7 +47,7 @@ def test_linear_rows_imply_the_exact_footprint(sim_config: Config) -> None:
 def run_tunnel(cfg: Config, with_corridor: bool, offset: float,
                seed: int = 1) -> tuple[float, float]:
     """Line aimed 6 cm off-centre through the tunnel; returns (min clearance, max |d|)."""
-    mc = cfg.controllers.mpc
+    mc = cfg.controllers.mpc.model_copy(update={"time_limit": 1.0})  # numbers, not the host
     v = cfg.vehicle
     spec = parse_path({"kind": "line", "from": [0.0, offset], "to": [1.6, offset],
                        "speed": 0.18})
@@ -90,7 +90,7 @@ def test_corridor_centred_path_keeps_clearance(sim_config: Config) -> None:
 
 def test_inactive_rows_leave_the_solution_unchanged(sim_config: Config) -> None:
     """A corridor far away gives exactly the same command as none."""
-    mc = sim_config.controllers.mpc
+    mc = sim_config.controllers.mpc.model_copy(update={"time_limit": 1.0})  # numbers, not the host
     spec = parse_path({"kind": "circle", "radius": 0.25, "clockwise": True, "speed": 0.18})
     path = build_path(spec, sim_config.controllers, (0.0, 0.0, 0.0), 0.0, v0=0.18)
     h = path.horizon(1.0, mc.horizon, mc.dt)

@@ -8,6 +8,7 @@ from typing import Any
 
 import pytest
 from fakeplant_stub import make_plant
+from fault_harness import without_extnav
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink import DFReader
@@ -79,7 +80,7 @@ def test_writer_refuses_bad_records(tmp_path: Path) -> None:
 
 
 def test_fake_fc_log_reads_with_dfreader(tmp_path: Path) -> None:
-    cfg = load_config("configs/sim.toml")
+    cfg = without_extnav(load_config("configs/sim.toml"))  # flown without rqd's mocap path
     plant = make_plant(cfg)
     path = tmp_path / "flight.bin"
     fc = FakeFC(cfg, plant, log=DataFlashWriter(path))

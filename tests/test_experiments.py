@@ -97,14 +97,16 @@ def test_experiment_passes_fast(runs: dict[str, SimResult], name: str) -> None:
         assert f["flight_w_per_kg"] > 10 * f["rolling_w_per_kg"]
         assert f["time_ratio_excess"] == pytest.approx(
             f["flight_power_w"] / f["rolling_power_w"] - 1)
-        # G3: the scripted pilot flew 1.8 min hard in Stabilize, climbing and diving, at
-        # large lean angles, over a few hundred metres -- and that costs well over hover
-        assert f["pilot_phase"] == "done" and f["pilot_seconds"] >= 107.5
-        assert 0.7 < f["pilot_max_command_rad"] <= 0.8 + 1e-9
-        assert f["flight_distance_m"] > 200 and f["max_altitude_m"] > 2.0
+        # G3: the scripted pilot flew 45 s hard in Stabilize (full-stick dashes with
+        # turn-backs, climbing and diving, at up to 64 deg of lean) -- far over hover, and
+        # within 20 % of the paper's W/kg and J/(m kg)
+        assert f["pilot_phase"] == "done" and f["pilot_seconds"] >= 44.5
+        assert 1.0 < f["pilot_max_command_rad"] <= 1.12 + 1e-9
+        assert f["flight_distance_m"] > 60 and f["max_altitude_m"] > 1.6
         hover = hover_power(scenario_config(None, {})[0].vehicle)
-        assert f["manual_flight_power_w"] > 1.25 * hover
-        assert f["flight_w_per_kg"] > 350
+        assert f["manual_flight_power_w"] > 1.8 * hover
+        assert 526.2 <= f["flight_w_per_kg"] <= 789.4
+        assert 263.1 <= f["flight_j_per_m_kg"] <= 394.7
     if name == "exp7":
         assert f["overflight_clearance_m"] >= 0.3 and f["transitions"] == 3
 
@@ -138,7 +140,7 @@ def test_reports_and_all_table(runs: dict[str, SimResult]) -> None:
     assert f"{len(EXPERIMENTS)}/{len(EXPERIMENTS)} scenarios passed" in text
     for n in EXPERIMENTS:
         assert n in text
-    assert "FAIL" not in text and "info" in text  # exp6's flying rows are reported
+    assert "FAIL" not in text  # every row judged, exp6's flying rows too
     e6 = next(r for r in reps if r["scenario"] == "exp6")
     runs_ = [row["run"] for row in e6["energy_table"]]
     assert "HyTAQ (0.45 kg, 11.1 V)" in runs_ and "ours: rolling" in runs_
@@ -174,8 +176,8 @@ def test_exp6_duration_is_a_variable() -> None:
     short = load_scenario("exp6")
     long = load_scenario("exp6", {"duration": 2880.0})
     roll = next(s for s in long.steps if s.verb == "roll")
-    assert roll.wait.seconds == 2880.0 and long.time_limit == 2880.0 + 108.0 + 180
-    assert short.vars["duration"] == 60.0 and short.vars["flight_seconds"] == 108.0
+    assert roll.wait.seconds == 2880.0 and long.time_limit == 2880.0 + 45.0 + 180
+    assert short.vars["duration"] == 60.0 and short.vars["flight_seconds"] == 45.0
     g1 = load_scenario("exp6", {"duration": 2880.0, "flight_seconds": 15.0})
     pilot = next(s for s in g1.steps if s.verb == "pilot")
     assert pilot.pilot is not None and pilot.pilot.duration == 15.0

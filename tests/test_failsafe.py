@@ -11,6 +11,7 @@ from rqd.core import (
     Core,
     FlightAction,
     FlightSetpoint,
+    Link,
     RollStatus,
     RotorsStop,
     TransitionGoal,
@@ -23,7 +24,8 @@ from rqd.modes import Mode
 TH = Thresholds.from_config(CFG)
 COVERED = {"fc_link_lost", "servo_link_lost", "servo_fault", "pose_stale", "setpoint_stale", "battery_low",
            "battery_critical", "tip_over", "stall", "transition_timeout",
-           "transition_overshoot", "transition_aborted", "collision", "controller_failure"}
+           "transition_overshoot", "transition_aborted", "collision", "controller_failure",
+           "operator_lost"}
 
 
 def fs_events(d: Drive, kind: str, what: str = "triggered") -> list[dict[str, object]]:
@@ -449,3 +451,65 @@ def test_core_accepts_a_custom_spec_table() -> None:
     d.set(collision=True)
     out = d.step()
     assert out.failsafes == ("custom",) and out.mode == "landed"
+
+
+# --- operator link ----------------------------------------------------------------------------
+
+OP_UP, OP_GONE = Link(True, 0.0), Link(False, 0.0)
+
+
+def test_operator_loss_while_rolling_stops_and_clears_when_one_returns() -> None:
+    d = to_rolling(Drive().set(operator=OP_UP))
+    d.req("roll", {"path": {"kind": "circle", "radius": 0.25, "speed": 0.18}})
+    d.set(operator=OP_GONE)
+    d.run(CFG.failsafe.operator_timeout - 0.1)
+    assert d.s.mode == "rolling"  # within the grace
+    out = d.run(0.2)
+    assert out.mode == "failsafe" and out.action is Action.HOLD and WheelStop() in out.commands
+    (ev,) = fs_events(d, "operator_lost")
+    assert "operator link lost" in str(ev["message"]) and ev["level"] == "error"
+    d.set(operator=OP_UP)
+    d.step()
+    assert fs_events(d, "operator_lost", "cleared")
+    r, out = d.req("roll", {"path": {"kind": "circle", "radius": 0.25, "speed": 0.18}})
+    assert r.reply.ok and out.substate == "tracking"
+
+
+def test_operator_loss_while_flying_holds_then_lands() -> None:
+    d = to_flying(Drive().set(operator=OP_UP))
+    d.set(x=0.3, y=0.2, operator=OP_GONE)
+    out = d.run(CFG.failsafe.operator_timeout + 0.1)
+    assert (out.mode, out.substate) == ("failsafe", "hold")
+    assert FlightSetpoint("position", 0.3, 0.2, 1.0) in out.commands
+    d.run(CFG.failsafe.hold_then_land)
+    assert d.s.mode in ("landing", "landed")
+    assert fs_events(d, "operator_lost", "escalated")[0]["action"] == "land"
+
+
+def test_operator_loss_in_a_transition_lets_it_finish_then_holds_upright() -> None:
+    d = to_landed(Drive().set(operator=OP_UP))
+    r, _ = d.req("transition", {"to": "rolling"})
+    assert r.reply.ok
+    d.set(operator=OP_GONE)
+    d.run(CFG.failsafe.operator_timeout + 0.1)
+    assert d.s.mode == "transitioning"  # warned, not aborted
+    assert fs_events(d, "operator_lost")[0]["action"] == "warn"
+    d.until(lambda o: o.mode in ("rolling", "failsafe"))
+    out = d.run(0.1)
+    assert out.mode == "failsafe" and WheelStop() in out.commands  # held upright
+    assert abs(d.v["theta"] - UP) < 0.2
+
+
+def test_operators_not_watched_never_fire() -> None:
+    d = to_rolling(Drive())
+    d.req("roll", {"path": {"kind": "circle", "radius": 0.25, "speed": 0.18}})
+    d.run(CFG.failsafe.operator_timeout + 1.0)
+    assert not fs_events(d, "operator_lost") and d.s.mode == "rolling"
+
+
+def test_no_operator_ever_on_the_ground_warns_and_says_so() -> None:
+    d = to_landed(Drive().set(operator=Link(False, float("inf"))))
+    d.run(CFG.failsafe.operator_timeout + 0.1)
+    (ev,) = fs_events(d, "operator_lost")
+    assert ev["action"] == "warn" and "no operator connected" in str(ev["message"])
+    assert d.s.mode == "landed"

@@ -4,6 +4,7 @@ failsafes, parameters, frames and bad bytes. Fast cases run in-process in virtua
 from __future__ import annotations
 
 import asyncio
+import functools
 import math
 import os
 import socket
@@ -26,13 +27,15 @@ from rqd.controllers.frames import (
     enu_to_ned,
     euler_from_quat,
     flu_to_frd,
+    frd_to_flu,
     ned_to_enu,
     qconj,
     qmul,
     quat_enu_flu_to_ned_frd,
     quat_from_euler,
 )
-from rqd.drivers.fake.fc import PARAMS, FakeFC, Landed, Mode
+from rqd.controllers.mixer import mix, unmix
+from rqd.drivers.fake.fc import PARAMS, ROTORS, FakeFC, Landed, Mode, _thrust_heading_error
 from rqd.drivers.fake.fc_link import (
     Codec,
     FastRunner,
@@ -290,6 +293,154 @@ def test_stabilize_refuses_arming_with_throttle_up() -> None:
     assert any("Throttle too high" in m.text for m in rig.take("STATUSTEXT"))
     rig.send(mav.MAVLink_manual_control_message(1, 0, 0, 0, 0, 0))
     assert rig.cmd(400, 1) == 0
+
+
+# --- large lean in Stabilize: attitude over thrust ------------------------------------------
+
+def _bank_rig(angle_max_cdeg: float = 8000) -> Rig:
+    """Rig with the GCS as system 255, armed in Stabilize and hovering at about 3.5 m."""
+    rig = Rig(config(ANGLE_MAX=angle_max_cdeg), sysid=255)
+    rig.send(mav.MAVLink_manual_control_message(1, 0, 0, 0, 0, 0))
+    assert rig.cmd(400, 1) == 0
+    _hold(rig, 0.0, 0.0, 4.0, alt=3.5)
+    assert abs(rig.alt() - 3.5) < 0.2
+    return rig
+
+
+def _stick_for(rig: Rig, roll: float, pitch: float, alt: float) -> tuple[int, int, int]:
+    """MANUAL_CONTROL x, y, z: the angles (ANGLE_MAX at full stick) and a height-holding
+    throttle (a pilot's feel: half stick hovers, the angle boost does the rest)."""
+    am = math.radians(rig.fc.params["ANGLE_MAX"] / 100)
+    vz = float(rig.plant.velocity()[2])
+    thr = 0.5 * (1 + max(-0.9, min(0.9, (3.0 * (alt - rig.alt()) - 2.5 * vz) / 9.81)))
+    return int(-pitch / am * 1000), int(roll / am * 1000), int(thr * 1000)
+
+
+def _hold(rig: Rig, roll: float, pitch: float, seconds: float, alt: float = 3.5
+          ) -> list[tuple[float, float, float]]:
+    """Fly the stick for ``seconds``, sending at 50 Hz; (roll, pitch, tilt) seen each send."""
+    out = []
+    end = rig.plant.t + seconds
+    while rig.plant.t < end:
+        x, y, z = _stick_for(rig, roll, pitch, alt)
+        rig.send(mav.MAVLink_manual_control_message(1, x, y, z, 0, 0))
+        rig.run.run_for(0.02)
+        r, p, _ = rig.fc.sense().euler
+        out.append((r, p, math.acos(max(-1.0, min(1.0, math.cos(r) * math.cos(p))))))
+    return out
+
+
+def test_full_throttle_is_what_the_escs_give() -> None:
+    """The mixer's full thrust is what DShot's top speed gives (Eq. 1 at Eq. 2's peak), so
+    that it never plans on thrust the ESCs cannot make."""
+    cfg = config()
+    fc = FakeFC(cfg, make_plant(cfg))
+    v = cfg.vehicle
+    top = v.rotor.k_f * float(speed_from_dshot(v.dshot, 2047)) ** 2
+    assert fc._thrust_max == pytest.approx(min(v.rotor.thrust_max, top), rel=1e-6)
+    f = fc._allocate(10 * ROTORS * fc._thrust_max, (0.0, 0.0, 0.0), True)
+    assert max(f) <= fc._thrust_max + 1e-9
+
+
+@pytest.mark.parametrize("bank", [math.radians(60), math.radians(70)])
+def test_stabilize_holds_a_steep_bank_and_recovers(bank: float) -> None:
+    """60 and 70 deg of bank held in Stabilize without a tumble (70 deg needs more thrust
+    than the rotors have, so the vehicle sinks, but keeps its attitude), then level."""
+    rig = _bank_rig()
+    seen = _hold(rig, bank, 0.0, 1.2)
+    settled = [r for r, _, _ in seen[len(seen) // 2:]]
+    assert max(abs(r - bank) for r in settled) < 0.05
+    assert max(t for _, _, t in seen) < bank + 0.12  # no run-away past the bank
+    level = _hold(rig, 0.0, 0.0, 1.5)
+    assert max(abs(r) for r, _, _ in level[-15:]) < 0.03
+    assert max(abs(p) for _, p, _ in level[-15:]) < 0.03
+    assert rig.alt() > 1.0 and not rig.plant.on_ground()
+
+
+def test_stabilize_steep_pitch_and_diagonal_lean() -> None:
+    """Pitch and a combined roll + pitch (ANGLE_MAX's circular limit) hold as well."""
+    rig = _bank_rig(6500)
+    seen = _hold(rig, 0.0, -math.radians(60), 1.0)
+    assert max(abs(p + math.radians(60)) for _, p, _ in seen[len(seen) // 2:]) < 0.05
+    _hold(rig, 0.0, 0.0, 1.0)
+    seen = _hold(rig, 1.0, 1.0, 1.0)  # beyond the limit together: scaled to 65 deg of lean
+    tilt = [t for _, _, t in seen[len(seen) // 2:]]
+    assert max(tilt) < math.radians(65) + 0.05 and min(tilt) > math.radians(55)
+    _hold(rig, 0.0, 0.0, 1.5)
+    assert rig.alt() > 1.0 and abs(rig.fc.sense().euler[0]) < 0.05
+
+
+def test_stabilize_zero_throttle_in_the_air_keeps_attitude() -> None:
+    """Throttle cut in the air: the rotors idle at MOT_SPIN_MIN and the attitude holds
+    (they used to stop, and the vehicle tumbled)."""
+    rig = _bank_rig()
+    am = math.radians(rig.fc.params["ANGLE_MAX"] / 100)
+    for _ in range(15):  # 0.3 s at zero throttle with 0.5 rad of roll commanded
+        rig.send(mav.MAVLink_manual_control_message(1, 0, int(0.5 / am * 1000), 0, 0, 0))
+        rig.run.run_for(0.02)
+    assert min(rig.fc.rotor_cmd) > 0
+    assert abs(rig.fc.sense().euler[0] - 0.5) < 0.1
+    _hold(rig, 0.0, 0.0, 2.0, alt=2.0)
+    assert not rig.plant.on_ground() and abs(rig.fc.sense().euler[0]) < 0.05
+
+
+@functools.cache
+def _mixer_fc() -> tuple[Config, FakeFC]:
+    cfg = config()
+    return cfg, FakeFC(cfg, make_plant(cfg))
+
+
+@given(st.floats(0.0, 8.0), st.floats(-1.5, 1.5), st.floats(-1.5, 1.5), st.floats(-0.3, 0.3))
+@settings(max_examples=200, deadline=None)
+def test_mixer_attitude_over_thrust(thrust: float, tx: float, ty: float, tz: float) -> None:
+    """In the air: every rotor inside its range; roll/pitch torque given whole whenever any
+    collective could fit it (else scaled, direction kept), whatever the collective asked."""
+    cfg, fc = _mixer_fc()
+    fmax = fc._thrust_max
+    fmin = fc.params["MOT_SPIN_MIN"] ** 2 * fmax
+    total = thrust * ROTORS
+    f = fc._allocate(total, (tx, ty, 0.0), True)
+    assert all(fmin - 1e-9 <= x <= fmax + 1e-9 for x in f)
+    got = mix(cfg.vehicle, f)  # [thrust, tx, ty, tz] in FLU
+    want = frd_to_flu((tx, ty, 0.0))
+    spread = max(unmix(cfg.vehicle, [0.0, want[0], want[1], 0.0])) - \
+        min(unmix(cfg.vehicle, [0.0, want[0], want[1], 0.0]))
+    if spread <= fmax - fmin - 1e-6:
+        assert got[1] == pytest.approx(want[0], abs=1e-6)
+        assert got[2] == pytest.approx(want[1], abs=1e-6)
+        assert not fc._mix_limited[0]
+    else:
+        k = got[1] / want[0] if abs(want[0]) > 1e-9 else got[2] / want[1]
+        assert 0 <= k < 1
+        assert got[1] == pytest.approx(k * want[0], abs=1e-6)
+        assert got[2] == pytest.approx(k * want[1], abs=1e-6)
+        assert fc._mix_limited[0]
+    f3 = fc._allocate(total, (tx, ty, tz), True)
+    assert all(fmin - 1e-9 <= x <= fmax + 1e-9 for x in f3)
+
+
+@given(st.floats(-3.0, 3.0), st.floats(-1.4, 1.4), st.floats(-3.0, 3.0),
+       st.floats(-3.0, 3.0), st.floats(-1.4, 1.4), st.floats(-3.0, 3.0))
+@settings(max_examples=200)
+def test_thrust_heading_error_splits_tilt_from_heading(r0: float, p0: float, y0: float,
+                                                       r1: float, p1: float, y1: float) -> None:
+    """The roll/pitch part of the attitude error tilts the thrust axis exactly onto the
+    target's; a pure heading change is all yaw."""
+    q = quat_from_euler(r0, p0, y0)
+    qd = quat_from_euler(r1, p1, y1)
+    ex, ey, _ = _thrust_heading_error(q, qd)
+    ang = math.hypot(ex, ey)
+    if ang > 1e-9:
+        h = math.sin(ang / 2)
+        q_tilt = (math.cos(ang / 2), ex / ang * h, ey / ang * h, 0.0)
+        z_after = _rot(qmul(q, q_tilt), (0.0, 0.0, 1.0))
+    else:
+        z_after = _rot(q, (0.0, 0.0, 1.0))
+    z_target = _rot(qd, (0.0, 0.0, 1.0))
+    assert np.allclose(z_after, z_target, atol=1e-6)
+    # the same attitude turned about its own thrust axis: all heading, no tilt
+    ex, ey, ez = _thrust_heading_error(q, qmul(q, quat_from_euler(0.0, 0.0, 0.3)))
+    assert abs(ex) < 1e-9 and abs(ey) < 1e-9 and ez == pytest.approx(0.3)
 
 
 # --- GUIDED setpoints -------------------------------------------------------------------------

@@ -4,7 +4,7 @@ the real UDP link are in tests/test_faults_daemon.py."""
 
 from __future__ import annotations
 
-from fault_harness import FaultSim, with_config
+from fault_harness import FaultSim, with_config, without_extnav
 
 from rqd.config import Config
 
@@ -166,7 +166,10 @@ def test_fc_battery_failsafe_and_rqd_battery_critical_land_in_flight(sim_config:
 
 
 def test_pose_dropout_while_rolling_holds_and_clears(sim_config: Config) -> None:
-    sim = FaultSim(sim_config)
+    """With the flight controller as the pose source (the motion-capture source's dropout is
+    tests/test_fusion.py's)."""
+    cfg = with_config(without_extnav(sim_config), estimator={"pose_source": "fc"})
+    sim = FaultSim(cfg)
     sim.to_rolling()
     sim.roll_circle()
     sim.run(1.0)

@@ -1,19 +1,25 @@
-"""Issue 9, item 8: bad input gives a clear error, never a crash. Hypothesis over config files
-(random TOML values for random keys: always a ConfigError naming the key) and DataFlash logs
-into ``rqd calibrate rotor --log`` (truncated and corrupted: exit 1 with a message).
+"""Issue 9, item 8: bad input gives a clear error, never a crash. Hypothesis harnesses, one
+per decoder the issue lists:
 
-The other decoders' fuzz tests, referenced rather than repeated:
-- MAVLink into the fake FC: tests/test_fake_fc.py::test_random_bytes_never_crash,
-  ::test_corrupted_valid_packets_never_crash, ::test_udp_garbage_then_service_continues;
-  into rqd's FC driver (MAVSDK) from the FC's address: tests/test_faults_daemon.py
-  ::test_mavlink_garbage_into_rqd_fc_driver; corrupted bytes on the live link:
-  ::test_corrupted_mavlink_bytes_are_survived.
-- CAN frames into the decoders: tests/test_rmdx.py::test_fuzz_decoders_only_raise_codec_errors,
-  ::test_fuzz_reply_payloads, tests/test_odrive.py::test_fuzz_decoders_only_raise_codec_errors;
-  into the fake servo: tests/test_fake_servo.py::test_fuzz_handle_never_raises. Added here:
-  random frames through rqd's in-process servo adapter (the driver's backend) while it runs.
-- Zenoh command payloads against a live daemon: tests/test_faults_daemon.py.
-- Request parsing alone: tests/test_requests.py.
+- config files: random TOML values for random keys (always a ConfigError naming the key),
+  unknown keys, random text;
+- DataFlash logs into ``rqd calibrate rotor --log`` (truncated and corrupted: exit 1 with a
+  message);
+- Zenoh command payloads: random bytes, broken JSON, wrong types, NaN and inf, huge numbers,
+  huge payloads, unknown verbs, unicode into the daemon's request parser (a RequestError with a
+  code and a message, or a valid request);
+- CAN frames into both servo decoders (RMD-X and ODrive: only their codec errors) and through
+  rqd's in-process servo adapter while it runs;
+- MAVLink bytes into the FC link: valid, mutated and random frames into the fake FC (its codec
+  and its message handler), into rqd's signing hop (nothing forged passes), and the FC
+  driver's decoders of MAVSDK's JSON (only ValueError).
+
+Every harness takes its example count from ``RQD_FUZZ_EXAMPLES`` (e.g. 100000 for a long
+pass, see ``make fuzz``); CI runs the short defaults. Elsewhere, referenced rather than
+repeated: MAVLink garbage into the live FC driver (tests/test_faults_daemon.py
+::test_mavlink_garbage_into_rqd_fc_driver, ::test_corrupted_mavlink_bytes_are_survived),
+Zenoh command payloads against a live daemon (tests/test_faults_daemon.py), the fake servo
+(tests/test_fake_servo.py::test_fuzz_handle_never_raises).
 """
 
 from __future__ import annotations
@@ -31,15 +37,21 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from rqd.cli import main as rqd_main
 from rqd.config import Config, ConfigError, load_config
+from rqd.drivers import fc as fcd
+from rqd.drivers import odrive, rmdx
 from rqd.drivers.fake.dataflash import DataFlashWriter
 from rqd.drivers.fake.fc import FakeFC
-from rqd.drivers.fake.fc_link import FastRunner, InProcessLink
+from rqd.drivers.fake.fc_link import Codec, FastRunner, InProcessLink
 from rqd.drivers.fake.plant import Plant
 from rqd.drivers.fake.servo import FakeRmdx
+from rqd.drivers.mavlink_signing import Signing, SigningHop, strip_signature
 from rqd.inproc import InProcessServo
+from rqd.requests import VERBS, ErrorCode, RequestError, parse_request
 
 EXAMPLES = int(os.environ.get("RQD_FUZZ_EXAMPLES", "0")) or None
 """Set RQD_FUZZ_EXAMPLES (e.g. 100000) for a long fuzz pass; CI runs the default."""
+FUZZ_SETTINGS: dict[str, Any] = {"deadline": None, **({"database": None} if EXAMPLES else {})}
+"""No per-example deadline (a shared machine); a long pass keeps no example database."""
 
 
 def _n(default: int) -> int:
@@ -273,3 +285,189 @@ def test_random_frames_into_the_servo_adapter(frames: list[tuple[int, bytes]]) -
     if w is not None:
         assert math.isfinite(w.omega) and abs(w.omega) < 1e4
     assert servo.health(t).state in ("ok", "connecting", "lost")
+
+
+# --- Zenoh command payloads into the daemon's request parser --------------------------------
+
+_NUMS = st.sampled_from(["NaN", "Infinity", "-Infinity", "1e999", "-1e999", "1e308",
+                         "123456789012345678901234567890", "-0", "0.1e-400", "true", "null",
+                         '"1"', "[]", "{}"])
+_JSON_TEXT = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=True)
+    | st.text(alphabet=st.characters(codec="utf-8"), max_size=12),
+    lambda c: st.lists(c, max_size=4) | st.dictionaries(
+        st.sampled_from(["to", "x", "y", "z", "speed", "altitude", "path", "kind", "force",
+                         "radius", "points", "vx", "\u202e", "x" * 40]) | st.text(max_size=6),
+        c, max_size=4), max_leaves=8).map(lambda v: json.dumps(v, allow_nan=True))
+
+
+def _templated(key: str, lit: str) -> bytes:
+    return f'{{"{key}": {lit}, "y": 0, "z": 1}}'.encode()
+
+
+PAYLOADS = st.one_of(
+    st.binary(max_size=200),
+    _JSON_TEXT.map(str.encode),
+    _JSON_TEXT.map(lambda t: t[: len(t) // 2].encode()),  # truncated JSON
+    st.builds(_templated, st.sampled_from(["x", "to", "speed", "altitude", "path"]), _NUMS),
+    st.integers(1, 5000).map(lambda n: b"[" * n + b"]" * n),  # deep nesting
+    st.integers(60_000, 70_000).map(lambda n: b" " * n + b"{}"),  # around the size limit
+    st.text(alphabet=st.characters(codec="utf-8"), max_size=40).map(
+        lambda t: json.dumps({"to": t, "kind": t}).encode()))
+
+
+@settings(max_examples=_n(400), **FUZZ_SETTINGS)
+@given(verb=st.sampled_from([*VERBS, "", "ARM", "arm ", "\u0430rm", "cmd/arm", "x" * 300]),
+       payload=PAYLOADS)
+def test_zenoh_command_payloads_get_a_coded_refusal_or_a_request(verb: str,
+                                                                 payload: bytes) -> None:
+    try:
+        req = parse_request(verb, payload, speed_max=_SIM.controllers.mpc.speed_max)
+    except RequestError as e:
+        assert e.code in ErrorCode and e.message
+        body = e.reply().to_json()
+        json.dumps(body, allow_nan=False)  # the refusal itself is strict JSON
+        assert body["ok"] is False and body["error"]["code"] == e.code.value
+    else:
+        assert req.verb == verb
+        for v in req.model_dump().values():  # an accepted request carries finite numbers
+            if isinstance(v, float):
+                assert math.isfinite(v), (verb, payload, v)
+
+
+# --- CAN frames into both servo decoders ------------------------------------------------------
+
+@settings(max_examples=_n(400), **FUZZ_SETTINGS)
+@given(node=st.integers(0, 40), can_id=st.integers(0, 0x7FF), data=st.binary(max_size=12))
+def test_can_frames_into_both_servo_decoders(node: int, can_id: int, data: bytes) -> None:
+    for name, fn, err in (("rmdx.decode_reply", rmdx.decode_reply, rmdx.RmdxError),
+                          ("rmdx.decode_request", rmdx.decode_request, rmdx.RmdxError),
+                          ("odrive.decode", odrive.decode, odrive.OdriveError),
+                          ("odrive.decode_command", odrive.decode_command, odrive.OdriveError)):
+        try:
+            out = fn(max(node, 1), can_id, data)
+        except err as e:
+            assert str(e), name
+        except Exception as e:
+            raise AssertionError(f"{name}({node}, {can_id:#x}, {data.hex()}) raised {e!r}") from e
+        else:
+            assert out is not None, name
+
+
+# --- MAVLink bytes into the FC link -----------------------------------------------------------
+
+_F = st.floats(allow_nan=True, allow_infinity=True, width=32)
+_U8, _U16 = st.integers(0, 255), st.integers(0, 65535)
+_MSGS = st.one_of(
+    st.builds(mav.MAVLink_heartbeat_message, _U8, _U8, _U8, st.integers(0, 2**32 - 1), _U8,
+              _U8),
+    st.builds(mav.MAVLink_command_long_message, st.just(1), st.sampled_from([0, 1]),
+              st.sampled_from([11, 17, 20, 21, 22, 176, 183, 187, 400, 511, 512, 520, 0,
+                               65535]), _U8, _F, _F, _F, _F, _F, _F, _F),
+    st.builds(mav.MAVLink_set_position_target_local_ned_message, st.integers(0, 2**32 - 1),
+              st.just(1), st.just(1), _U8, _U16, _F, _F, _F, _F, _F, _F, _F, _F, _F, _F, _F),
+    st.builds(mav.MAVLink_manual_control_message, st.just(1), st.integers(-32768, 32767),
+              st.integers(-32768, 32767), st.integers(-32768, 32767),
+              st.integers(-32768, 32767), _U16),
+    st.builds(mav.MAVLink_param_set_message, st.just(1), st.just(1),
+              st.binary(max_size=16), _F, _U8),
+    st.builds(mav.MAVLink_param_request_read_message, st.just(1), st.just(1),
+              st.binary(max_size=16), st.integers(-32768, 32767)),
+    st.builds(mav.MAVLink_set_mode_message, st.just(1), _U8, st.integers(0, 2**32 - 1)),
+    st.builds(mav.MAVLink_request_data_stream_message, st.just(1), st.just(1), _U8, _U16, _U8),
+    st.builds(mav.MAVLink_vision_position_estimate_message, st.integers(0, 2**64 - 1), _F, _F,
+              _F, _F, _F, _F))
+
+_FC_FUZZ: dict[str, Any] = {}
+
+
+def _fuzz_fc() -> tuple[FakeFC, Plant]:
+    """One fake FC for several examples (``RQD_FUZZ_FC_REUSE``, default 200; 1 makes every
+    example start from a fresh FC, which shrinks best), so sequences of messages are fuzzed."""
+    n = _FC_FUZZ.get("n", 0) + 1
+    if "fc" not in _FC_FUZZ or n > int(os.environ.get("RQD_FUZZ_FC_REUSE", "200")):
+        plant = Plant(_SIM.vehicle, rate=_SIM.fakes.plant_rate, seed=3)
+        plant.place_flat()
+        _FC_FUZZ.update(plant=plant, fc=FakeFC(_SIM, plant))
+        n = 1
+    _FC_FUZZ["n"] = n
+    return _FC_FUZZ["fc"], _FC_FUZZ["plant"]
+
+
+@settings(max_examples=_n(200), **FUZZ_SETTINGS)
+@given(msgs=st.lists(_MSGS, min_size=1, max_size=4),
+       edits=st.lists(st.tuples(st.integers(0, 3), st.integers(0, 300), _U8), max_size=4),
+       noise=st.binary(max_size=40))
+def test_mavlink_into_the_fake_fc(msgs: list[Any], edits: list[tuple[int, int, int]],
+                                  noise: bytes) -> None:
+    fc, plant = _fuzz_fc()
+    packer = mav.MAVLink(None, srcSystem=245, srcComponent=191)
+    frames = []
+    for m in msgs:
+        try:
+            frames.append(bytearray(m.pack(packer)))
+        except Exception:  # pymavlink refuses some values (e.g. out of a field's range)
+            continue
+    for which, pos, val in edits:
+        if frames:
+            f = frames[which % len(frames)]
+            f[pos % len(f)] = val
+    codec = Codec()
+    t = plant.t
+    for m in codec.decode("fuzz", noise + b"".join(bytes(f) for f in frames)):
+        for out in fc.handle(m, t, src=(245, 191)):
+            out.pack(packer)  # what the FC answers can be sent
+    for out in fc.tick(t):
+        out.pack(packer)
+    plant.step(1.0 / _SIM.fakes.plant_rate)
+
+
+_FUZZ_KEY = bytes(range(32))
+
+
+@settings(max_examples=_n(200), **FUZZ_SETTINGS)
+@given(msgs=st.lists(_MSGS, min_size=1, max_size=3),
+       edits=st.lists(st.tuples(st.integers(0, 2), st.integers(0, 400), st.integers(1, 255)),
+                      max_size=3),
+       noise=st.binary(max_size=60), cut=st.integers(0, 400))
+def test_mavlink_into_the_signing_hop(msgs: list[Any], edits: list[tuple[int, int, int]],
+                                      noise: bytes, cut: int) -> None:
+    """Signed frames come through once each; any changed byte, replay or unsigned frame
+    does not; nothing raises."""
+    tx = Signing(_FUZZ_KEY, wall=lambda: 1.8e9)
+    packer = mav.MAVLink(None, srcSystem=1, srcComponent=1)
+    frames: list[bytes] = []
+    for m in msgs:
+        try:
+            raw = bytes(m.pack(packer))
+        except Exception:
+            continue
+        signed = tx.sign(raw)
+        assert signed is not None
+        frames.append(signed)
+    mutated = [bytearray(f) for f in frames]
+    for which, pos, xor in edits:
+        if mutated:
+            f = mutated[which % len(mutated)]
+            f[pos % len(f)] ^= xor
+    hop = SigningHop("udpout://127.0.0.1:9", Signing(_FUZZ_KEY, wall=lambda: 1.8e9))
+    stream = noise + b"".join(bytes(f) for f in mutated) + b"".join(frames)
+    passed = hop.feed(stream[:cut]) + hop.feed(stream[cut:])
+    originals = {strip_signature(f) for f in frames}
+    assert all(p in originals for p in passed), "a frame nobody signed came through"
+    assert len(passed) <= len(frames), "a replayed frame came through twice"
+
+
+@settings(max_examples=_n(400), **FUZZ_SETTINGS)
+@given(text=st.one_of(_JSON_TEXT, st.text(max_size=60), st.builds(
+    lambda a, b, c: json.dumps({"base_mode": a, "custom_mode": b, "system_status": c,
+                                "command": a, "result": b, "rpm": [a, b, c, a],
+                                "voltage": [b] * 4, "current": [c] * 4,
+                                "temperature": [a] * 4}, allow_nan=True),
+    _JSON_TEXT.map(json.loads), _JSON_TEXT.map(json.loads), _JSON_TEXT.map(json.loads))))
+def test_fc_driver_decoders_only_raise_value_errors(text: str) -> None:
+    for fn in (fcd.parse_heartbeat, fcd.parse_esc, fcd.parse_ack):
+        try:
+            fn(text)
+        except ValueError as e:
+            assert str(e)

@@ -5,8 +5,7 @@ from __future__ import annotations
 
 import math
 
-import pytest
-from fault_harness import FaultSim
+from fault_harness import FaultSim, with_config
 
 from rqd.config import Config
 from rqd.drivers.fake.world import World, wall
@@ -76,18 +75,58 @@ def test_rolling_into_a_wall_stays_upright_and_armed_safe(sim_config: Config) ->
 
 
 def test_stall_against_a_wall_holds(sim_config: Config) -> None:
-    sim, t0 = _roll_into_wall(sim_config)
+    """Pushing against the wall without the impact seen (the collision check off): the stall
+    check, ArduPilot Rover's crash check, holds."""
+    sim, t0 = _roll_into_wall(with_config(sim_config, failsafe={"collision_decel": 1000.0}))
     assert "triggered" in sim.failsafe_events("stall", t0)
     assert sim.state is not None and sim.state["wheel"]["command"] == "hold"
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "Nothing sets Snapshot.collision (rqd/vehicle_io.py): neither rqd/driver_io.py nor "
-    "rqd/inproc.py detects a collision, so the 'collision' failsafe in rqd/failsafe.py can "
-    "never fire. Needed: a detector (an acceleration spike in the FC's HIGHRES_IMU/"
-    "SCALED_IMU beyond a configured g, or a wheel-speed drop with high demand) in the "
-    "drivers' snapshot, with its threshold in cfg.failsafe."))
 def test_collision_fires_the_collision_failsafe(sim_config: Config) -> None:
     sim, t0 = _roll_into_wall(sim_config)
-    assert "triggered" in sim.failsafe_events("collision", t0)
+    assert sim.failsafe_events("collision", t0)[:1] == ["triggered"]
+    hit = min(e["t"] for e in sim.plant_events if e["kind"] == "collision")
+    ev = next(e for e in sim.events_since(t0) if e.get("failsafe") == "collision")
+    assert ev["t"] - hit <= 0.1, (ev["t"], hit)  # within a few ticks of the impact
+    assert "the wheel stopped at" in ev["message"]
     assert sim.state is not None and sim.state["mode"] == "failsafe"
+    assert sim.state["wheel"]["command"] == "hold"
+    assert not sim.failsafe_events("stall", t0)  # the impact, not the stall, stopped it
+    # the way out: stop, then roll away from the wall
+    assert sim.command("stop")["ok"]
+    sim.wait(lambda s: s["mode"] == "rolling", 5)
+    assert "cleared" in sim.failsafe_events("collision", t0)
+
+
+def test_rolling_the_circle_and_stopping_is_no_collision(sim_config: Config) -> None:
+    sim = FaultSim(sim_config)
+    sim.to_rolling()
+    t0 = sim.t
+    sim.roll_circle(radius=0.25, speed=0.3)
+    sim.run(6.0)
+    assert sim.command("stop")["ok"]
+    sim.wait(lambda s: s["mode"] == "rolling" and s["substate"] == "holding", 5)
+    assert not sim.failsafe_events("collision", t0)
+
+
+def test_a_collision_in_the_tunnel_stops_the_vehicle(sim_config: Config) -> None:
+    """Experiment 4's tunnel, rolled into off-centre without its corridor: the wheel meets
+    the tunnel's mouth, the collision failsafe holds the vehicle there and says why."""
+    from rqd.drivers.fake.world import Box
+
+    tunnel = World(boxes=(Box(center=(0.95, -0.025, 0.2), size=(0.5, 0.05, 0.4), name="left"),
+                          Box(center=(0.95, -0.255, 0.2), size=(0.5, 0.05, 0.4), name="right")))
+    sim = FaultSim(sim_config, world=tunnel)
+    s = sim.to_rolling()
+    x, y = s["position"][:2]
+    t0 = sim.t
+    r = sim.command("roll", {"path": {"kind": "line", "from": [x, y - 0.03],
+                                      "to": [x + 2.0, y - 0.03], "speed": 0.18}})
+    assert r["ok"], r
+    sim.run(8.0)
+    hits = [e for e in sim.plant_events if e["kind"] == "collision"]
+    assert hits, "never touched the tunnel"
+    assert sim.failsafe_events("collision", t0)[:1] == ["triggered"]
+    assert sim.state is not None and sim.state["mode"] == "failsafe"
+    assert sim.plant.position()[0] < 0.75  # held at the mouth, not pushed through
+    assert abs(sim.plant.theta() - math.pi / 2) < 0.3  # still upright

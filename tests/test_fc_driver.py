@@ -10,6 +10,7 @@ from collections.abc import AsyncIterator, Callable, Iterator
 
 import numpy as np
 import pytest
+from fault_harness import without_extnav
 from hypothesis import given
 from hypothesis import strategies as st
 from mav_responder import MavResponder
@@ -284,7 +285,7 @@ async def test_against_the_fake_fc_on_the_plant(sim_config: Config) -> None:
     plant_mod = pytest.importorskip("rqd.drivers.fake.plant")
 
     plant = plant_mod.Plant(sim_config.vehicle)
-    fake = fake_fc.FakeFC(sim_config, plant, now=plant.t)
+    fake = fake_fc.FakeFC(without_extnav(sim_config), plant, now=plant.t)  # no mocap here
     server = fc_link.FcUdpServer(fake)
     runner = fc_link.RealTimeRunner(plant, fake, [server]).start()
     d = FcDriver(sim_config.links.fc.model_copy(update={"url": server.url}), time.monotonic)
@@ -330,7 +331,7 @@ async def test_serial_url_through_a_pseudo_terminal(sim_config: Config) -> None:
     fc_link = pytest.importorskip("rqd.drivers.fake.fc_link")
     plant_mod = pytest.importorskip("rqd.drivers.fake.plant")
     plant = plant_mod.Plant(sim_config.vehicle)
-    fake = fake_fc.FakeFC(sim_config, plant, now=plant.t)
+    fake = fake_fc.FakeFC(without_extnav(sim_config), plant, now=plant.t)  # no mocap here
     server = fc_link.FcPtyServer(fake)
     assert server.url.startswith("serial:///dev/")
     runner = fc_link.RealTimeRunner(plant, fake, [server]).start()

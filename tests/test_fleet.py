@@ -43,7 +43,13 @@ from rqd.zenoh_session import access_control, open_session, state_key
 USERS = {"router": "r-pw", "rq1": "v1-pw", "rq2": "v2-pw", "rq3": "v3-pw",
          "alice": "a-pw", "bob": "b-pw"}
 
+LEASE_MS = 2000
+"""The fleet tests' Zenoh lease: a cut link drops a vehicle (and its view of the operators)
+this fast."""
+
 ROUTER_TOML = """include = ["router.toml"]
+[zenoh]
+lease_ms = 2000
 [zenoh.usrpwd]
 user = "router"
 password = "r-pw"
@@ -72,6 +78,7 @@ command = ["rq2", "rq3"]
 
 def _operator_toml(path: Path, user: str, endpoint: str) -> Path:
     path.write_text(f'include = ["sim.toml"]\n[zenoh]\nlisten = []\nconnect = ["{endpoint}"]\n'
+                    f'lease_ms = {LEASE_MS}\n'
                     f'[zenoh.usrpwd]\nuser = "{user}"\npassword = "{USERS[user]}"\n')
     return path
 
@@ -79,6 +86,7 @@ def _operator_toml(path: Path, user: str, endpoint: str) -> Path:
 def _router_config(tmp: Path) -> Path:
     dic = tmp / "users.txt"
     dic.write_text("".join(f"{u}:{p}\n" for u, p in USERS.items()))
+    dic.chmod(0o600)  # a secret: rqd refuses one that group or others can read
     cfg = tmp / "fleet-router.toml"
     cfg.write_text(ROUTER_TOML.format(dictionary=dic))
     return cfg
@@ -399,10 +407,23 @@ def netns() -> Iterator[dict[str, str]]:
             _check(_ip("-n", names["router"], "link", "set", a, "up"))
             _check(_ip("-n", names[side], "link", "set", b, "up"))
             names[f"{side}:router"] = f"tcp/10.254.{n}.1:7448"
+            names[f"{side}:if"] = b
         yield names
     finally:
         for ns in made:
             _ip("netns", "del", ns)  # takes its veth ends with it
+
+
+def _stop_and_read(p: subprocess.Popen[str]) -> tuple[int, str]:
+    """SIGTERM (SIGKILL after 10 s); the exit code and everything it wrote to stderr."""
+    if p.poll() is None:
+        p.terminate()
+    try:
+        _, err = p.communicate(timeout=10)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        _, err = p.communicate(timeout=5)
+    return int(p.returncode), err or ""
 
 
 def _check(r: subprocess.CompletedProcess[str]) -> None:
@@ -422,14 +443,17 @@ def test_fleet_across_network_namespaces(netns: dict[str, str], tmp_path: Path) 
                                   prefix=_exec(netns["router"]))
     vehicles: dict[str, subprocess.Popen[str]] = {}
     rcs: dict[str, int] = {}
+    logs: dict[str, str] = {}
+    gone_after = watching_since = float("inf")
     try:
         for vid in NETNS_VEHICLES:
             cfg = tmp_path / f"{vid}.toml"
             cfg.write_text(
                 f'include = ["vehicle-client.toml"]\n[zenoh]\nvehicle_id = "{vid}"\n'
-                f'connect = ["{netns[vid + ":router"]}"]\n'
+                f'connect = ["{netns[vid + ":router"]}"]\nlease_ms = {LEASE_MS}\n'
                 f'[zenoh.usrpwd]\nuser = "{vid}"\npassword = "{USERS[vid]}"\n'
-                '[logging]\nenabled = false\n')
+                '[logging]\nenabled = false\n'
+                '[failsafe]\noperator_required = true\noperator_timeout = 0.5\n')
             vehicles[vid] = start_vehicle(cfg, prefix=_exec(netns[vid]), wait=False)
         for p in vehicles.values():
             read_json_line(p, 15.0)
@@ -459,12 +483,55 @@ def test_fleet_across_network_namespaces(netns: dict[str, str], tmp_path: Path) 
             rqd("fleet", "--json", "--wait", "5", "--config", str(alice)).stdout)}
         assert after["rq2"]["armed"] is True and after["rq2"]["mode"] == "landed"
         assert after["rq1"]["armed"] is False and after["rq3"]["armed"] is False
+
+        # an operator station holds its token (rqd/op/alice/alive) while it watches
+        watch_out = (tmp_path / "watch.out").open("w")
+        watcher = subprocess.Popen([*_exec(netns["operator"]), sys.executable, "-m",
+                                    "rqd.cli_fleet", "watch", "--config", str(alice)],
+                                   stdout=watch_out, stderr=subprocess.STDOUT, text=True,
+                                   cwd=ROOT)
+        time.sleep(3.0)  # the vehicles see alice
+        watching_since = time.time()
+
+        def listed_ids() -> list[str]:
+            out = rqd("fleet", "--json", "--wait", "1", "--config", str(alice))
+            assert out.returncode == 0, out.stderr
+            return [r["vehicle"] for r in json.loads(out.stdout)]
+
+        def until(pred: Any, limit: float) -> float:
+            t0 = time.monotonic()
+            while not pred():
+                assert time.monotonic() - t0 < limit, f"not within {limit} s"
+                time.sleep(0.2)
+            return time.monotonic() - t0
+
+        # cut rq3's link: it leaves the fleet within the lease, and (cut off from every
+        # operator) its operator-loss failsafe fires; restored, it comes back and clears
+        _check(_ip("-n", netns["rq3"], "link", "set", netns["rq3:if"], "down"))
+        gone_after = until(lambda: "rq3" not in listed_ids(), LEASE_MS / 1000 + 4.0)
+        assert set(listed_ids()) == {"rq1", "rq2"}
+        time.sleep(1.0)
+        _check(_ip("-n", netns["rq3"], "link", "set", netns["rq3:if"], "up"))
+        until(lambda: "rq3" in listed_ids(), 20.0)
+        time.sleep(2.0)  # rq3 sees alice's token again
+        st = rqd("cmd", "status", "--vehicle", "rq3", "--config", str(bob))
+        assert st.returncode == 0, st.stdout + st.stderr
+        stop_process(watcher)
+        watch_out.close()
     finally:
         for vid, p in vehicles.items():
-            rcs[vid] = stop_process(p)
+            rcs[vid], logs[vid] = _stop_and_read(p)
         assert stop_process(router) == 0
     assert rcs == dict.fromkeys(NETNS_VEHICLES, 0)
     assert banner["access_control"] is True
+    assert gone_after <= LEASE_MS / 1000 + 4.0
+    assert "operator_lost triggered: operator link lost" in logs["rq3"], logs["rq3"][-2000:]
+    assert "operator_lost cleared" in logs["rq3"], logs["rq3"][-2000:]
+    for vid in ("rq1", "rq2"):  # their links stayed up: alice never left them (one-shot
+        # `rqd fleet` and `rqd cmd` before the watcher came and went: that loss is real)
+        late = [ln for ln in logs[vid].splitlines()
+                if "operator link lost" in ln and float(ln.split()[0]) > watching_since]
+        assert not late, late
 
 
 def test_router_reports_bad_endpoints(tmp_path: Path) -> None:

@@ -14,6 +14,10 @@ from rqd.controllers.mpc import RollingMpc, error_dynamics
 from rqd.controllers.paths import Path, build_path, parse_path
 
 LOOP_DT = 0.02  # 50 Hz, the daemon's rolling rate
+NO_LIMIT = 1.0
+"""OSQP wall-time limit for these numerics tests [s]: the vehicle's 10 ms limit is a safety
+net against a stalled host, and a shared CI host under load can trip it (the solve itself
+takes ~0.1 ms); the tests check the numbers, not the host."""
 NOISE = np.array([0.001, 0.001, 0.005, 0.0087])  # mocap 1 mm / 0.5 deg, wheel-speed noise
 
 
@@ -83,7 +87,7 @@ def test_line_tracked_and_stops_at_end(sim_config: Config) -> None:
     spec = parse_path({"kind": "line", "from": [0.0, 0.0], "to": [1.0, 0.5], "speed": 0.3})
     yaw = math.atan2(0.5, 1.0)
     path = build_path(spec, sim_config.controllers, (0.0, 0.02, yaw), 0.0)
-    mc = sim_config.controllers.mpc
+    mc = sim_config.controllers.mpc.model_copy(update={"time_limit": NO_LIMIT})
     mpc = RollingMpc(mc, sim_config.vehicle)
     plant = Unicycle(np.array([0.0, 0.02, 0.0, yaw]))
     for i in range(round((path.profile.duration + 2.0) / LOOP_DT)):
@@ -101,7 +105,7 @@ def test_yaw_wraparound_does_not_spin(sim_config: Config) -> None:
     """A measurement 2 pi away from the reference yaw is the same heading."""
     spec = parse_path({"kind": "line", "from": [0.0, 0.0], "to": [-1.0, 0.0], "speed": 0.2})
     path = build_path(spec, sim_config.controllers, (0.0, 0.0, math.pi), 0.0)
-    mc = sim_config.controllers.mpc
+    mc = sim_config.controllers.mpc.model_copy(update={"time_limit": NO_LIMIT})
     mpc = RollingMpc(mc, sim_config.vehicle)
     for yaw in (-math.pi + 1e-3, math.pi - 1e-3, 3 * math.pi):
         mpc.reset(None)
@@ -115,7 +119,7 @@ def test_feed_forward_removes_circle_offset(sim_config: Config) -> None:
     """On the reference, the MPC returns the feed-forward itself: no correction needed."""
     spec = parse_path({"kind": "circle", "radius": 0.25, "clockwise": False, "speed": 0.18})
     path = build_path(spec, sim_config.controllers, (0.0, 0.0, 0.0), 0.0, v0=0.18)
-    mc = sim_config.controllers.mpc
+    mc = sim_config.controllers.mpc.model_copy(update={"time_limit": NO_LIMIT})
     h = path.horizon(3.0, mc.horizon, mc.dt)
     cmd, st = RollingMpc(mc, sim_config.vehicle).compute(h.x[0], h, 3.0)
     assert st.ok
@@ -159,7 +163,7 @@ def _lq_reference(mpc: RollingMpc, e0: np.ndarray) -> np.ndarray:
 def test_solution_matches_independent_solves(sim_config: Config, polish: bool) -> None:
     """Polished answers match to 1e-4; unpolished ones to the solver tolerance (eps 1e-3 gives
     about 1e-3 on the command, far below what the closed loop notices)."""
-    mc = sim_config.controllers.mpc.model_copy(update={"polish": polish})
+    mc = sim_config.controllers.mpc.model_copy(update={"time_limit": NO_LIMIT, "polish": polish})
     tol = 1e-4 if polish else 5e-3
     spec = parse_path({"kind": "circle", "radius": 0.25, "clockwise": True, "speed": 0.18})
     path = build_path(spec, sim_config.controllers, (0.0, 0.0, 0.0), 0.0, v0=0.18)
@@ -192,7 +196,7 @@ def test_solution_matches_independent_solves(sim_config: Config, polish: bool) -
 
 
 def test_bad_input_and_failed_solve_give_safe_command(sim_config: Config) -> None:
-    mc = sim_config.controllers.mpc
+    mc = sim_config.controllers.mpc.model_copy(update={"time_limit": NO_LIMIT})
     spec = parse_path({"kind": "line", "from": [0.0, 0.0], "to": [1.0, 0.0], "speed": 0.2})
     path = build_path(spec, sim_config.controllers, (0.0, 0.0, 0.0), 0.0)
     mpc = RollingMpc(mc, sim_config.vehicle)
@@ -215,7 +219,7 @@ def test_bad_input_and_failed_solve_give_safe_command(sim_config: Config) -> Non
 
 def test_constraint_matrix_constant_on_arc(sim_config: Config) -> None:
     """Path frame: on a constant-speed arc A's values never change (no refactorisation)."""
-    mc = sim_config.controllers.mpc
+    mc = sim_config.controllers.mpc.model_copy(update={"time_limit": NO_LIMIT})
     spec = parse_path({"kind": "circle", "radius": 0.25, "clockwise": True, "speed": 0.18})
     path = build_path(spec, sim_config.controllers, (0.0, 0.0, 0.0), 0.0, v0=0.18)
     mpc = RollingMpc(mc, sim_config.vehicle)
@@ -233,7 +237,7 @@ def test_corridor_rows_only_while_they_apply(sim_config: Config) -> None:
     whose answer matches an independent tight solve of the same QP; warm starts carry over."""
     from rqd.controllers.corridor import CorridorSpec
 
-    mc = sim_config.controllers.mpc.model_copy(update={"polish": True})
+    mc = sim_config.controllers.mpc.model_copy(update={"time_limit": NO_LIMIT, "polish": True})
     spec = parse_path({"kind": "line", "from": [0.0, 0.0], "to": [2.0, 0.0], "speed": 0.2})
     path = build_path(spec, sim_config.controllers, (0.0, 0.0, 0.0), 0.0)
     mpc = RollingMpc(mc, sim_config.vehicle)

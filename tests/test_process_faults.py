@@ -56,7 +56,8 @@ def test_sigkill_mid_roll_then_restart_then_sigterm(sim_config: Config, tmp_path
         client.on_state(states)
         _wait(states, lambda s: s["health"]["fc"]["ok"] and s["health"]["servo"]["ok"]
               and s.get("battery"), 40)
-        assert client.command("arm", timeout=5)["ok"]
+        r = client.command("arm", timeout=5)
+        assert r["ok"], r
         _wait(states, lambda s: s["mode"] == "landed", 10)
         assert client.command("transition", {"to": "rolling"}, timeout=5)["ok"]
         _wait(states, lambda s: s["mode"] == "rolling" and s["substate"] == "holding", 15)

@@ -110,6 +110,8 @@ def _vehicle_main(config: str) -> int:
     from rqd.daemon import Daemon
 
     cfg = load_config(config)
+    import logging
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(created).3f %(name)s %(message)s")
 
     async def run() -> str:
         d = Daemon(cfg, StandInIO())

@@ -16,11 +16,16 @@ ArduPilot's normalised output). Set any of them with ``fakes.fc_params`` or PARA
 Modes (ArduCopter custom mode numbers): STABILIZE 0 (pilot angles + throttle from
 MANUAL_CONTROL), ALT_HOLD 2, GUIDED 4 (take-off, SET_POSITION_TARGET_LOCAL_NED position /
 velocity / acceleration), LOITER 5 and POSHOLD 16 (hold, no pilot input), RTL 6 (climb to
-RTL_ALT, return, land), LAND 9, BRAKE 17. Loops: rate PID -> body torque, attitude P with
-input shaping (ATC_INPUT_TC) and rate feed-forward, kinematic target shaping plus position P /
-velocity PI (PSC_*), thrust from m (g - a_z) / cos(tilt); mixer priority: thrust, then roll and
-pitch, then yaw. Failsafes: GCS heartbeat loss (FS_GCS_*; only heartbeats from SYSID_MYGCS
-count), battery low / critical (BATT_*), pilot input loss in STABILIZE / ALT_HOLD (lands).
+RTL_ALT, return, land), LAND 9, BRAKE 17. Loops: rate PID -> body torque, attitude P on the
+quaternion error split into thrust-vector tilt and heading (ArduCopter's; the heading waits
+while the tilt is far off) with input shaping (ATC_INPUT_TC, accel-limited with
+ATC_ACCEL_*_MAX) and rate feed-forward, kinematic target shaping plus position P / velocity PI
+(PSC_*), thrust from m (g - a_z) / cos(tilt) (Stabilize: ArduCopter's angle boost); mixer
+priority as ArduCopter's: roll and pitch first (the collective moves to make room: attitude
+over thrust), then the collective, then yaw, inside the thrust that DShot's top speed gives;
+in the air the rotors idle at MOT_SPIN_MIN even at zero throttle. Failsafes: GCS heartbeat
+loss (FS_GCS_*; only heartbeats from SYSID_MYGCS count), battery low / critical (BATT_*),
+pilot input loss in STABILIZE / ALT_HOLD (lands).
 
 Direct rotor control (MAV_CMD_DO_SET_ACTUATOR, 187), mirroring rqd's Lua script on a real
 ArduPilot (drivers/ardupilot/rqd_rotors.lua): params 1..4 in -1..1 (0 stop, +1 full forward,
@@ -56,7 +61,15 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from rqd.calibrate import dshot_from_pwm, pwm_from_dshot
 from rqd.config import Config
-from rqd.controllers.dshot import DSHOT_MAX, DSHOT_MIN, dshot_from_speed, from_3d, speed_from_dshot, to_3d
+from rqd.controllers.dshot import (
+    DSHOT_MAX,
+    DSHOT_MIN,
+    dshot_from_speed,
+    from_3d,
+    speed_from_dshot,
+    speed_max,
+    to_3d,
+)
 from rqd.controllers.frames import (
     enu_to_ned,
     euler_from_quat,
@@ -69,7 +82,9 @@ from rqd.controllers.frames import (
 )
 from rqd.controllers.mixer import unmix
 from rqd.controllers.rotor import speed_for_thrust
+from rqd.controllers.rotor import thrust as rotor_thrust
 from rqd.drivers.fake.dataflash import DataFlashWriter
+from rqd.drivers.fake.extnav import SOURCE_EXTNAV, ExternalNav
 from rqd.drivers.fake.ports import PlantPort
 from rqd.drivers.rotors import pwm_from_actuator
 
@@ -119,6 +134,8 @@ SUPPORTED = {Mode.STABILIZE, Mode.ALT_HOLD, Mode.GUIDED, Mode.LOITER, Mode.RTL, 
              Mode.POSHOLD, Mode.BRAKE}
 ARMABLE = {Mode.STABILIZE, Mode.ALT_HOLD, Mode.GUIDED, Mode.LOITER, Mode.POSHOLD, Mode.BRAKE}
 MANUAL = {Mode.STABILIZE, Mode.ALT_HOLD}
+POSITION_MODES = {Mode.GUIDED, Mode.LOITER, Mode.RTL, Mode.POSHOLD, Mode.BRAKE}
+"""Modes that need the EKF's horizontal position."""
 
 
 class Landed(IntEnum):
@@ -170,11 +187,22 @@ PARAMS: dict[str, ParamSpec] = {
     "MOT_PWM_TYPE": ParamSpec(6, _I8, "output protocol (6 DShot600)"),
     "MOT_SPIN_ARM": ParamSpec(0.0, _F, "throttle armed on the ground, 0..1 (0: stopped)"),
     "MOT_SPIN_MIN": ParamSpec(0.15, _F, "minimum throttle in flight, 0..1"),
+    "MOT_YAW_HEADROOM": ParamSpec(200, _I16, "yaw's share of the output range that it may "
+                                             "take from the collective [0..1000 = 0..1]"),
     "ANGLE_MAX": ParamSpec(3000, _I16, "maximum lean angle [cdeg]"),
     "ATC_INPUT_TC": ParamSpec(0.05, _F, "pilot/guided attitude input time constant [s] "
                                        "(ArduPilot default 0.15; crisper here)"),
     "ATC_ACCEL_FF": ParamSpec(1.0, _F, "angular-acceleration feed-forward gain on the "
                                        "target rate's change (0 off) [-]"),
+    "ATC_RATE_R_MAX": ParamSpec(0.0, _F, "largest roll rate the attitude loop asks for "
+                                         "[deg/s] (0: 344, i.e. 6 rad/s)"),
+    "ATC_RATE_P_MAX": ParamSpec(0.0, _F, "largest pitch rate [deg/s] (0: 344)"),
+    "ATC_RATE_Y_MAX": ParamSpec(0.0, _F, "largest yaw rate [deg/s] (0: 344)"),
+    "ATC_ACCEL_R_MAX": ParamSpec(0.0, _F, "roll: far from the target the angle loop asks "
+                                          "for no more rate than braking at this angular "
+                                          "acceleration stops on it [cdeg/s^2] (0: P only)"),
+    "ATC_ACCEL_P_MAX": ParamSpec(0.0, _F, "pitch: as ATC_ACCEL_R_MAX [cdeg/s^2]"),
+    "ATC_ACCEL_Y_MAX": ParamSpec(0.0, _F, "yaw: as ATC_ACCEL_R_MAX [cdeg/s^2]"),
     "ATC_ANG_RLL_P": ParamSpec(12.0, _F, "roll angle P [1/s]"),
     "ATC_ANG_PIT_P": ParamSpec(12.0, _F, "pitch angle P [1/s]"),
     "ATC_ANG_YAW_P": ParamSpec(4.5, _F, "yaw angle P [1/s]"),
@@ -203,6 +231,17 @@ PARAMS: dict[str, ParamSpec] = {
     "PILOT_Y_RATE": ParamSpec(202.5, _F, "yaw rate at full stick [deg/s]"),
     "LAND_SPEED": ParamSpec(50.0, _F, "final descent speed [cm/s]"),
     "RTL_ALT": ParamSpec(1500.0, _F, "RTL return altitude [cm]"),
+    "VISO_TYPE": ParamSpec(0, _I8, "visual odometry / external pose: 0 none, 1 MAVLink "
+                                   "(VISION_POSITION_ESTIMATE, ODOMETRY)"),
+    "VISO_DELAY_MS": ParamSpec(10, _I16, "external pose latency [ms]"),
+    "EK3_SRC1_POSXY": ParamSpec(3, _I8, "horizontal position source: 3 GPS (the plant here), "
+                                        "6 external navigation"),
+    "EK3_SRC1_POSZ": ParamSpec(1, _I8, "vertical position source: 1 baro (the plant here), "
+                                       "6 external navigation"),
+    "EK3_SRC1_YAW": ParamSpec(1, _I8, "yaw source: 1 compass, 6 external navigation (the "
+                                      "fake's attitude is the plant's either way)"),
+    "FS_EKF_ACTION": ParamSpec(1, _I8, "EKF failsafe (position lost in a position mode): "
+                                       "1 land, 3 land even in STABILIZE, 2 ALT_HOLD"),
 }
 
 # message id -> default stream interval [s] (None: not streamed unless requested)
@@ -228,6 +267,9 @@ THRUST_TABLE_STEP = 0.001  # N, resolution of the thrust -> DShot table (one DSh
 ACCEL_FF_FILTER = 0.02  # s, low-pass of the angular-acceleration feed-forward
 LOG_INTERVAL = 1 / 50  # RCOU, ESC, ATT, CTUN in the DataFlash log [s]
 LOG_BAT_INTERVAL = 1 / 10
+RATE_MAX = 6.0  # rad/s, largest body rate the attitude loop asks for (ATC_RATE_*_MAX = 0)
+YAW_FF_MAX = 1.0  # rad/s, most body yaw rate fed forward for a pitch change while rolled
+THRUST_ERROR_ANGLE = math.radians(30)  # tilt error past which the heading waits (ArduCopter's)
 
 
 # --- frames -------------------------------------------------------------------------------
@@ -264,6 +306,92 @@ def _clip(x: float, lo: float, hi: float) -> float:
 
 def _finite(x: float) -> bool:
     return math.isfinite(x)
+
+
+# --- attitude error and mixing (the flight code's maths, pure) --------------------------------
+
+def _rotate(q: Quat, v: Vec3) -> Vec3:
+    """v rotated by the unit quaternion q (body -> world for an attitude)."""
+    w, x, y, z = q
+    tx, ty, tz = 2 * (y * v[2] - z * v[1]), 2 * (z * v[0] - x * v[2]), 2 * (x * v[1] - y * v[0])
+    return (v[0] + w * tx + y * tz - z * ty, v[1] + w * ty + z * tx - x * tz,
+            v[2] + w * tz + x * ty - y * tx)
+
+
+def _thrust_heading_error(q: Quat, qd: Quat) -> Vec3:
+    """Body-frame attitude error [rad] from attitude q to target qd (both body FRD -> NED),
+    split as ArduCopter's attitude controller splits it: roll and pitch are the rotation that
+    tilts the thrust axis (body z) onto the target's, about an axis in the body's x-y plane,
+    and yaw is the heading left about the thrust axis once it is there. The yaw part fades
+    out while the tilt error is past THRUST_ERROR_ANGLE (gone at twice it), so a large
+    heading error never costs the tilt."""
+    zc = _rotate(q, (0.0, 0.0, 1.0))
+    zt = _rotate(qd, (0.0, 0.0, 1.0))
+    cx, cy, cz = zc[1] * zt[2] - zc[2] * zt[1], zc[2] * zt[0] - zc[0] * zt[2], \
+        zc[0] * zt[1] - zc[1] * zt[0]
+    sn = math.sqrt(cx * cx + cy * cy + cz * cz)
+    tilt = math.atan2(sn, zc[0] * zt[0] + zc[1] * zt[1] + zc[2] * zt[2])
+    if sn > 1e-12:
+        ax, ay, _ = _rotate(qconj(q), (cx / sn, cy / sn, cz / sn))
+    else:  # aligned (no tilt error) or exactly opposite (any horizontal axis: roll)
+        ax, ay = 1.0, 0.0
+    h = math.sin(tilt / 2)
+    q_tilt = (math.cos(tilt / 2), ax * h, ay * h, 0.0)
+    qh = qmul(qconj(q_tilt), qmul(qconj(q), qd))
+    yaw = _wrap(2 * math.atan2(qh[3], qh[0]))
+    if tilt > 2 * THRUST_ERROR_ANGLE:
+        yaw = 0.0
+    elif tilt > THRUST_ERROR_ANGLE:
+        yaw *= 2 - tilt / THRUST_ERROR_ANGLE
+    return (ax * tilt, ay * tilt, yaw)
+
+
+def _sqrt_controller(err: float, p: float, accel: float) -> float:
+    """Rate [rad/s] for an angle error [rad]: P near the target, and far from it the rate
+    that can still be braked to rest at the target with angular acceleration ``accel``
+    [rad/s^2] (0: P everywhere), the two joined where their slopes meet."""
+    if accel <= 0 or p <= 0:
+        return p * err
+    knee = accel / (p * p)
+    if abs(err) <= knee:
+        return p * err
+    return math.copysign(math.sqrt(2 * accel * (abs(err) - knee / 2)), err)
+
+
+def _fit(b: list[float], d: list[float], fmin: float, fmax: float) -> float:
+    """Largest k in 0..1 with fmin <= b + k d <= fmax for every rotor (collective fixed)."""
+    k = 1.0
+    for bi, di in zip(b, d, strict=True):
+        if di > 1e-12:
+            k = min(k, (fmax - bi) / di)
+        elif di < -1e-12:
+            k = min(k, (fmin - bi) / di)
+    return max(0.0, k)
+
+
+def _fit_with_shift(b: list[float], d: list[float], c0: tuple[float, ...], fmin: float,
+                    fmax: float) -> float:
+    """Largest k in 0..1 for which some collective shift s (thrust [N] along c0) puts
+    b + k d + s c0 inside fmin..fmax for every rotor: for each pair of rotors, the one pushed
+    up must still fit under fmax when the other, pushed down, sits on fmin."""
+    k = 1.0
+    n = len(b)
+    for i in range(n):
+        for j in range(n):
+            coef = d[j] / c0[j] - d[i] / c0[i]
+            if coef > 1e-12:
+                k = min(k, ((fmax - b[j]) / c0[j] - (fmin - b[i]) / c0[i]) / coef)
+    return max(0.0, k)
+
+
+def _shift_into(f: list[float], c0: tuple[float, ...], fmin: float, fmax: float) -> list[float]:
+    """f moved along the collective c0 by the least thrust that puts every rotor inside
+    fmin..fmax (as far as it can when that is impossible: the top wins, so full demand never
+    lifts the lowest rotor over its limit)."""
+    lo = max((fmin - f[i]) / c0[i] for i in range(len(f)))
+    hi = min((fmax - f[i]) / c0[i] for i in range(len(f)))
+    sh = min(max(0.0, lo), hi)
+    return [f[i] + sh * c0[i] for i in range(len(f))]
 
 
 @dataclass
@@ -337,7 +465,12 @@ class FakeFC:
         self._mass = v.mass
         self._g = v.gravity
         self._j = (v.inertia.ixx, v.inertia.iyy, v.inertia.izz)
-        self._thrust_max = v.rotor.thrust_max
+        # a rotor's full thrust as the mixer sees it: what full output (DShot's top speed,
+        # Eq. 2) gives, not more than the rotor's rating. ArduPilot's mixer works in output
+        # 0..1, so its "full" is the ESC's; a mixer that thought it had thrust the ESC cannot
+        # give found every rotor pinned at full and no torque left (the vehicle tumbled)
+        self._thrust_max = min(v.rotor.thrust_max,
+                               float(rotor_thrust(v.rotor, speed_max(v.dshot))))
         # the mixer's inverse, column by column (unmix is linear): thrusts = sum col_k w_k
         cols = [unmix(v, e) for e in np.eye(4)]
         self._unmix_cols = [tuple(float(x) for x in c) for c in cols]
@@ -421,6 +554,10 @@ class FakeFC:
         self.esc_count = 0
         self.vision: Msg | None = None
         self.vision_count = 0
+        self.extnav = ExternalNav()
+        self.failsafe_ekf = False
+        if self.uses_extnav():  # the local frame is the vision frame
+            self.origin_enu = (0.0, 0.0, 0.0)
         self.plant.set_rotor_commands(np.zeros(ROTORS))
 
     def reboot(self, now: float) -> None:
@@ -439,6 +576,8 @@ class FakeFC:
         self._rate_prev_err = [0.0, 0.0, 0.0]
         self._rate_prev_t = [0.0, 0.0, 0.0]
         self._accel_ff = [0.0, 0.0, 0.0]
+        self._mix_limited = (False, False, False)
+        self._att_rate = [0.0, 0.0]  # shaped roll/pitch target rates [rad/s]
         self._vel_i = [0.0, 0.0, 0.0]
         self._shaper = _Shaper()
         self._shaper_ready = False
@@ -454,10 +593,14 @@ class FakeFC:
     def sense(self) -> State:
         """The plant's state in NED / FRD relative to the EKF origin."""
         pl = self.plant
-        p = pl.position().tolist()
-        v = pl.velocity().tolist()
-        q_enu = pl.attitude().tolist()
-        w = pl.body_rates().tolist()
+        full = getattr(pl, "full_state", None)  # the simulated Plant: one call, no arrays
+        st: tuple[float, ...] | list[float]
+        if full is not None:
+            st = full()
+        else:
+            st = [*pl.position().tolist(), *pl.velocity().tolist(), *pl.attitude().tolist(),
+                  *pl.body_rates().tolist()]
+        p, v, q_enu, w = st[0:3], st[3:6], st[6:10], st[10:13]
         o = self.origin_enu
         pos = enu_to_ned((p[0] - o[0], p[1] - o[1], p[2] - o[2]))
         q = quat_enu_flu_to_ned_frd((q_enu[0], q_enu[1], q_enu[2], q_enu[3]))
@@ -477,6 +620,8 @@ class FakeFC:
         if now + 1e-9 < self._next_loop and self.log is None and not self._stream_due(now):
             return []
         s = self.sense()
+        if self.uses_extnav():
+            self._navigate(now, s)
         if now + 1e-9 >= self._next_loop:
             period = 1.0 / max(1.0, self._p("SCHED_LOOP_RATE"))
             dt = 0.0 if self._last_loop is None else _clip(now - self._last_loop, 0.0, 0.05)
@@ -500,10 +645,24 @@ class FakeFC:
     def _pilot(self) -> tuple[float, float, float, float]:
         """MANUAL_CONTROL as (roll, pitch) [rad], yaw rate [rad/s], throttle 0..1."""
         x, y, z, r = self.manual
-        amax = math.radians(self._p("ANGLE_MAX") / 100)
-        return (_clip(y / 1000, -1, 1) * amax, -_clip(x / 1000, -1, 1) * amax,
-                _clip(r / 1000, -1, 1) * math.radians(self._p("PILOT_Y_RATE")),
+        amax = self._angle_max()
+        roll, pitch = _clip(y / 1000, -1, 1) * amax, -_clip(x / 1000, -1, 1) * amax
+        # ArduCopter's circular limit: roll and pitch together lean at most ANGLE_MAX
+        total = math.hypot(roll, pitch)
+        if total > amax:
+            roll, pitch = roll * amax / total, pitch * amax / total
+        return (roll, pitch, _clip(r / 1000, -1, 1) * math.radians(self._p("PILOT_Y_RATE")),
                 _clip(z / 1000, 0, 1))
+
+    def _angle_max(self) -> float:
+        """ANGLE_MAX [rad], within ArduCopter's range of 10..80 deg."""
+        return math.radians(_clip(self._p("ANGLE_MAX"), 1000.0, 8000.0) / 100)
+
+    def _angle_boost(self, s: State) -> float:
+        """Stabilize's angle boost (ArduCopter's): 1 / cos(tilt), the cosine floored at 0.1,
+        faded out past about 84 deg of tilt so that an inverted vehicle is not pushed down."""
+        cos_tilt = math.cos(s.euler[0]) * math.cos(s.euler[1])
+        return _clip(10.0 * cos_tilt, 0.0, 1.0) / _clip(cos_tilt, 0.1, 1.0)
 
     def _throttle_to_thrust(self, th: float) -> float:
         """Stick 0..1 -> total thrust [N]: mid stick hovers, full stick all rotors at max."""
@@ -517,7 +676,6 @@ class FakeFC:
             self._reset_controllers()
             return 0.0, (0.0, 0.0, 0.0)
         mode = self.mode
-        roll, pitch, _ = s.euler
         if mode in MANUAL:
             r_cmd, p_cmd, yr_cmd, th = self._pilot()
             if self.failsafe_radio:
@@ -529,8 +687,7 @@ class FakeFC:
             self._yaw_target = _wrap(self._yaw_target + yr_cmd * dt)
             tgt = self._shape_attitude(dt, r_cmd, p_cmd)
             if mode == Mode.STABILIZE:
-                tilt = max(0.5, math.cos(roll) * math.cos(pitch))
-                thrust = self._throttle_to_thrust(th) / tilt
+                thrust = self._throttle_to_thrust(th) * self._angle_boost(s)
                 return self._attitude(s, dt, tgt, self._yaw_target, yr_cmd, thrust)
             climb = self._stick_climb(th)
             if not self._shaper_ready:
@@ -565,6 +722,7 @@ class FakeFC:
         self._yaw_target = yaw_t
         qd = self._thrust_vector_attitude(s, ax, ay, az, yaw_t)
         self._att_target = [*euler_from_quat(qd)]
+        self._att_rate = [0.0, 0.0]
         return self._attitude_q(s, dt, qd, (0.0, 0.0, yaw_rate), thrust)
 
     def _thrust_vector_attitude(self, s: State, ax: float, ay: float, az: float,
@@ -696,15 +854,27 @@ class FakeFC:
         return max(0.0, self._mass * (self._g - az) / tilt)
 
     def _shape_attitude(self, dt: float, roll: float, pitch: float) -> list[float]:
-        """First-order input shaping of roll/pitch targets (ATC_INPUT_TC); rate in [2:4]."""
+        """Input shaping of the roll/pitch targets (ATC_INPUT_TC); their rates in [2:4].
+        First order, or with ATC_ACCEL_R_MAX / _P_MAX set as ArduCopter shapes: the target
+        rate heads for what closes the gap in ATC_INPUT_TC (braked in time to stop on the
+        stick's angle) and changes by no more than that angular acceleration, so a flick of
+        the stick asks the rotors for what they can give rather than a step."""
         tc = max(self._p("ATC_INPUT_TC"), 0.01)
         t = self._att_target
-        rr = (roll - t[0]) / tc
-        pr = (pitch - t[1]) / tc
-        k = min(1.0, dt / tc)
-        t[0] += (roll - t[0]) * k
-        t[1] += (pitch - t[1]) * k
-        return [t[0], t[1], rr, pr]
+        out = []
+        for i, (want, acc_p) in enumerate(((roll, "ATC_ACCEL_R_MAX"), (pitch, "ATC_ACCEL_P_MAX"))):
+            acc = math.radians(self._p(acc_p) / 100)
+            if acc <= 0:
+                rate = (want - t[i]) / tc
+                t[i] += (want - t[i]) * min(1.0, dt / tc)
+                self._att_rate[i] = 0.0
+            else:
+                goal = _sqrt_controller(want - t[i], 1.0 / tc, acc)
+                rate = self._att_rate[i] + _clip(goal - self._att_rate[i], -acc * dt, acc * dt)
+                self._att_rate[i] = rate
+                t[i] += rate * dt
+            out.append(rate)
+        return [t[0], t[1], out[0], out[1]]
 
     def _attitude(self, s: State, dt: float, tgt: list[float], yaw_t: float,
                   yaw_rate_ff: float, thrust: float) -> tuple[float, Vec3]:
@@ -715,35 +885,46 @@ class FakeFC:
         yaw_used = s.euler[2] + _clip(_wrap(yaw_t - s.euler[2]), -0.6, 0.6)
         qd = quat_from_euler(roll_t, pitch_t, yaw_used)
         r, p = s.euler[0], s.euler[1]
+        # Euler rates -> body rates, the body yaw rate a pitch change needs while rolled
+        # (-sin(roll) d(pitch)/dt) fed forward only up to YAW_FF_MAX: at large lean it is
+        # several rad/s, far past what the rotors' drag can turn the body at, and it only
+        # keeps the Euler heading exact; the heading loop corrects the yaw left (a stick
+        # swept back through level gives it back)
         ff = (dr - math.sin(p) * yaw_rate_ff,
               math.cos(r) * dp + math.sin(r) * math.cos(p) * yaw_rate_ff,
-              -math.sin(r) * dp + math.cos(r) * math.cos(p) * yaw_rate_ff)
+              _clip(-math.sin(r) * dp, -YAW_FF_MAX, YAW_FF_MAX)
+              + math.cos(r) * math.cos(p) * yaw_rate_ff)
         return self._attitude_q(s, dt, qd, ff, thrust)
 
     def _attitude_q(self, s: State, dt: float, qd: Quat, ff: Vec3,
                     thrust: float) -> tuple[float, Vec3]:
-        """Attitude P on the quaternion error + rate PID -> body FRD torque [N m]. ff: body
-        rate feed-forward [rad/s]."""
+        """Attitude P on the quaternion error, split as ArduCopter splits it into the thrust
+        vector's tilt (roll/pitch) and the heading about it (yaw, given up while the tilt is
+        far off), + rate PID -> body FRD torque [N m]. ff: body rate feed-forward [rad/s]."""
         self._des_euler = euler_from_quat(qd)
-        qe = qmul(qconj(s.q), qd)
-        if qe[0] < 0:
-            qe = (-qe[0], -qe[1], -qe[2], -qe[3])
-        vn = math.sqrt(qe[1] ** 2 + qe[2] ** 2 + qe[3] ** 2)
-        ang = 2 * math.atan2(vn, qe[0])
-        err = (0.0, 0.0, 0.0) if vn < 1e-12 else (qe[1] / vn * ang, qe[2] / vn * ang,
-                                                  qe[3] / vn * ang)
+        err = _thrust_heading_error(s.q, qd)
         kang = (self._p("ATC_ANG_RLL_P"), self._p("ATC_ANG_PIT_P"), self._p("ATC_ANG_YAW_P"))
-        rate_t = [_clip(ff[i] + kang[i] * err[i], -6.0, 6.0) for i in range(3)]
+        acc = (self._p("ATC_ACCEL_R_MAX"), self._p("ATC_ACCEL_P_MAX"), self._p("ATC_ACCEL_Y_MAX"))
+        rmax = (self._p("ATC_RATE_R_MAX"), self._p("ATC_RATE_P_MAX"), self._p("ATC_RATE_Y_MAX"))
+        rate_t = []
+        for i in range(3):
+            lim = math.radians(rmax[i]) if rmax[i] > 0 else RATE_MAX
+            fb = _sqrt_controller(err[i], kang[i], math.radians(acc[i] / 100))
+            rate_t.append(_clip(ff[i] + fb, -lim, lim))
         kp = (self._p("ATC_RAT_RLL_P"), self._p("ATC_RAT_PIT_P"), self._p("ATC_RAT_YAW_P"))
         ki = (self._p("ATC_RAT_RLL_I"), self._p("ATC_RAT_PIT_I"), self._p("ATC_RAT_YAW_I"))
         kd = (self._p("ATC_RAT_RLL_D"), self._p("ATC_RAT_PIT_D"), 0.0)
+        limited = self._mix_limited
         w = s.rates
         tau = []
         for i in range(3):
             e = rate_t[i] - w[i]
             de = (e - self._rate_prev_err[i]) / dt
             self._rate_prev_err[i] = e
-            self._rate_i[i] = _clip(self._rate_i[i] + ki[i] * e * dt, -5.0, 5.0)
+            # the integrator does not wind up while the mixer could not give the torque
+            di = ki[i] * e * dt
+            if not (limited[i] and di * self._rate_i[i] > 0):
+                self._rate_i[i] = _clip(self._rate_i[i] + di, -5.0, 5.0)
             # angular-acceleration feed-forward from the target rate's change, low-passed,
             # led by the motor time constant so the torque arrives when it is wanted
             raw = (rate_t[i] - self._rate_prev_t[i]) / dt
@@ -762,30 +943,38 @@ class FakeFC:
 
     # --- mixing and outputs ------------------------------------------------------------------
     def _allocate(self, thrust: float, torque_frd: Vec3, in_air: bool) -> list[float]:
-        """Four thrusts [N]: thrust first, then roll/pitch, then yaw, inside the limits."""
+        """Four thrusts [N] inside the rotors' range, as ArduCopter's mixer prioritises:
+        roll and pitch first (in the air the collective moves, down or up, to make room for
+        them: attitude over thrust), then the collective asked for, then yaw (which may move
+        the collective by at most MOT_YAW_HEADROOM of the range). Sets which axes were cut
+        (:attr:`_mix_limited`) for the rate integrators."""
         tx, ty, tz = frd_to_flu(torque_frd)
         c = self._unmix_cols
         fmax = self._thrust_max
         spin_min = self._p("MOT_SPIN_MIN")
         fmin = spin_min * spin_min * fmax if in_air else 0.0
         thrust = _clip(thrust, ROTORS * fmin, ROTORS * fmax)
-        base = [c[0][i] * thrust for i in range(ROTORS)]
+        c0 = c[0]
+        base = [c0[i] * thrust for i in range(ROTORS)]
         rp = [c[1][i] * tx + c[2][i] * ty for i in range(ROTORS)]
         yw = [c[3][i] * tz for i in range(ROTORS)]
-
-        def room(b: list[float], d: list[float]) -> float:
-            s = 1.0
-            for i in range(ROTORS):
-                if d[i] > 1e-12:
-                    s = min(s, (fmax - b[i]) / d[i])
-                elif d[i] < -1e-12:
-                    s = min(s, (fmin - b[i]) / d[i])
-            return max(0.0, s)
-
-        k = room(base, rp)
-        base = [base[i] + k * rp[i] for i in range(ROTORS)]
-        k = room(base, yw)
-        return [_clip(base[i] + k * yw[i], fmin, fmax) for i in range(ROTORS)]
+        if in_air:
+            k_rp = _fit_with_shift(base, rp, c0, fmin, fmax)
+        else:  # on the ground the collective stays what was asked
+            k_rp = _fit(base, rp, fmin, fmax)
+        out = [base[i] + k_rp * rp[i] for i in range(ROTORS)]
+        if in_air:
+            out = _shift_into(out, c0, fmin, fmax)
+        k_y = _fit(out, yw, fmin, fmax)
+        if in_air and k_y < 1.0:
+            span = max(yw) - min(yw)
+            cap = self._p("MOT_YAW_HEADROOM") / 1000 * (fmax - fmin) / span if span > 0 else 1.0
+            k_y = max(k_y, min(_fit_with_shift(out, yw, c0, fmin, fmax), cap, 1.0))
+        out = [out[i] + k_y * yw[i] for i in range(ROTORS)]
+        if in_air:
+            out = _shift_into(out, c0, fmin, fmax)
+        self._mix_limited = (k_rp < 1.0 - 1e-9, k_rp < 1.0 - 1e-9, k_y < 1.0 - 1e-9)
+        return [_clip(x, fmin, fmax) for x in out]
 
     def _stop_pwm(self, i: int) -> int:
         mask = int(self.params.get("SERVO_BLH_3DMASK", 0)) if hasattr(self, "params") else 0
@@ -838,7 +1027,9 @@ class FakeFC:
         is3d = [bool(mask >> i & 1) for i in range(ROTORS)]  # as _is3d / _stop_pwm
         stops = [1500 if d else 1000 for d in is3d]
         pwms = stops
-        if self.armed and thrust > 0:
+        # in the air the rotors never stop, even at zero throttle: they idle at MOT_SPIN_MIN
+        # and keep the attitude (as ArduCopter's spool state "throttle unlimited")
+        if self.armed and (thrust > 0 or not self.landed):
             f = self._allocate(thrust, torque, not self.landed)
             tab = self._thrust_table
             top = len(tab) - 1
@@ -910,17 +1101,33 @@ class FakeFC:
         return self.landed
 
     def _failsafe_action(self, now: float, action: str, what: str) -> None:
-        """Carry out "rtl", "land", "disarm" or "warn" (the last does nothing more)."""
+        """Carry out "rtl", "land", "alt_hold", "disarm" or "warn" (the last does nothing
+        more)."""
         if not self.armed or action == "warn":
             return
         if self._should_disarm_on_failsafe() or action == "disarm":
             self._disarm(now, what)
         elif action == "rtl":
-            self._set_mode(now, Mode.RTL, reason=what)
+            if self._set_mode(now, Mode.RTL, reason=what) != RES_ACCEPTED:
+                self._set_mode(now, Mode.LAND, reason=what)  # no position: land here
         elif action == "land":
             self._set_mode(now, Mode.LAND, reason=what)
+        elif action == "alt_hold":
+            self._set_mode(now, Mode.ALT_HOLD, reason=what)
 
     def _failsafes(self, now: float, s: State) -> None:
+        # EKF: the position is lost (external navigation stopped) in a position mode
+        if self.uses_extnav():
+            lost = not self.extnav.valid(now)
+            act = int(self._p("FS_EKF_ACTION"))
+            if lost and self.armed and not self.landed and not self.failsafe_ekf and (
+                    self.mode in POSITION_MODES or (act == 3 and self.mode != Mode.LAND)):
+                self.failsafe_ekf = True
+                self._statustext(now, "EKF Failsafe: position lost", R.MAV_SEVERITY_CRITICAL)
+                self._failsafe_action(now, "alt_hold" if act == 2 else "land", "EKF Failsafe")
+            elif not lost and self.failsafe_ekf:
+                self.failsafe_ekf = False
+                self._statustext(now, "EKF Failsafe Cleared", R.MAV_SEVERITY_CRITICAL)
         # GCS heartbeat loss
         en = int(self._p("FS_GCS_ENABLE"))
         if en and self.gcs_last_seen is not None and self.armed:
@@ -1031,6 +1238,10 @@ class FakeFC:
             return RES_FAILED
         if m == self.mode:
             return RES_ACCEPTED
+        if m in POSITION_MODES and not self.position_ok(now):
+            self._statustext(now, f"Mode change to {m.name} failed: requires position",
+                             R.MAV_SEVERITY_WARNING)
+            return RES_FAILED
         if m == Mode.LAND or m == Mode.RTL:
             self._takeoff_alt = None
         self.mode = m
@@ -1303,7 +1514,32 @@ class FakeFC:
     def _on_vision(self, msg: Msg, now: float, sysid: int, compid: int) -> list[Msg]:
         self.vision = msg
         self.vision_count += 1
+        if int(self._p("VISO_TYPE")) > 0 and msg.get_type() == "VISION_POSITION_ESTIMATE":
+            self.extnav.receive(msg, now, self._p("VISO_DELAY_MS") / 1000.0)
         return []
+
+    # --- external navigation (drivers/fake/extnav.py) -------------------------------------
+    def uses_extnav(self) -> bool:
+        """The EKF's horizontal position comes from external navigation (vision)."""
+        return int(self._p("VISO_TYPE")) > 0 and \
+            int(self._p("EK3_SRC1_POSXY")) == SOURCE_EXTNAV
+
+    def position_ok(self, now: float) -> bool:
+        """The EKF has a horizontal position (always, unless it comes from vision)."""
+        return not self.uses_extnav() or self.extnav.valid(now)
+
+    def _navigate(self, now: float, s: State) -> None:
+        """Replace the sensed position by the external-navigation estimate (kept as last
+        known while there is none: the position modes are then refused or failsafed)."""
+        use_z = int(self._p("EK3_SRC1_POSZ")) == SOURCE_EXTNAV
+        p = self.extnav.position(now, s.vel, s.pos[2], use_z)
+        if p is not None:
+            s.pos = p
+            self._nav_last = p
+        else:
+            last = getattr(self, "_nav_last", None)
+            if last is not None:
+                s.pos = (last[0], last[1], s.pos[2] if not use_z else last[2])
 
     _handlers: ClassVar[dict[str, Callable[[FakeFC, Msg, float, int, int], list[Msg]]]] = {
         "HEARTBEAT": _on_heartbeat,
@@ -1343,6 +1579,10 @@ class FakeFC:
         return bool(self._pending) or now >= self._earliest_due - 1e-9
 
     def _streams(self, now: float, s: State) -> list[Msg]:
+        if now < self._earliest_due - 1e-9:
+            # nothing is due: every stream with an interval has its next time (a change of
+            # interval resets _earliest_due), so the loop below would send nothing
+            return []
         out = []
         for mid, interval in self.intervals.items():
             if interval is None:
@@ -1417,6 +1657,8 @@ class FakeFC:
             return mav.MAVLink_attitude_quaternion_message(tb, *s.q, *s.rates,
                                                            [0.0, 0.0, 0.0, 0.0])
         if mid == R.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            if not self.position_ok(now):
+                return None  # the EKF has no position (external navigation lost)
             return mav.MAVLink_local_position_ned_message(tb, *s.pos, *s.vel)
         if mid == R.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
             lat, lon, alt = self._global(s.pos)

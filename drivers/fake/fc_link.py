@@ -13,6 +13,11 @@ The behaviour is :class:`rqd.drivers.fake.fc.FakeFC`; everything here only moves
   transports; :class:`FastRunner` does the same as fast as the CPU allows.
 - :class:`Faults` on every transport: drop, delay, duplicate or corrupt messages, go silent;
   the runners add reboot and battery drain.
+- MAVLink 2 signing (``links.fc.signing`` of the fake's config, the key file rqd uses, or a
+  :class:`rqd.drivers.mavlink_signing.Signing` given to the UDP or pty server): the fake
+  signs what it sends and drops, counting them in ``codec.signing.stats``, unsigned and badly
+  signed messages, as ArduPilot does once a key is set up (RADIO_STATUS may come unsigned).
+  The in-process link moves message objects, not bytes, and so does not sign.
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ import time
 import tty
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
@@ -34,6 +39,7 @@ from rqd.config import Config
 from rqd.drivers.fake.dataflash import DataFlashWriter, run_log_path
 from rqd.drivers.fake.fc import COMPID, SYSID, FakeFC
 from rqd.drivers.fake.ports import PlantPort
+from rqd.drivers.mavlink_signing import Signing, signing_from_config
 
 Msg = Any
 MAX_PEERS = 16
@@ -85,22 +91,34 @@ class Faults:
 
 
 class Codec:
-    """MAVLink 2 packing as system 1 / component 1, and a parser per peer."""
+    """MAVLink 2 packing as system 1 / component 1, and a parser per peer.
 
-    def __init__(self) -> None:
+    With ``signing`` (MAVLink 2 message signing, as a real FC with a key set up): every packet
+    is signed, and every received one is verified; unsigned or badly signed messages (but
+    those the spec lets through unsigned, RADIO_STATUS) are dropped and counted in
+    ``signing.stats`` (unsigned, bad_signature, replayed) and ``rx_dropped_unsigned_or_bad``.
+    """
+
+    def __init__(self, signing: Signing | None = None) -> None:
         self._mav = mav.MAVLink(None, srcSystem=SYSID, srcComponent=COMPID)
         self._parsers: dict[object, Any] = {}
+        self.signing = signing
         self.rx_errors = 0
         self.rx_messages = 0
+        self.rx_dropped_unsigned_or_bad = 0
 
     def encode(self, msg: Msg) -> bytes:
-        """Pack (fills the header, advances the sequence number)."""
+        """Pack (fills the header, advances the sequence number); signed when signing is on
+        (b"" if the message cannot be signed: nothing unsigned goes out)."""
         buf: bytes = msg.pack(self._mav)
         self._mav.seq = (self._mav.seq + 1) % 256
+        if self.signing is not None:
+            return self.signing.sign(buf) or b""
         return buf
 
     def decode(self, peer: object, data: bytes) -> list[Msg]:
-        """Messages in a chunk of bytes from ``peer``; bad bytes counted and skipped."""
+        """Messages in a chunk of bytes from ``peer``; bad bytes counted and skipped; with
+        signing, unsigned or badly signed messages dropped and counted."""
         p = self._parsers.get(peer)
         if p is None:
             if len(self._parsers) >= 4 * MAX_PEERS:
@@ -119,6 +137,8 @@ class Codec:
         for m in msgs:
             if m.get_type() == "BAD_DATA":
                 self.rx_errors += 1
+            elif self.signing is not None and not self.signing.verify(bytes(m.get_msgbuf())):
+                self.rx_dropped_unsigned_or_bad += 1
             else:
                 self.rx_messages += 1
                 out.append(m)
@@ -127,6 +147,14 @@ class Codec:
     def forget(self) -> None:
         """Drop every peer's parser state (after a reboot)."""
         self._parsers.clear()
+
+
+def _signing(fc: FakeFC, signing: Signing | Literal["config"] | None) -> Signing | None:
+    """The signing of a transport: given, or (``"config"``) the one ``links.fc.signing`` of
+    the fake's config sets up, with the key file rqd uses (the FC holds the same key)."""
+    if signing == "config":
+        return signing_from_config(fc.cfg.links.fc)
+    return signing
 
 
 class Transport(Protocol):
@@ -166,6 +194,8 @@ def _to_wire(msgs: Iterable[Msg], now: float, faults: Faults, codec: Codec, dela
         if n == 0:
             continue
         data = codec.encode(m)
+        if not data:
+            continue
         for _ in range(n):
             wire = faults.mangle(data)
             if faults.delay > 0:
@@ -178,12 +208,13 @@ class FcUdpServer:
     """The fake FC on a UDP port of 127.0.0.1 (see the module docstring)."""
 
     def __init__(self, fc: FakeFC, host: str = "127.0.0.1", port: int = 0,
-                 faults: Faults | None = None) -> None:
+                 faults: Faults | None = None,
+                 signing: Signing | Literal["config"] | None = "config") -> None:
         if host not in ("127.0.0.1", "localhost", "::1"):
             raise ValueError(f"the fake FC binds loopback only, not {host!r}")
         self.fc = fc
         self.faults = faults or Faults()
-        self.codec = Codec()
+        self.codec = Codec(_signing(fc, signing))
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         self._sock.bind(("127.0.0.1", port))
@@ -258,10 +289,11 @@ class FcUdpServer:
 class FcPtyServer:
     """The fake FC on a pseudo-terminal: clients open :attr:`device` as a serial port."""
 
-    def __init__(self, fc: FakeFC, faults: Faults | None = None) -> None:
+    def __init__(self, fc: FakeFC, faults: Faults | None = None,
+                 signing: Signing | Literal["config"] | None = "config") -> None:
         self.fc = fc
         self.faults = faults or Faults()
-        self.codec = Codec()
+        self.codec = Codec(_signing(fc, signing))
         self._master, self._slave = os.openpty()
         tty.setraw(self._slave)
         os.set_blocking(self._master, False)

@@ -291,6 +291,11 @@ class Plant:
         self.set_rotor_commands(np.asarray(omega, dtype=float))
         self._w = list(self._c)
 
+    @property
+    def collider(self) -> Collider:
+        """The world's collider (its boxes can be moved: other vehicles in a fleet run)."""
+        return self._collider
+
     # -- PlantPort -------------------------------------------------------------------------------
     @property
     def t(self) -> float:
@@ -299,11 +304,14 @@ class Plant:
 
     def set_rotor_commands(self, omega: F64) -> None:
         """Commanded signed rotor speeds [rad/s], clipped to what the rotors can reach."""
-        a = np.asarray(omega, dtype=float).reshape(-1)
-        if a.shape != (4,):
-            raise ValueError(f"rotor commands: expected 4 speeds, got shape {a.shape}")
-        vals = a.tolist()
-        if not all(math.isfinite(x) for x in vals):
+        if type(omega) is np.ndarray and omega.dtype == np.float64 and omega.shape == (4,):
+            vals = omega.tolist()  # the flight controller's case, at its loop rate
+        else:
+            a = np.asarray(omega, dtype=float).reshape(-1)
+            if a.shape != (4,):
+                raise ValueError(f"rotor commands: expected 4 speeds, got shape {a.shape}")
+            vals = a.tolist()
+        if not all(map(math.isfinite, vals)):
             raise ValueError("rotor commands must be finite")
         fm, rm = self._w_fwd_max, self._w_rev_max
         self._c = [min(fm, max(-rm, x)) for x in vals]
@@ -338,6 +346,12 @@ class Plant:
     def servo_angle(self) -> float:
         """Servo output shaft angle [rad], unwrapped."""
         return self._phi * self._ratio
+
+    def full_state(self) -> tuple[float, ...]:
+        """(p [m], v [m/s], q [w, x, y, z], body rates [rad/s]) as 13 floats: what
+        :meth:`position`, :meth:`velocity`, :meth:`attitude` and :meth:`body_rates` return,
+        in one call and without arrays (the fake flight controller reads it every loop)."""
+        return self._full()
 
     def position(self) -> F64:
         """Centre of mass in the world, ENU [m]."""

@@ -148,6 +148,9 @@ class FakeRmdx:
         self._stall_for = 0.0
         self._last_frame: float | None = None
         self._last_tick: float | None = None
+        self._lag_dt = -1.0  # the dt and time constant of _lag_a (dt is nearly constant)
+        self._lag_tau = 0.0
+        self._lag_a = 0.0
 
     # ---- fault hooks ----------------------------------------------------------------------
     def inject_errors(self, bits: rmdx.ErrorBits) -> None:
@@ -238,63 +241,78 @@ class FakeRmdx:
     # ---- loops ----------------------------------------------------------------------------
     def tick(self, now: float) -> list[Frame]:
         """Advance the motor's loops to ``now`` [s] and apply its torque to the plant."""
-        dt = 0.0 if self._last_tick is None else max(0.0, now - self._last_tick)
+        # runs at the plant rate: attributes read once into locals
+        last = self._last_tick
+        dt = 0.0 if last is None else max(0.0, now - last)
         self._last_tick = now
-        w = self.plant.servo_speed()
-        limit = self.wheel.current_limit
+        plant, p, wheel = self.plant, self.p, self.wheel
+        w = plant.servo_speed()
+        limit = wheel.current_limit
+        mode = self.mode
         if (self.comm_loss_ms > 0 and self._last_frame is not None
-                and self.mode not in (Mode.OFF, Mode.BRAKE)
+                and mode is not Mode.OFF and mode is not Mode.BRAKE
                 and now - self._last_frame > self.comm_loss_ms / 1000.0):
-            self.mode, self.comm_lost, self._integ = Mode.BRAKE, True, 0.0
+            mode = self.mode = Mode.BRAKE
+            self.comm_lost, self._integ = True, 0.0
         ref = 0.0
-        if self.mode is Mode.TORQUE:
+        if mode is Mode.TORQUE:
             ref = self.iq_ref
-        elif self.mode in (Mode.SPEED, Mode.STOP):
-            target = self.speed_ref if self.mode is Mode.SPEED else 0.0
+        elif mode is Mode.SPEED or mode is Mode.STOP:
+            target = self.speed_ref if mode is Mode.SPEED else 0.0
             err = target - w
-            unsat = self.p.speed_kp * err + self._integ
+            unsat = p.speed_kp * err + self._integ
             ref = _clip(unsat, limit)
             if ref == unsat or (unsat > limit) != (err > 0):  # anti-windup: clamp
-                self._integ = _clip(self._integ + self.p.speed_ki * err * dt, limit)
-        elif self.mode is Mode.BRAKE:
-            ref = -self.p.brake_gain * w
-        ref = _clip(ref, limit)
+                self._integ = _clip(self._integ + p.speed_ki * err * dt, limit)
+        elif mode is Mode.BRAKE:
+            ref = -p.brake_gain * w
+        # _clip(ref, limit) inline (same comparisons as max(-lim, min(lim, x)))
+        ref = ref if ref < limit else limit
+        ref = ref if ref > -limit else -limit
         # stall: pushing hard without moving
-        if self.mode in (Mode.TORQUE, Mode.SPEED) and abs(ref) >= self.p.stall_fraction * limit \
-                and abs(w) < self.p.stall_speed:
+        if (mode is Mode.TORQUE or mode is Mode.SPEED) and abs(ref) >= p.stall_fraction * limit \
+                and abs(w) < p.stall_speed:
             self._stall_for += dt
-            if self._stall_for >= self.p.stall_time:
+            if self._stall_for >= p.stall_time:
                 self._latched |= rmdx.ErrorBits.STALL
         else:
             self._stall_for = 0.0
-        if self.temperature >= self.p.over_temperature:
+        if self.temperature >= p.over_temperature:
             self._latched |= rmdx.ErrorBits.OVER_TEMPERATURE
         # the cutting error bits (as :attr:`errors` has them), in plain ints: this runs at the
         # plant rate and IntFlag arithmetic is slow
-        v = self.plant.battery_voltage()
+        v = plant.battery_voltage()
         bits = int(self._latched) | int(self._injected)
-        if v < self.p.low_voltage:
+        if v < p.low_voltage:
             bits |= _LOW_VOLTAGE
-        if v > self.p.over_voltage:
+        if v > p.over_voltage:
             bits |= _OVER_VOLTAGE
         if bits & _CUTTING_INT:
             ref, self._integ = 0.0, 0.0
-            if self.mode is not Mode.OFF:
-                self.mode = Mode.OFF
+            if mode is not Mode.OFF:
+                mode = self.mode = Mode.OFF
         # voltage headroom: R iq + k_t w must stay within the supply
-        r, kt = self.wheel.winding_resistance, self.wheel.torque_constant
+        r, kt = wheel.winding_resistance, wheel.torque_constant
         if r > 0:
             hi, lo = (v - kt * w) / r, (-v - kt * w) / r
-            ref = _clip(max(min(ref, hi), lo), limit)
+            ref = max(min(ref, hi), lo)
+            ref = ref if ref < limit else limit
+            ref = ref if ref > -limit else -limit
+        iq = self.iq
         if dt > 0:
-            a = 1.0 - math.exp(-dt / self.p.current_time_constant)
-            self.iq += (ref - self.iq) * a
-            heat = self.iq * self.iq * r
-            cool = (self.temperature - self.p.ambient) / self.p.thermal_resistance
-            self.temperature += (heat - cool) / self.p.thermal_capacity * dt
-        if self.mode is Mode.OFF and ref == 0.0 and abs(self.iq) < 1e-3:
-            self.iq = 0.0
-        self.plant.set_servo_torque(kt * self.iq)
+            tau = p.current_time_constant
+            if dt != self._lag_dt or tau != self._lag_tau:
+                self._lag_dt, self._lag_tau = dt, tau
+                self._lag_a = 1.0 - math.exp(-dt / tau)
+            iq += (ref - iq) * self._lag_a
+            heat = iq * iq * r
+            temp = self.temperature
+            cool = (temp - p.ambient) / p.thermal_resistance
+            self.temperature = temp + (heat - cool) / p.thermal_capacity * dt
+        if mode is Mode.OFF and ref == 0.0 and abs(iq) < 1e-3:
+            iq = 0.0
+        self.iq = iq
+        plant.set_servo_torque(kt * iq)
         return []
 
 

@@ -5,6 +5,10 @@ collision shape against boxes is a cylinder: the wheel disc of radius R_w, as th
 rolling width, around the centre of mass, its axis the body z axis. :func:`collide` finds
 the overlaps by separating axes (the box's three face normals) with the cylinder's support
 function. World ENU, metres, yaw in radians about +z.
+
+Other vehicles are moving obstacles (``rqd sim --vehicles N``): each is a box in the world
+(:func:`wheel_box`, the tight yawed box around its wheel cylinder) that :meth:`Collider.move`
+puts where that vehicle is now; :func:`wheel_gap` is the gap between two wheels.
 """
 
 from __future__ import annotations
@@ -107,6 +111,46 @@ class Hit:
     """Contact point (world) [m]: the vehicle's deepest point, clamped onto the box."""
 
 
+def body_axis(q: tuple[float, float, float, float]) -> Vec3:
+    """The body z axis in the world of the attitude quaternion ``q`` = [w, x, y, z] (body FLU
+    to world ENU): the wheel cylinder's axis."""
+    w, x, y, z = q
+    return (2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y))
+
+
+def _reach(axis: Vec3, d: Vec3, radius: float, half_width: float) -> float:
+    """Half extent of the wheel cylinder (unit ``axis``) along unit direction ``d`` [m]."""
+    a = axis[0] * d[0] + axis[1] * d[1] + axis[2] * d[2]
+    return radius * math.sqrt(max(0.0, 1.0 - a * a)) + half_width * abs(a)
+
+
+def wheel_box(center: Vec3, axis: Vec3, radius: float, half_width: float,
+              name: str = "vehicle") -> Box:
+    """The box around a wheel cylinder (radius ``radius``, half thickness ``half_width`` [m],
+    centre ``center``, unit axis ``axis``, world): yawed to the axis' horizontal direction, as
+    tight as a box with only a yaw can be (exact for an upright or a flat wheel)."""
+    nx, ny, nz = axis
+    s = math.hypot(nx, ny)
+    yaw = math.atan2(ny, nx) if s > 1e-9 else 0.0
+    ex = radius * abs(nz) + half_width * s
+    ez = radius * s + half_width * abs(nz)
+    return Box(center=center, size=(2 * ex, 2 * radius, 2 * ez), yaw=yaw, name=name)
+
+
+def wheel_gap(a: Vec3, axis_a: Vec3, b: Vec3, axis_b: Vec3, radius: float,
+              half_width: float) -> tuple[float, float]:
+    """(centre distance, gap) [m] of two wheel cylinders: the gap is along the line of their
+    centres (the distance minus both half extents along it), a lower bound of the true gap
+    when positive; <= 0 means their shadows on that line overlap, not necessarily contact."""
+    dx, dy, dz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
+    dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+    if dist < 1e-12:
+        return 0.0, -2.0 * radius
+    d = (dx / dist, dy / dist, dz / dist)
+    return dist, dist - _reach(axis_a, d, radius, half_width) - _reach(axis_b, d, radius,
+                                                                        half_width)
+
+
 @dataclass(frozen=True)
 class _BoxGeom:
     cx: float
@@ -127,12 +171,21 @@ class Collider:
         self.world = world
         self.radius = radius
         self.half_width = half_width
-        self._boxes = tuple(
-            _BoxGeom(b.center[0], b.center[1], b.center[2], b.size[0] / 2, b.size[1] / 2,
-                     b.size[2] / 2, math.cos(b.yaw), math.sin(b.yaw),
-                     math.sqrt((b.size[0] / 2) ** 2 + (b.size[1] / 2) ** 2 + (b.size[2] / 2) ** 2)
-                     + math.hypot(radius, half_width))
-            for b in world.boxes)
+        self._boxes = [self._geom(b) for b in world.boxes]
+
+    def _geom(self, b: Box) -> _BoxGeom:
+        return _BoxGeom(b.center[0], b.center[1], b.center[2], b.size[0] / 2, b.size[1] / 2,
+                        b.size[2] / 2, math.cos(b.yaw), math.sin(b.yaw),
+                        math.sqrt((b.size[0] / 2) ** 2 + (b.size[1] / 2) ** 2
+                                  + (b.size[2] / 2) ** 2)
+                        + math.hypot(self.radius, self.half_width))
+
+    def move(self, index: int, box: Box) -> None:
+        """Box ``index`` of the world is now ``box`` (a moving obstacle: another vehicle). Its
+        name stays the world's (contact events name ``World.boxes[index]``)."""
+        if not 0 <= index < len(self._boxes):
+            raise IndexError(f"no box {index} to move (the world has {len(self._boxes)})")
+        self._boxes[index] = self._geom(box)
 
     @property
     def empty(self) -> bool:

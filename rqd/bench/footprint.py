@@ -27,9 +27,17 @@ def _rss_mib(pid: int) -> float:
     return float("nan")
 
 
-def run(quick: bool = False) -> dict[str, Any]:
-    """Start-up to READY [s] and RSS [MiB] at READY and after ``hold`` seconds."""
-    hold = 20.0 if quick else 600.0
+HOLD_S = 600.0
+"""How long the daemon runs before its second RSS reading [s] (``rqd bench footprint``)."""
+HOLD_IN_ALL_S = 60.0
+"""The hold when every section runs (``rqd bench``), so the whole run stays under 10 minutes;
+name the section for the 10-minute figure, and see ``rqd bench soak`` for 30 minutes."""
+
+
+def run(quick: bool = False, hold: float | None = None) -> dict[str, Any]:
+    """Start-up to READY [s] and RSS [MiB] at READY and after ``hold`` seconds (default
+    HOLD_S; 20 s quick)."""
+    hold = hold if hold is not None else (20.0 if quick else HOLD_S)
     cfg = load_config(bundled_config_dir() / "sim.toml")
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp)

@@ -18,7 +18,10 @@ rate, mocap-like noise (1 mm, 0.5 deg; 5 mm/s on speed), one seed for all. Peers
   stdout is sent to /dev/null while it runs.
 Per-step times cover the controller call only (the reference horizon is shared), in
 microseconds; median, p99, p99 outside host stalls (steps over 20 ms), and ratios to ours.
-Closed-loop RMS position error after the first 2 s, in mm.
+Closed-loop RMS position error after the first 2 s, in mm. For ours, ``explicit`` is the share
+of steps answered without an OSQP iteration (no bound active on a stretch of constant
+dynamics: the QP's minimiser is then a precomputed linear map of the error, see
+:mod:`rqd.controllers.mpc`).
 
 ``python -m rqd.bench.mpc [--quick] [--json FILE]``.
 """
@@ -67,13 +70,21 @@ class _Plant:
                                        self.w])
 
 
-def _ours(mc: MpcConfig, cfg: Config) -> Step:
-    mpc = RollingMpc(mc, cfg.vehicle)
+class _Ours:
+    """A :class:`RollingMpc` as a peer; counts the steps its explicit solution answered."""
 
-    def step(x: F64, h: Horizon, t: float) -> tuple[float, float]:
-        cmd, _ = mpc.compute(x, h, t)
+    def __init__(self, mc: MpcConfig, cfg: Config) -> None:
+        self.mpc = RollingMpc(mc, cfg.vehicle)
+
+    def __call__(self, x: F64, h: Horizon, t: float) -> tuple[float, float]:
+        cmd, _ = self.mpc.compute(x, h, t)
         return cmd.accel, cmd.yaw_rate
-    return step
+
+    def run(self, path: Path, mc: MpcConfig, seconds: float) -> dict[str, float]:
+        """:func:`closed_loop`, plus the share of steps needing no solver iteration."""
+        res = closed_loop(self, path, mc, seconds)
+        res["explicit_share"] = self.mpc.explicit_steps / max(1, res["steps"])
+        return res
 
 
 def _casadi(mc: MpcConfig) -> Step:
@@ -256,12 +267,12 @@ def run(quick: bool = False, config: str | None = None,
     for n in (20, 50):
         mc = cfg.controllers.mpc.model_copy(update={"horizon": n})
         res: dict[str, Any] = {}
-        res["ours"] = closed_loop(_ours(mc, cfg), path, mc, seconds)
+        res["ours"] = _Ours(mc, cfg).run(path, mc, seconds)
         mp = mc.model_copy(update={"polish": not mc.polish})
-        res["ours-polish-" + ("on" if mp.polish else "off")] = closed_loop(_ours(mp, cfg), path,
-                                                                           mp, seconds)
+        res["ours-polish-" + ("on" if mp.polish else "off")] = _Ours(mp, cfg).run(path, mp,
+                                                                                  seconds)
         mw = mc.model_copy(update={"formulation": "world"})
-        res["ours-world"] = closed_loop(_ours(mw, cfg), path, mw, seconds)
+        res["ours-world"] = _Ours(mw, cfg).run(path, mw, seconds)
         try:
             res["casadi-ipopt"] = closed_loop(_casadi(mc), path, mc, seconds)
         except ImportError as exc:
@@ -306,7 +317,7 @@ def table(result: dict[str, Any]) -> str:
     lines = [f"closed-loop circle r=0.25 m, 0.18 m/s, {result['loop_hz']:.0f} Hz, "
              f"{result['seconds']:.0f} s (cvxpy shorter)",
              f"{'N':>3} {'peer':<16} {'median us':>10} {'p99 us':>10} {'p99 calm':>10} "
-             f"{'x ours':>8} {'RMS mm':>7} {'max mm':>7}"]
+             f"{'x ours':>8} {'RMS mm':>7} {'max mm':>7} {'explicit':>8}"]
     for key in ("N=20", "N=50"):
         for peer, v in result[key].items():
             if not isinstance(v, dict):
@@ -314,9 +325,10 @@ def table(result: dict[str, Any]) -> str:
             if "error" in v:
                 lines.append(f"{key[2:]:>3} {peer:<16} {v['error']}")
                 continue
+            share = f"{100 * v['explicit_share']:7.0f}%" if "explicit_share" in v else ""
             lines.append(f"{key[2:]:>3} {peer:<16} {v['median_us']:10.0f} {v['p99_us']:10.0f} "
                          f"{v['p99_calm_us']:10.0f} {v['ratio_to_ours']:8.1f} "
-                         f"{v['rms_mm']:7.3f} {v['max_mm']:7.3f}")
+                         f"{v['rms_mm']:7.3f} {v['max_mm']:7.3f} {share:>8}")
         r = result[key]
         parts = []
         if "ipopt_over_ours" in r:

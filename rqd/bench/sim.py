@@ -7,6 +7,7 @@ hybrid mission, with the plant alone beside them for the ratio.
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Any
 
@@ -38,20 +39,25 @@ def run(quick: bool = False) -> dict[str, Any]:
     out: dict[str, Any] = {"target_rolling_speedup": 30.0}
     for name, sc in (("rolling", rolling_scenario(20.0 if quick else 120.0)),
                      ("hybrid", load_scenario("hybrid"))):
+        c0 = time.process_time()
         t0 = time.perf_counter()
         r = run_fast(cfg, sc)
         wall = time.perf_counter() - t0
+        cpu = time.process_time() - c0
+        # the CPU figure leaves out the host's other processes (a loaded machine's wall time)
         out[name] = {"sim_s": r.sim_time, "wall_s": wall, "speedup": r.sim_time / wall,
+                     "cpu_s": cpu, "cpu_speedup": r.sim_time / cpu if cpu > 0 else math.inf,
                      "passed": r.passed or not sc.criteria}
     return out
 
 
 def render(res: dict[str, Any]) -> str:
     """The figures as a table."""
-    rows = [["run", "simulated s", "wall s", "speed-up"]]
+    rows = [["run", "simulated s", "wall s", "speed-up", "cpu s", "speed-up on cpu"]]
     for k in ("rolling", "hybrid"):
         e = res[k]
-        rows.append([k, f"{e['sim_s']:.1f}", f"{e['wall_s']:.2f}", f"{e['speedup']:.1f}x"])
+        rows.append([k, f"{e['sim_s']:.1f}", f"{e['wall_s']:.2f}", f"{e['speedup']:.1f}x",
+                     f"{e['cpu_s']:.2f}", f"{e['cpu_speedup']:.1f}x"])
     return (f"rqd sim --fast speed (target rolling >= {res['target_rolling_speedup']:.0f}x)\n"
             + table(rows))
 

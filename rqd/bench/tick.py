@@ -42,8 +42,10 @@ def _encode(cfg: Config, backend: Any, mavlink: Any, act: Any) -> None:
 
 
 def _phase(cfg: Config, script: list[tuple[str, dict[str, Any], float]], seconds: float
-           ) -> list[float]:
-    """Run the stack in virtual time and time only the tick + encoding of each control step."""
+           ) -> tuple[list[float], list[float]]:
+    """Run the stack in virtual time and time only the tick + encoding of each control step:
+    (wall times, CPU times of this thread) [s]. The CPU time leaves out what the host spent
+    on other processes (on a loaded machine the wall median is theirs as much as ours)."""
     from rqd.scenario import load_scenario
 
     sc = load_scenario("smoke").model_copy(update={"start": Start(posture="flat")})
@@ -57,6 +59,7 @@ def _phase(cfg: Config, script: list[tuple[str, dict[str, Any], float]], seconds
     h = 1.0 / cfg.fakes.plant_rate
     t, nxt, n = 0.0, 0.0, 0
     times: list[float] = []
+    cpu: list[float] = []
     sent = 0
     t_measure = None
     while t < seconds + 8.0:
@@ -70,12 +73,15 @@ def _phase(cfg: Config, script: list[tuple[str, dict[str, Any], float]], seconds
                 sent += 1
                 if sent == len(script):
                     t_measure = t
+            c0 = time.thread_time()
             t0 = time.perf_counter()
             res = tick.step(t, snap, envs)
             _encode(cfg, backend, mavlink, res.actuation)
             dt = time.perf_counter() - t0
+            dc = time.thread_time() - c0
             if t_measure is not None and t > t_measure + 0.2:
                 times.append(dt)
+                cpu.append(dc)
             from rqd.inproc import apply
             apply(res.actuation, res.estimate.heading if res.estimate else 0.0, t, fc, servo)
             nxt += tick.period()
@@ -86,7 +92,7 @@ def _phase(cfg: Config, script: list[tuple[str, dict[str, Any], float]], seconds
         plant.step(h)
         n += 1
         t = n * h
-    return times
+    return times, cpu
 
 
 def run(quick: bool = False) -> dict[str, Any]:
@@ -94,20 +100,26 @@ def run(quick: bool = False) -> dict[str, Any]:
     cfg = load_config(bundled_config_dir() / "sim.toml")
     secs = 4.0 if quick else 15.0
     circle = {"path": {"kind": "circle", "radius": 0.25, "clockwise": False, "speed": 0.18}}
-    rolling = _phase(cfg, [("arm", {}, 1.0), ("transition", {"to": "rolling"}, 4.0),
-                           ("roll", circle, 0.0)], secs)
-    standing = _phase(cfg, [("arm", {}, 1.0), ("transition", {"to": "rolling"}, 0.0)], 1.6)
-    return {"target_median_us": 300.0,
-            "rolling": summarize(rolling, STALL).as_dict(1e6),
-            "transition": summarize(standing, STALL).as_dict(1e6)}
+    Script = list[tuple[str, dict[str, Any], float]]
+    rolling: Script = [("arm", {}, 1.0), ("transition", {"to": "rolling"}, 4.0),
+                       ("roll", circle, 0.0)]
+    standing: Script = [("arm", {}, 1.0), ("transition", {"to": "rolling"}, 0.0)]
+    out: dict[str, Any] = {"target_median_us": 300.0}
+    for name, script, s in (("rolling", rolling, secs), ("transition", standing, 1.6)):
+        wall, cpu = _phase(cfg, script, s)
+        out[name] = summarize(wall, STALL).as_dict(1e6)
+        out[name]["cpu_median"] = summarize(cpu).median * 1e6
+    return out
 
 
 def render(res: dict[str, Any]) -> str:
     """The figures as a table."""
-    rows = [["tick (core+controllers+allocation+encode)", "n", "median us", "p99 us", "stalls"]]
+    rows = [["tick (core+controllers+allocation+encode)", "n", "median us", "p99 us", "stalls",
+             "cpu median us"]]
     for k in ("rolling", "transition"):
         s = res[k]
-        rows.append([k, str(s["n"]), f"{s['median']:.0f}", f"{s['p99']:.0f}", str(s["stalls"])])
+        rows.append([k, str(s["n"]), f"{s['median']:.0f}", f"{s['p99']:.0f}", str(s["stalls"]),
+                     f"{s['cpu_median']:.0f}"])
     return f"Control tick (target median <= {res['target_median_us']:.0f} us)\n" + table(rows)
 
 

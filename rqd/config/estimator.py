@@ -31,7 +31,23 @@ class Theta(Model):
 
 
 class Estimator(Model):
-    """Rolling-state EKF over [x, y, yaw, v, yaw rate, gyro bias] (ENU, SI units)."""
+    """Rolling-state EKF over [x, y, yaw, v, yaw rate, gyro bias] (ENU, SI units), and where
+    rqd's pose comes from."""
+
+    pose_source: Literal["fc", "mocap"] = Field(
+        "fc", description="'fc': the flight controller's local position (its own EKF) in every "
+                          "mode; 'mocap': motion capture on rqd/<vid>/mocap, fused with wheel "
+                          "odometry and the gyro by this EKF while rolling, and forwarded to "
+                          "the flight controller for its EKF (external navigation) in every "
+                          "mode")
+    forward_rate: float = Field(30.0, ge=0, le=500,
+                                description="Mocap poses forwarded to the flight controller "
+                                            "(VISION_POSITION_ESTIMATE) per second; 0: none "
+                                            "[Hz]")
+    upright_band: float = Field(0.5, gt=0, le=1.0,
+                                description="The EKF runs and gives the pose while rolling with "
+                                            "|theta - pi/2| below this; the flight "
+                                            "controller's pose otherwise [rad]")
 
     # process model
     accel_psd: float = Field(0.1, gt=0, le=1e6,
@@ -115,9 +131,11 @@ class Estimator(Model):
     nis_diverged: float = Field(6.0, gt=1, le=1e6,
                                 description="Mean mocap NIS per dof above this: diverged "
                                             "(a consistent filter gives 1) [-]")
-    reject_streak: int = Field(25, ge=1, le=100000,
-                               description="Consecutive gated mocap samples: diverged, and the "
-                                           "pose is re-initialised from mocap [-]")
+    reject_streak: int = Field(50, ge=1, le=100000,
+                               description="Consecutive gated mocap samples that re-initialise "
+                                           "the pose from mocap; half as many report diverged "
+                                           "(50: 0.25 s of gated 100 Hz mocap, as long as a "
+                                           "pose may be stale) [-]")
     reset_hold: float = Field(0.5, ge=0, le=60,
                               description="Diverged is held this long after a re-initialisation "
                                           "[s]")

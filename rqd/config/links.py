@@ -3,13 +3,26 @@
 from __future__ import annotations
 
 import re
+from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from rqd.config.base import Model
 
 _FC_URL = re.compile(r"^(udpin|udpout|tcpin|tcpout)://[^:/]+:\d{1,5}$|^serial://[^:]+(:\d+)?$")
+
+
+class MavlinkSigning(Model):
+    """MAVLink 2 message signing on the FC link (drivers/mavlink_signing.py): rqd signs what it
+    sends and drops what the FC sends unsigned or badly signed. The FC must hold the same key
+    (ArduPilot: set up once over a trusted link, e.g. MAVProxy's ``signing setup``)."""
+
+    key_file: Path = Field(..., description="Secret file (mode 0600, the service user's): the "
+                                            "32-byte key as 64 hex digits, or a passphrase "
+                                            "whose SHA-256 is the key")
+    link_id: int = Field(0, ge=0, le=255, description="Link id in our signatures (one per "
+                                                      "physical link)")
 
 
 class FlightControllerLink(Model):
@@ -32,6 +45,7 @@ class FlightControllerLink(Model):
     connect_timeout: float = Field(5.0, gt=0, le=60,
                                    description="Deadline on opening the link and discovering "
                                                "the FC [s]")
+    signing: MavlinkSigning | None = Field(None, description="MAVLink 2 signing (None: off)")
 
     @field_validator("url")
     @classmethod
@@ -41,6 +55,13 @@ class FlightControllerLink(Model):
                 "expected udpin://HOST:PORT, udpout://HOST:PORT, tcpout://HOST:PORT "
                 f"or serial:///dev/DEVICE:BAUD, got {v!r}")
         return v
+
+    @model_validator(mode="after")
+    def _signable(self) -> FlightControllerLink:
+        if self.signing is not None and self.url.startswith("tcp"):
+            raise ValueError("signing: supported on udpin://, udpout:// and serial:// links, "
+                             f"not {self.url}")
+        return self
 
 
 class ServoLink(Model):

@@ -58,6 +58,24 @@ class Failsafe(Model):
                                               "this [s]")
     mpc_failures: int = Field(10, ge=1, le=10000,
                               description="Consecutive failed MPC solves that stop rolling [-]")
+    collision_decel: float = Field(2.5, gt=0, le=1000,
+                                   description="Rolling on the MPC's torque (which asks at most "
+                                               "controllers.mpc.accel_max), a deceleration "
+                                               "beyond this between two ticks is a collision "
+                                               "[m/s^2]")
+    collision_speed: float = Field(0.05, ge=0, le=10,
+                                   description="Collisions are judged from this rolling speed "
+                                               "up [m/s]")
+    operator_required: bool = Field(False,
+                                    description="Watch the operators' liveliness tokens "
+                                                "(rqd/op/<name>/alive): with none alive for "
+                                                "operator_timeout the operator_lost failsafe "
+                                                "acts (rolling: stop; flying: hold, then land "
+                                                "after hold_then_land; a transition finishes)")
+    operator_timeout: float = Field(1.0, ge=0, le=600,
+                                    description="No operator alive this long is operator loss "
+                                                "(on top of Zenoh's lease, which is how long a "
+                                                "cut link takes to drop a token) [s]")
     altitude_tolerance: float = Field(0.1, gt=0, le=10,
                                       description="Take-off is done within this of the target "
                                                   "altitude [m]")

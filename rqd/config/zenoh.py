@@ -11,7 +11,7 @@ import re
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 
 from rqd.config.base import Model
 
@@ -21,11 +21,38 @@ _IDENT = re.compile(r"^[A-Za-z0-9_.@-]{1,64}$")
 
 
 class UserPassword(Model):
-    """Zenoh usrpwd authentication."""
+    """Zenoh usrpwd authentication.
 
-    user: str = Field(..., min_length=1)
-    password: str = Field(..., min_length=1)
-    dictionary_file: Path | None = Field(None, description="user:password lines (a listener)")
+    Connecting: ``user`` with its password, read from ``password_file`` (a file of its own,
+    mode 0600, owned by the service user: the deployed way) or given inline as ``password``
+    (tests and scripts only; never in a committed config). Listening: ``dictionary_file``, one
+    ``user:password`` a line, admits those users and nobody else. Secrets are read when the
+    session opens; a missing file, or one open to group or others, is refused by name.
+    ``rqd config show`` prints the paths, never the secrets (an inline password as ``**********``).
+    """
+
+    user: str | None = Field(None, min_length=1, description="Our user name (connecting)")
+    password: SecretStr | None = Field(None, description="Inline password: tests only; use "
+                                                         "password_file")
+    password_file: Path | None = Field(None, description="File holding our password (mode 0600)")
+    dictionary_file: Path | None = Field(None, description="user:password lines (a listener; "
+                                                           "mode 0600)")
+
+    @model_validator(mode="after")
+    def _complete(self) -> UserPassword:
+        if self.password is not None and self.password_file is not None:
+            raise ValueError("give password_file or password, not both")
+        has_pw = self.password is not None or self.password_file is not None
+        if self.user is not None and not has_pw:
+            raise ValueError(f"user {self.user!r} needs password_file (or password)")
+        if has_pw and self.user is None:
+            raise ValueError("a password needs its user")
+        if self.user is None and self.dictionary_file is None:
+            raise ValueError("usrpwd needs user + password_file (to connect) and/or "
+                             "dictionary_file (to admit others)")
+        if self.password is not None and not self.password.get_secret_value():
+            raise ValueError("password must not be empty")
+        return self
 
 
 class Tls(Model):
@@ -140,12 +167,19 @@ class Zenoh(Model):
     access: Access | None = Field(None, description="Who may command / observe which vehicle")
     multicast_scouting: Literal[False] = Field(
         False, description="Always false: rqd never uses multicast")
+    lease_ms: int = Field(10000, ge=500, le=600000,
+                          description="Zenoh's link lease: a peer silent this long is gone "
+                                      "(its liveliness tokens with it); keep-alives go out "
+                                      "four times per lease [ms]")
 
     @field_validator("vehicle_id")
     @classmethod
     def _vid(cls, v: str) -> str:
         if not _VID.match(v):
             raise ValueError("vehicle_id: 1-32 characters of letters, digits, '_' or '-'")
+        if v == "op":
+            raise ValueError("vehicle_id: 'op' is reserved (rqd/op/<name>/alive are the "
+                             "operators' tokens)")
         return v
 
     @field_validator("connect", "listen")

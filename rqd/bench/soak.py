@@ -1,0 +1,535 @@
+"""Soak (issue 9, item 11): ``rqd run`` against ``rqd fakes`` on free loopback ports for 30
+minutes (``quick``: 60 s) of real-time rolling and mode changes, a command every 50 ms over
+Zenoh, while watching what a long run wears out:
+
+- resident memory of the daemon, sampled every 2 s; the growth after warm-up (the first 20 %,
+  at least 10 s) is the median of the last five samples minus the median of the first five
+  after warm-up (target <= 5 MiB);
+- missed control-loop deadlines (the daemon's own count, from its state messages) outside
+  detected host stalls: a bare ``time.sleep`` loop at 200 Hz in a process of its own (the
+  sentinel) reports every wake-up more than 4 ms late; a miss counts as a host stall when the
+  sentinel saw one within 0.3 s before to 0.1 s after the state message that carried it
+  (target: none outside stalls);
+- the state rate: messages per 1 s window at the client after warm-up, against
+  ``zenoh.state_rate`` (steady: every window within 10 %), and the longest gap;
+- the commands: sent, accepted, refused (by code), round trip median and p99.
+
+The script: arm, stand up (``transition rolling``), roll 0.4 m forward and back, lie down
+(``transition flying``), stand up again, ... with ``status`` filling every other 50 ms slot;
+a step that does not finish within its timeout is counted, ``stop`` sent, and the script
+resumes from whatever mode the vehicle is in. Nothing here asserts: it prints and returns the
+figures. Not in ``rqd bench``'s default set (it takes 30 minutes): ``rqd bench soak``.
+
+``python -m rqd.bench.soak [--quick]`` prints the table; :func:`run` returns the figures.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from rqd.bench.stats import table
+from rqd.client import Client
+from rqd.config import bundled_config_dir, load_config
+from rqd.sim_fast import _ready
+from rqd.sim_realtime import _first_line, _spawn, _stop, choose_ports, write_run_config
+from rqd.zenoh_session import cmd_key
+
+COMMAND_PERIOD = 0.05  # s: one command every 50 ms (the issue's)
+RSS_PERIOD = 2.0  # s between memory samples
+WARMUP_FRACTION = 0.2
+WARMUP_MIN = 10.0  # s
+RSS_TARGET_MIB = 5.0
+SENTINEL_HZ = 200.0
+SENTINEL_LATE = 0.004  # s: a bare loop this late is a host stall
+STALL_BEFORE, STALL_AFTER = 0.3, 0.1  # s: window around a state message that carries a miss
+STATE_STEADY = 0.10  # a 1 s window within 10 % of the configured rate is steady
+READY_TIMEOUT = 60.0  # s
+COMMAND_TIMEOUT = 1.0  # s per round trip
+STEP_TIMEOUT = 30.0  # s for a scripted step to finish
+ROLL_DISTANCE = 0.4  # m
+ROLL_SPEED = 0.18  # m/s
+SCENARIO = "exp3"  # its world and flat start pose
+
+
+def _rss_mib(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+@dataclass
+class _States:
+    """State messages as they arrive: receive time, loop counters, mode."""
+
+    latest: dict[str, Any] | None = None
+    recv: list[float] = field(default_factory=list)
+    period: list[float] = field(default_factory=list)
+    """The loop period each message reported [s]: the state comes once a tick, at most at
+    ``zenoh.state_rate``."""
+    failsafes: dict[str, int] = field(default_factory=dict)
+    misses: list[tuple[float, float, int]] = field(default_factory=list)
+    """(previous receive time, this receive time, misses carried) per increment."""
+    stalls_daemon: int = 0
+    latest_failsafes: tuple[str, ...] | None = None
+    _last_missed: int | None = None
+    _last_t: float = 0.0
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def __call__(self, s: dict[str, Any]) -> None:
+        now = time.monotonic()
+        with self.lock:
+            self.latest = s
+            self.recv.append(now)
+            loop = s.get("loop") or {}
+            self.period.append(float(loop.get("period_s") or 0.0))
+            for f in s.get("failsafes") or []:
+                if f not in (self.latest_failsafes or ()):
+                    self.failsafes[str(f)] = self.failsafes.get(str(f), 0) + 1
+            self.latest_failsafes = tuple(s.get("failsafes") or ())
+            missed = loop.get("missed")
+            if isinstance(missed, int):
+                if self._last_missed is not None and missed > self._last_missed:
+                    self.misses.append((self._last_t, now, missed - self._last_missed))
+                self._last_missed = missed
+            if isinstance(loop.get("stalls"), int):
+                self.stalls_daemon = loop["stalls"]
+            self._last_t = now
+
+
+class _Sentinel:
+    """The bare-loop helper process and the stalls it reports."""
+
+    def __init__(self, seconds: float) -> None:
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "rqd.bench.soak", "sentinel", str(SENTINEL_HZ), str(seconds)],
+            stdout=subprocess.PIPE, text=True)
+        self.stalls: list[tuple[float, float]] = []
+        self.ticks = 0
+        self._th = threading.Thread(target=self._read, daemon=True)
+        self._th.start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            with contextlib.suppress(ValueError):
+                d = json.loads(line)
+                if "late" in d:
+                    self.stalls.append((float(d["t"]), float(d["late"])))
+                elif "ticks" in d:
+                    self.ticks = int(d["ticks"])
+
+    def explains(self, t0: float, t1: float) -> bool:
+        """A host stall seen between ``t0 - STALL_BEFORE`` and ``t1 + STALL_AFTER``."""
+        return any(t0 - STALL_BEFORE <= t <= t1 + STALL_AFTER for t, _ in self.stalls)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+        try:
+            self.proc.wait(5)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(5)
+        self._th.join(2)
+
+
+class _Script:
+    """Which command the next 50 ms slot carries: a scripted step when one is due, else
+    ``status``."""
+
+    def __init__(self) -> None:
+        self.phase = "arm"
+        self.waiting: str | None = None
+        self.since = 0.0
+        self.forward = True
+        self.counts: dict[str, int] = {"transitions": 0, "rolls": 0, "step_timeouts": 0,
+                                       "cycles": 0}
+
+    def _go(self, phase: str, now: float) -> None:
+        self.phase, self.waiting, self.since = phase, None, now
+
+    def next(self, s: dict[str, Any] | None, now: float) -> tuple[str, dict[str, Any]]:
+        if s is None:
+            return "status", {}
+        mode, sub = s.get("mode"), s.get("substate")
+        if self.waiting is not None:
+            done = {"landed": mode == "landed",
+                    "rolling": mode == "rolling" and sub == "holding"
+                    and now - self.since > 0.5}.get(self.waiting, False)
+            if done:
+                if self.phase == "lie":
+                    self.counts["cycles"] += 1
+                self._go(self._after(self.phase), now)
+            elif now - self.since > STEP_TIMEOUT:
+                self.counts["step_timeouts"] += 1
+                self._resume(mode, now)
+                return "stop", {}
+            return "status", {}
+        phase = self.phase
+        if phase == "arm":
+            if mode == "landed":
+                self._go("stand", now)
+                return "status", {}
+            return self._send("arm", {}, "landed", now)
+        if phase == "stand":
+            return self._send("transition", {"to": "rolling"}, "rolling", now)
+        if phase in ("roll1", "roll2"):
+            pos = s.get("position") or [0.0, 0.0, 0.0]
+            x, y = float(pos[0]), float(pos[1])
+            dx = ROLL_DISTANCE if self.forward else -ROLL_DISTANCE
+            self.forward = not self.forward
+            return self._send("roll", {"path": {"kind": "line", "from": [x, y],
+                                                "to": [x + dx, y], "speed": ROLL_SPEED}},
+                              "rolling", now)
+        if phase == "lie":
+            return self._send("transition", {"to": "flying"}, "landed", now)
+        return "status", {}
+
+    def _send(self, verb: str, args: dict[str, Any], wait: str,
+              now: float) -> tuple[str, dict[str, Any]]:
+        self.waiting, self.since = wait, now
+        return verb, args
+
+    def on_reply(self, verb: str, reply: dict[str, Any], now: float) -> None:
+        if verb in ("status", "stop"):
+            return
+        if reply.get("ok") is not True:  # refused: the step is tried again next slot
+            self.waiting = None
+            self.counts["refused_steps"] = self.counts.get("refused_steps", 0) + 1
+            return
+        if verb == "transition":
+            self.counts["transitions"] += 1
+        elif verb == "roll":
+            self.counts["rolls"] += 1
+
+    @staticmethod
+    def _after(phase: str) -> str:
+        return {"arm": "stand", "stand": "roll1", "roll1": "roll2", "roll2": "lie",
+                "lie": "stand"}[phase]
+
+    def _resume(self, mode: Any, now: float) -> None:
+        self._go({"disarmed": "arm", "landed": "stand", "rolling": "roll1"}.get(
+            str(mode), "arm"), now)
+
+
+def _pct(xs: list[float], q: float) -> float:
+    if not xs:
+        return float("nan")
+    s = sorted(xs)
+    return s[min(len(s) - 1, int(len(s) * q))]
+
+
+def run(quick: bool = False, seconds: float | None = None) -> dict[str, Any]:
+    """Soak for ``seconds`` (default 1800, quick 60) and return the figures."""
+    duration = seconds if seconds is not None else (60.0 if quick else 1800.0)
+    warmup = max(WARMUP_MIN, WARMUP_FRACTION * duration)
+    cfg = load_config(bundled_config_dir() / "sim.toml")
+    rate = cfg.zenoh.state_rate
+    res: dict[str, Any] = {"duration_s": duration, "warmup_s": warmup,
+                           "command_period_s": COMMAND_PERIOD, "state_rate_hz": rate,
+                           "rss_target_mib": RSS_TARGET_MIB}
+    with tempfile.TemporaryDirectory(prefix="rqd-soak-") as tmp:
+        out = Path(tmp)
+        fc_port, servo_port, z_port = choose_ports(cfg, free=True)
+        conf = write_run_config(cfg, out, fc_port, servo_port, z_port)
+        fakes = daemon = None
+        client: Client | None = None
+        sentinel: _Sentinel | None = None
+        try:
+            fakes = _spawn(["fakes", "--config", str(conf), "--scenario", SCENARIO],
+                           out / "fakes.log")
+            line = _first_line(fakes, 30.0)
+            if not line.startswith("{"):
+                raise RuntimeError(f"rqd fakes did not start: {line!r}: "
+                                   + (out / "fakes.log").read_text()[-2000:])
+            daemon = _spawn(["run", "--config", str(conf), "--log", str(out / "log.mcap")],
+                            out / "daemon.log")
+            z = cfg.zenoh.model_copy(update={"listen": (), "connect": ()})
+            client = Client(z, connect=(f"tcp/127.0.0.1:{z_port}",))
+            states = _States()
+            client.on_state(states)
+            t_ready0 = time.monotonic()
+            while not _ready(states.latest):
+                if time.monotonic() - t_ready0 > READY_TIMEOUT or daemon.poll() is not None:
+                    raise RuntimeError("the daemon did not come up: "
+                                       + (out / "daemon.log").read_text()[-2000:])
+                time.sleep(0.1)
+            res["ready_after_s"] = time.monotonic() - t_ready0
+            sentinel = _Sentinel(duration + 30.0)
+            _first_sentinel = time.monotonic()
+            while sentinel.ticks == 0 and not sentinel.stalls and \
+                    time.monotonic() - _first_sentinel < 0.5:
+                time.sleep(0.05)
+            res.update(_soak(client, states, sentinel, daemon.pid, fakes, daemon, duration,
+                             warmup, rate))
+        finally:
+            if client is not None:
+                client.close()
+            if sentinel is not None:
+                sentinel.stop()
+            res["daemon_exit"] = _stop(daemon)
+            res["fakes_exit"] = _stop(fakes)
+    return res
+
+
+class _Replies:
+    """Round trips and outcomes of the commands (replies arrive on Zenoh's threads)."""
+
+    def __init__(self) -> None:
+        self.rtt: list[float] = []
+        self.codes: dict[str, int] = {}
+        self.lock = threading.Lock()
+
+    def add(self, sent_at: float, body: dict[str, Any] | None) -> None:
+        now = time.monotonic()
+        code = "no_reply" if body is None else ("ok" if body.get("ok") is True else str(
+            (body.get("error") or {}).get("code", "refused")))
+        with self.lock:
+            if body is not None:
+                self.rtt.append(now - sent_at)
+            self.codes[code] = self.codes.get(code, 0) + 1
+
+    def status_query(self, client: Client, vid: str) -> None:
+        """``status`` without waiting: the reply (or its absence) is counted when it comes."""
+        sent_at = time.monotonic()
+        got: list[bool] = []
+
+        def on_reply(r: Any) -> None:
+            body: dict[str, Any] | None = None
+            if r.ok is not None:
+                with contextlib.suppress(ValueError):
+                    body = json.loads(r.ok.payload.to_bytes())
+            got.append(True)
+            self.add(sent_at, body if body is not None else {"ok": False, "error": {
+                "code": "zenoh_error"}})
+
+        def on_done() -> None:
+            if not got:
+                self.add(sent_at, None)
+
+        client.session.get(cmd_key(vid, "status"), zenoh.handlers.Callback(on_reply, on_done),
+                           payload="{}", timeout=COMMAND_TIMEOUT)
+
+
+def _soak(client: Client, states: _States, sentinel: _Sentinel, pid: int,
+          fakes: subprocess.Popen[str], daemon: subprocess.Popen[str], duration: float,
+          warmup_min: float, rate: float) -> dict[str, Any]:
+    script = _Script()
+    replies = _Replies()
+    vid = client.z.vehicle_id
+    t0 = time.monotonic()
+    end = t0 + duration
+    rss: list[tuple[float, float]] = [(0.0, _rss_mib(pid))]
+    next_rss = t0 + RSS_PERIOD
+    sent: dict[str, int] = {}
+    late_slots = 0
+    slot = t0
+    modes_seen: dict[str, int] = {}
+    last_mode: str | None = None
+    first_cycle: float | None = None
+    states.misses.clear()
+    with states.lock:
+        recv0 = len(states.recv)
+    while True:
+        now = time.monotonic()
+        if now >= end:
+            break
+        for name, p in (("daemon", daemon), ("fakes", fakes)):
+            if p.poll() is not None:
+                raise RuntimeError(f"the {name} exited with {p.returncode} during the soak")
+        s = states.latest
+        if s is not None and s.get("mode") != last_mode:
+            last_mode = str(s.get("mode"))
+            modes_seen[last_mode] = modes_seen.get(last_mode, 0) + 1
+        verb, args = script.next(s, now)
+        if first_cycle is None and script.counts["cycles"] >= 1:
+            first_cycle = now - t0
+        sent[verb] = sent.get(verb, 0) + 1
+        if verb == "status":
+            replies.status_query(client, vid)
+        else:  # a scripted step: its reply decides the script's next move
+            a = time.monotonic()
+            reply = client.command(verb, args, timeout=COMMAND_TIMEOUT)
+            replies.add(a, reply if reply.get("error", {}).get("code") != "no_reply" else None)
+            script.on_reply(verb, reply, time.monotonic())
+        b = time.monotonic()
+        if b >= next_rss:
+            rss.append((b - t0, _rss_mib(pid)))
+            next_rss += RSS_PERIOD
+        slot += COMMAND_PERIOD
+        d = slot - time.monotonic()
+        if d > 0:
+            time.sleep(d)
+        else:
+            late_slots += 1
+            if -d > COMMAND_PERIOD:
+                slot = time.monotonic()
+    time.sleep(COMMAND_TIMEOUT + 0.2)  # the last replies
+    # warm-up: the first full cycle (every code path once), and at least warmup_min
+    warmup = max(warmup_min, first_cycle if first_cycle is not None else duration / 2)
+    after = [m for t, m in rss if t >= warmup]
+    growth = (statistics.median(after[-5:]) - statistics.median(after[:5])
+              if len(after) >= 10 else float("nan"))
+    # loop deadlines
+    t_warm = t0 + warmup
+    unexplained = explained = 0
+    for ta, tb, n in states.misses:
+        if tb < t_warm:
+            continue
+        if sentinel.explains(ta, tb):
+            explained += n
+        else:
+            unexplained += n
+    loop = (states.latest or {}).get("loop", {})
+    # state rate: per 1 s window against what the mode's loop rate allows
+    with states.lock:
+        pairs = [(t, max(1.0 / rate, p)) for t, p in zip(states.recv[recv0:],
+                                                          states.period[recv0:], strict=False)
+                 if t >= t_warm]
+    windows: list[tuple[int, float, bool]] = []  # (count, expected, mixed periods)
+    if pairs:
+        w0 = pairs[0][0]
+        n_win = int((pairs[-1][0] - w0) // 1.0)
+        buckets: list[list[float]] = [[] for _ in range(max(n_win, 0))]
+        for t, iv in pairs:
+            k = int((t - w0) // 1.0)
+            if k < n_win:
+                buckets[k].append(iv)
+        for b_ in buckets:
+            if b_:
+                windows.append((len(b_), 1.0 / statistics.median(b_),
+                                max(b_) - min(b_) > 1e-6))
+            else:
+                windows.append((0, float("nan"), True))
+    plain = [(c, e) for c, e, mixed in windows if not mixed]
+    steady = sum(1 for c, e in plain if abs(c - e) <= STATE_STEADY * e)
+    gaps = [(b - a) / iv for (a, _), (b, iv) in itertools.pairwise(pairs)]
+    host_stalls = [x for x in sentinel.stalls if x[0] >= t_warm]
+    with replies.lock:
+        rtt = list(replies.rtt)
+        codes = dict(replies.codes)
+    return {
+        "warmup_s": warmup, "first_cycle_s": first_cycle,
+        "rss_mib": {"start": rss[0][1], "at_warmup": after[0] if after else float("nan"),
+                    "end": rss[-1][1], "max": max(m for _, m in rss),
+                    "growth_after_warmup": growth, "samples": len(rss)},
+        "rss_trace": [[round(t, 1), round(m, 2)] for t, m in rss],
+        "deadlines": {"missed_total": loop.get("missed"), "daemon_stalls": loop.get("stalls"),
+                      "ticks": loop.get("ticks"), "missed_after_warmup_in_host_stalls":
+                      explained, "missed_after_warmup_outside_host_stalls": unexplained,
+                      "late_median_us": 1e6 * float(loop.get("late_median_s") or 0.0),
+                      "late_p99_us": 1e6 * float(loop.get("late_p99_s") or 0.0),
+                      "tick_errors": loop.get("tick_errors")},
+        "host_stalls": {"count": len(host_stalls),
+                        "max_ms": 1e3 * max((x[1] for x in host_stalls), default=0.0),
+                        "sentinel_hz": SENTINEL_HZ, "threshold_ms": 1e3 * SENTINEL_LATE},
+        "state_rate": {"windows": len(windows), "windows_with_a_rate_change":
+                       len(windows) - len(plain),
+                       "median_ratio": statistics.median([c / e for c, e in plain])
+                       if plain else float("nan"),
+                       "min_ratio": min((c / e for c, e in plain), default=float("nan")),
+                       "steady_fraction": steady / len(plain) if plain else float("nan"),
+                       "max_gap_intervals": max(gaps, default=float("nan"))},
+        "commands": {"sent": sum(sent.values()), "by_verb": sent, "replies": codes,
+                     "rtt_median_ms": 1e3 * _pct(rtt, 0.5), "rtt_p99_ms": 1e3 * _pct(rtt, 0.99),
+                     "late_slots": late_slots},
+        "script": {**script.counts, "modes_entered": modes_seen,
+                   "failsafes_seen": dict(states.failsafes)},
+    }
+
+
+def render(res: dict[str, Any]) -> str:
+    """The figures as a table."""
+    m, d, st, c, h = (res["rss_mib"], res["deadlines"], res["state_rate"], res["commands"],
+                      res["host_stalls"])
+    sc = res["script"]
+    rows = [["what", "value", "target"],
+            ["duration (warm-up)", f"{res['duration_s']:.0f} s ({res['warmup_s']:.0f} s)", ""],
+            ["daemon RSS start / at warm-up / end",
+             f"{m['start']:.1f} / {m['at_warmup']:.1f} / {m['end']:.1f} MiB", ""],
+            ["RSS growth after warm-up", f"{m['growth_after_warmup']:+.2f} MiB",
+             f"<= {res['rss_target_mib']:.0f} MiB"],
+            ["missed deadlines after warm-up, outside host stalls",
+             str(d["missed_after_warmup_outside_host_stalls"]), "0"],
+            ["missed deadlines after warm-up, in host stalls",
+             str(d["missed_after_warmup_in_host_stalls"]), ""],
+            ["daemon: missed / stalls / ticks (whole run)",
+             f"{d['missed_total']} / {d['daemon_stalls']} / {d['ticks']}", ""],
+            ["daemon lateness median / p99", f"{d['late_median_us']:.0f} / "
+             f"{d['late_p99_us']:.0f} us", ""],
+            ["host stalls (sentinel, after warm-up)",
+             f"{h['count']} (max {h['max_ms']:.1f} ms)", ""],
+            ["state messages per 1 s / what the loop rate allows, median (min)",
+             f"{st['median_ratio']:.2f} ({st['min_ratio']:.2f})", "1.00"],
+            ["state windows within 10 % (windows with a rate change apart)",
+             f"{100 * st['steady_fraction']:.1f} % of {st['windows'] - st['windows_with_a_rate_change']}"
+             f" ({st['windows_with_a_rate_change']})", "100 %"],
+            ["longest state gap / expected interval", f"{st['max_gap_intervals']:.1f}x", ""],
+            ["commands sent (replies)", f"{c['sent']} ({c['replies']})", ""],
+            ["command round trip median / p99", f"{c['rtt_median_ms']:.1f} / "
+             f"{c['rtt_p99_ms']:.1f} ms", ""],
+            ["cycles / transitions / rolls / step timeouts",
+             f"{sc['cycles']} / {sc['transitions']} / {sc['rolls']} / {sc['step_timeouts']}",
+             ""],
+            ["failsafes seen", ", ".join(f"{k} x{v}" for k, v in sc["failsafes_seen"].items())
+             or "none", ""],
+            ["daemon / fakes exit", f"{res.get('daemon_exit')} / {res.get('fakes_exit')}", "0"]]
+    return (f"Soak: {res['duration_s'] / 60:.0f} min of rolling and mode changes, a command "
+            f"every {1e3 * res['command_period_s']:.0f} ms over Zenoh\n" + table(rows))
+
+
+def _sentinel_main(hz: float, seconds: float) -> None:
+    """Helper process: a bare time.sleep loop; prints each wake-up later than SENTINEL_LATE
+    as ``{"t": monotonic, "late": s}``, then ``{"ticks": n}``."""
+    import signal
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    period = 1.0 / hz
+    t = time.monotonic()
+    end = t + seconds
+    n = 0
+    print(json.dumps({"ticks": 0}), flush=True)
+    while not stop.is_set() and t < end:
+        t += period
+        dl = t - time.monotonic()
+        if dl > 0:
+            time.sleep(dl)
+        now = time.monotonic()
+        n += 1
+        if now - t >= SENTINEL_LATE:
+            print(json.dumps({"t": t, "late": now - t}), flush=True)
+            t = now  # skip, never burst
+    print(json.dumps({"ticks": n}), flush=True)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``python -m rqd.bench.soak [--quick | --seconds S]`` or the ``sentinel HZ SECONDS``
+    helper."""
+    a = sys.argv[1:] if argv is None else argv
+    if a and a[0] == "sentinel":
+        _sentinel_main(float(a[1]), float(a[2]))
+        return
+    seconds = float(a[a.index("--seconds") + 1]) if "--seconds" in a else None
+    res = run(quick="--quick" in a, seconds=seconds)
+    print(render(res))
+    if "--json" in a:
+        print(json.dumps(res, default=str))
+
+
+if __name__ == "__main__":
+    main()
