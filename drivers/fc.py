@@ -269,7 +269,10 @@ def _arr(d: dict[str, Any], key: str, name: str, n: int = 4) -> list[float]:
     if not isinstance(v, list) or len(v) != n or not all(
             isinstance(x, int | float) and not isinstance(x, bool) for x in v):
         raise ValueError(f"{name}.{key}: expected {n} numbers, got {v!r}")
-    return [float(x) for x in v]
+    out = [float(x) for x in v]
+    if not all(math.isfinite(x) for x in out):
+        raise ValueError(f"{name}.{key}: not finite ({v!r})")
+    return out
 
 
 def parse_heartbeat(fields_json: str) -> Heartbeat:
