@@ -89,3 +89,14 @@ def test_realtime_smoke_with_remote_cli(sim_config: Config, tmp_path: Path) -> N
     assert abs(fast.figures["max_altitude_m"] - rt.figures["max_altitude_m"]) < 0.05
     assert abs(fast.figures["transition_overshoot_deg"]
                - rt.figures["transition_overshoot_deg"]) < 1.0
+
+
+@pytest.mark.slow
+def test_realtime_hybrid_mission_over_the_real_protocols(sim_config: Config,
+                                                         tmp_path: Path) -> None:
+    """`make sim`: the hybrid mission (roll, lie down, fly over the obstacle, land, stand up,
+    roll away) in real time, daemon and fakes as processes over MAVLink/socketcand/Zenoh,
+    rolling on the mocap EKF and flying on the pose forwarded to the FC."""
+    r = run_realtime(sim_config, load_scenario("hybrid"), tmp_path / "hyb", free_ports=True)
+    assert r.passed, (r.failure, [c for c in r.criteria if not c["pass"]])
+    assert r.figures["daemon_exit"] == 0 and r.figures["fakes_exit"] == 0
