@@ -47,6 +47,13 @@ Limits (each reported in Status.saturated when it binds):
 - overshoot: when the stopping angle theta + |theta'| 2 T_m + theta'^2 / (2 |a_brake|) under
   the strongest braking the limits allow (T_m the rotor time constant) passes the target, the
   controller brakes at once ("brake").
+Stale measurements: the reference runs on the time in which theta was fresh. A step whose
+measurement is stale (``fresh=False``: the pivot-angle filter has had no attitude for longer
+than its timeout) repeats the last command, does not advance the reference and judges no
+tracking error; only the timeout still runs. Theta and the rotors share the flight
+controller's link, so a gap in one is a gap in the other, and a vehicle whose attitude stalls
+is not one that has left its reference (the fakes' plant even freezes with it).
+
 Completion: |theta - target| <= done_angle and |theta'| <= done_rate for done_time. Abort on
 timeout, on overshoot past overshoot_limit, or when the tracking error exceeds abort_error
 (or the thrust stays saturated for abort_saturated_time while the error grows): a new
@@ -148,6 +155,9 @@ class TransitionController:
         self.touchdown_rate: float | None = None
         self.engaged = False
         self.theta_last: float | None = None
+        self.last_cmd: TransitionCommand | None = None
+        self.held = 0.0
+        """[s] time the reference has been held on stale measurements in this leg"""
 
     def start(self, target: Target, theta: float, rate: float, t: float) -> None:
         """Begin a transition to ``target`` from the measured angle [rad] at time t [s]."""
@@ -171,6 +181,8 @@ class TransitionController:
         self.in_band_since: float | None = None
         self.floor_since: float | None = None
         self.sat_since: float | None = None
+        self.t_prev = t
+        self.held = 0.0
         self.reason = "ok"
 
     def _abort(self, why: str, theta: float, t: float) -> None:
@@ -179,8 +191,9 @@ class TransitionController:
         self.reason = f"aborted: {why}; returning {back}"
 
     def compute(self, measurement: tuple[float, float], reference: Target | None,
-                t: float) -> tuple[TransitionCommand, Status]:
-        """One step: measurement (theta [rad], theta' [rad/s]) at time t [s]; never raises."""
+                t: float, fresh: bool = True) -> tuple[TransitionCommand, Status]:
+        """One step: measurement (theta [rad], theta' [rad/s]) at time t [s], ``fresh`` unless
+        its source has gone stale (then the last command holds); never raises."""
         try:
             theta, rate = float(measurement[0]), float(measurement[1])
         except (TypeError, ValueError, IndexError):
@@ -191,7 +204,48 @@ class TransitionController:
             self.start(reference, theta, rate, t)
         if self.phase == "idle" or self.target is None:
             return self._safe("idle: no transition requested", ok=True)
-        return self._step(theta, rate, t)
+        if not fresh:
+            return self._hold(theta, t)
+        self.t_prev = t
+        cmd, st = self._step(theta, rate, t)
+        self.last_cmd = cmd
+        return cmd, st
+
+    def _hold(self, theta: float, t: float) -> tuple[TransitionCommand, Status]:
+        """A step on a stale measurement: the reference waits, the last command repeats."""
+        dt = max(0.0, t - self.t_prev)
+        self.held += dt
+        self.t_prev = t
+        # the timers of the band, the floor ramp and saturation also run on fresh time only
+        if self.in_band_since is not None:
+            self.in_band_since += dt
+        if self.floor_since is not None:
+            self.floor_since += dt
+        if self.sat_since is not None:
+            self.sat_since += dt
+        if self.phase in ("running", "aborting"):
+            self._deadline(theta, t)
+        last = self.last_cmd
+        cmd = (TransitionCommand(np.zeros(4), 0.0, self.theta0, 0.0, self.phase) if last is None
+               else TransitionCommand(last.thrusts, last.torque, last.theta_ref, last.rate_ref,
+                                      self.phase))
+        ok = self.phase in ("running", "done")
+        why = "" if self.reason == "ok" else f" ({self.reason})"
+        return cmd, Status(ok=ok, reason=f"holding the last command: theta stale{why}")
+
+    def _deadline(self, theta: float, t: float) -> bool:
+        """Abort a leg past its timeout, fail an abort past its limit; True if it did."""
+        c = self.cfg
+        if self.phase == "aborting":
+            limit = max(c.timeout, 2.0 * c.duration)
+            if t - self.t0 > limit:
+                self.phase = "failed"
+                self.reason = f"failed: abort did not reach {self.target} within {limit} s"
+                return True
+        elif t - self.t0 > c.timeout:
+            self._abort(f"timeout after {c.timeout} s", theta, t)
+            return True
+        return False
 
     def _safe(self, reason: str, ok: bool = False) -> tuple[TransitionCommand, Status]:
         return (TransitionCommand(np.zeros(4), 0.0, 0.0, 0.0, self.phase),
@@ -226,7 +280,7 @@ class TransitionController:
 
     def _step(self, theta: float, rate: float, t: float) -> tuple[TransitionCommand, Status]:
         c, v = self.cfg, self.vehicle
-        tau_t = t - self.t0
+        tau_t = t - self.t0 - self.held
         th_d, w_d, a_d = min_jerk(self.theta0, self.goal, c.duration, tau_t)
         last = theta if self.theta_last is None else self.theta_last
         self.engaged = self.support.engaged_after(self.engaged, last, theta)
@@ -315,16 +369,13 @@ class TransitionController:
         else:
             self.sat_since = None
         if self.phase == "aborting":
-            limit = max(c.timeout, 2.0 * c.duration)
-            if t - self.t0 > limit:
-                self.phase = "failed"
-                self.reason = f"failed: abort did not reach {self.target} within {limit} s"
+            self._deadline(theta, t)
             return self.reason
         if self.goal == UPRIGHT and theta - UPRIGHT > c.overshoot_limit:
             self._abort(f"overshoot {math.degrees(theta - UPRIGHT):.1f} deg past upright",
                         theta, t)
-        elif t - self.t0 > c.timeout:
-            self._abort(f"timeout after {c.timeout} s", theta, t)
+        elif self._deadline(theta, t):
+            pass
         elif abs(err) > c.abort_error:
             self._abort(f"tracking error {abs(err):.2f} rad above {c.abort_error} rad"
                         + (" with thrust saturated" if thrust_sat else ""), theta, t)

@@ -205,7 +205,8 @@ class Dispatcher:
             self._goal_key = c.started_at
             self.transition.reset(None)
             self.transition.start(target, est.theta, est.theta_rate, now)
-        cmd, st = self.transition.compute((est.theta, est.theta_rate), target, now)
+        cmd, st = self.transition.compute((est.theta, est.theta_rate), target, now,
+                                          fresh=est.theta_fresh)
         phase = cmd.phase
         tstat = TransitionStatus(started_at=c.started_at, done=phase == "done",
                                  aborted=phase in ("aborting", "aborted", "failed"),

@@ -37,6 +37,9 @@ class Estimate:
     roll: float
     pitch: float
     yaw: float
+    theta_fresh: bool = True
+    """False while theta is the raw attitude of a stalled source (the pivot-angle filter has
+    had nothing for longer than its timeout): the transition controller then holds"""
 
 
 def estimate(s: Snapshot, wheel_radius: float) -> Estimate | None:

@@ -18,7 +18,7 @@ Whatever the pose source, theta and its rate (the transition controller's state)
 pivot-angle filter (:class:`~rqd.controllers.estimator.ThetaEstimator`) over the flight
 controller's attitude and gyro, extrapolated from the attitude's stamp to the tick time; the
 raw values while it has none (before the first attitude, or after one older than
-``estimator.theta.timeout``).
+``estimator.theta.timeout``), marked not fresh: the transition controller then holds.
 """
 from __future__ import annotations
 
@@ -102,8 +102,10 @@ class Fusion:
             self._theta_t = att.t
             self.theta.update(att.t, att.quaternion, att.rates)
         ts = self.theta.state(now)
-        if base is None or ts is None or ts.stale:
-            return base
+        if base is None:
+            return None
+        if ts is None or ts.stale:
+            return replace(base, theta_fresh=False)
         return replace(base, theta=ts.theta, theta_rate=ts.theta_rate)
 
     def forward(self) -> tuple[MocapSample, ...]:

@@ -308,6 +308,18 @@ def run_realtime(cfg: Config, sc: Scenario, out: Path,
                   time.monotonic() - wall0)
 
 
+def with_trail(failure: str, runner: ScriptRunner, events: list[dict[str, Any]],
+               most: int = 4) -> str:
+    """``failure`` followed by the vehicle's mode changes and failsafes since the failed step
+    was sent (its last ``most``): a timed-out wait then says what the vehicle did instead."""
+    if not failure or not runner.records or runner.records[-1].sent_at is None:
+        return failure
+    t0 = runner.records[-1].sent_at
+    said = [f"{e['kind']}: {e.get('message', '')}" for e in events
+            if e.get("kind") in ("mode", "failsafe") and float(e.get("t", t0)) >= t0]
+    return f"{failure}; since it was sent: {' | '.join(said[-most:])}" if said else failure
+
+
 def finish(drive: Drive | None, cfg: Config, sc: Scenario, failure: str,
            rc_daemon: int | None, rc_fakes: int | None, events: list[dict[str, Any]],
            out: Path, wall: float) -> SimResult:
@@ -316,7 +328,7 @@ def finish(drive: Drive | None, cfg: Config, sc: Scenario, failure: str,
     metrics = drive.metrics if drive is not None else Metrics(cfg, sc)
     if not failure and rc_daemon not in (0, None):
         failure = f"the daemon did not stop cleanly (exit {rc_daemon}); see {out / 'daemon.log'}"
-    failure = failure or runner.failed
+    failure = failure or with_trail(runner.failed, runner, events)
     figures = metrics.figures(runner, events)
     figures["daemon_exit"] = rc_daemon
     figures["fakes_exit"] = rc_fakes

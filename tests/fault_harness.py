@@ -160,7 +160,10 @@ class FaultSim:
         self.fc = InProcessFc(cfg, self.fcw)
         self.servo = InProcessServo(cfg, self.wire)
         self.tick = Tick(cfg)
-        self.mocap = (MocapSensor(cfg.fakes.sensors, seed=cfg.fakes.seed)
+        # stamped and received on the harness clock, which a frozen plant falls behind (as
+        # the real mocap's steady clock and the daemon's receipt times do in real time)
+        self.mocap = (MocapSensor(cfg.fakes.sensors, seed=cfg.fakes.seed,
+                                  stamp_clock=lambda: self.t)
                       if self.tick.fusion.enabled else None)
         """The motion capture (when the config's pose comes from it); ``mocap.faults``."""
         self._arrived: list[Any] = []
@@ -184,6 +187,9 @@ class FaultSim:
         """(t, x, y, theta) of the plant at every state sample."""
         self.hooks: list[Callable[[FaultSim], None]] = []
         """Called every plant step (after the tick, before the plant steps)."""
+        self.frozen_until = -math.inf
+        """Until this time [s] plant, fake FC, servo and mocap stand still and say nothing
+        while the tick runs on (a stalled fakes process; its plant freezes with it)."""
 
     # -- stepping --------------------------------------------------------------------------
     def _control(self) -> None:
@@ -223,10 +229,15 @@ class FaultSim:
             self._control()
         for hook in self.hooks:
             hook(self)
+        if t < self.frozen_until:  # the fakes' process stalled: nothing moves or reports
+            self.n += 1
+            self.t = self.n * self.h
+            return
         self.fc.on_tick(self.fcw.filter(self.fake_fc.tick(t)), t)
         self.servo.tick(t)
         if self.mocap is not None:
-            self._arrived.extend(self.mocap.poll(self.plant))
+            behind = t - self.plant.t
+            self._arrived.extend((at + behind, m) for at, m in self.mocap.poll(self.plant))
         self.plant.step(self.h)
         for ce in self.plant.drain_events():
             self.plant_events.append({"kind": str(ce.kind), "t": ce.t, "detail": ce.detail})

@@ -1,10 +1,12 @@
 """Issue 9, item 5: physical faults in virtual time (tests/fault_harness.py): a push during
-the stand-up transition, rolling into a wall, a collision."""
+the stand-up transition, rolling into a wall, a collision; and the host's fault that looks
+like one, a stalled fakes process freezing the vehicle mid stand-up."""
 
 from __future__ import annotations
 
 import math
 
+import pytest
 from fault_harness import FaultSim, with_config
 
 from rqd.config import Config
@@ -41,6 +43,30 @@ def test_push_past_upright_during_transition_aborts_back_flat(sim_config: Config
     assert s is not None and s["mode"] == "landed" and abs(s["theta"]) < 0.2
     assert any(e["kind"] == "tip_over" for e in sim.plant_events)  # it did fall back
     assert sim.plant.theta() < 0.2  # flat, face down (not upside down)
+
+
+@pytest.mark.parametrize("stall", [0.15, 0.3, 0.6])
+def test_a_stalled_fakes_process_mid_stand_up_does_not_abort_it(sim_config: Config,
+                                                                stall: float) -> None:
+    """Plant, fake FC, servo and mocap stand still for ``stall`` seconds near the stand-up's
+    top speed while the daemon's tick runs on (a loaded CI host did this to a real-time fleet
+    run): theta goes stale, the transition controller holds its reference and last command,
+    and the stand-up completes; only the pose's staleness is reported."""
+    sim = FaultSim(sim_config)
+    sim.ready()
+    assert sim.command("arm")["ok"]
+    sim.wait(lambda s: s["mode"] == "landed", 10)
+    t0 = sim.t
+    assert sim.command("transition", {"to": "rolling"})["ok"]
+    sim.wait(lambda s: s["theta"] is not None and s["theta"] > 0.5, 5)
+    sim.frozen_until = sim.t + stall
+    s = sim.wait(lambda s: s["mode"] == "rolling" and s["substate"] == "holding", 10)
+    assert not sim.failsafe_events("transition_aborted", t0)
+    assert abs(sim.plant.theta() - math.pi / 2) < 0.05
+    held = [e for e in sim.events_since(t0) if e["kind"] == "failsafe"
+            and e.get("what") == "triggered"]
+    assert {e["failsafe"] for e in held} <= {"pose_stale", "fc_link_lost", "servo_link_lost"}
+    assert s["armed"]
 
 
 def test_flipped_over_during_transition_disarms(sim_config: Config) -> None:

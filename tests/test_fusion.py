@@ -201,3 +201,11 @@ def test_theta_is_filtered_and_carried_to_the_tick_time(sim_config: Config) -> N
             assert est.theta == pytest.approx(th + rate * 0.015, abs=2e-3)
             assert abs(base.theta - th) < 1e-9
             assert est.theta_rate == pytest.approx(rate, abs=0.02)
+            assert est.theta_fresh
+    # no attitude for longer than the filter's timeout: the raw (old) value, marked stale
+    assert est is not None
+    late = t + 0.015 + sim_config.estimator.theta.timeout + 0.05
+    old = estimate(Snapshot(t=late, pose=snap.pose, attitude=snap.attitude), r)
+    assert old is not None
+    est = f.step(late, snap, old, rolling=False).estimate
+    assert est is not None and not est.theta_fresh and est.theta == old.theta

@@ -100,3 +100,28 @@ def test_realtime_hybrid_mission_over_the_real_protocols(sim_config: Config,
     r = run_realtime(sim_config, load_scenario("hybrid"), tmp_path / "hyb", free_ports=True)
     assert r.passed, (r.failure, [c for c in r.criteria if not c["pass"]])
     assert r.figures["daemon_exit"] == 0 and r.figures["fakes_exit"] == 0
+
+
+def test_a_timed_out_wait_says_what_the_vehicle_did_instead() -> None:
+    """The failure of a step whose wait timed out carries the mode changes and failsafes since
+    it was sent (what a CI log needs to tell a real fault from a slow host)."""
+    from rqd.scenario import ScriptRunner
+    from rqd.sim_realtime import with_trail
+
+    runner = ScriptRunner(load_scenario("fleet"))
+    assert runner.poll(0.0, {"mode": "disarmed"}) is not None
+    runner.on_reply(0.0, {"ok": True})
+    assert runner.poll(1.0, {"mode": "landed"}) is not None  # arm done: transition sent
+    runner.on_reply(1.0, {"ok": True})
+    assert runner.poll(17.0, {"mode": "landed", "substate": ""}) is None
+    assert "waited 15 s" in runner.failed
+    events = [{"t": 0.5, "kind": "mode", "message": "disarmed -> landed"},
+              {"t": 1.2, "kind": "failsafe", "message": "transition_aborted triggered"},
+              {"t": 1.3, "kind": "command", "message": "not a trail"},
+              {"t": 1.4, "kind": "mode", "message": "to_roll.lift -> failsafe.hold"}]
+    said = with_trail(runner.failed, runner, events)
+    assert said.startswith(runner.failed) and "disarmed -> landed" not in said
+    assert said.endswith("since it was sent: failsafe: transition_aborted triggered | "
+                         "mode: to_roll.lift -> failsafe.hold")
+    assert with_trail("", runner, events) == ""
+    assert with_trail(runner.failed, runner, []) == runner.failed

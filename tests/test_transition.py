@@ -54,10 +54,14 @@ def gimbals(vehicle: Vehicle, theta: float, rate: float, engaged: bool) -> tuple
 
 
 def simulate(vehicle: Vehicle, ctl: TransitionController, target: str, theta: float,
-             rate: float = 0.0, seconds: float = 10.0, seed: int = 0) -> Run:
+             rate: float = 0.0, seconds: float = 10.0, seed: int = 0,
+             stall: tuple[float, float] | None = None, say_stale: bool = True) -> Run:
     """Eq. 6 pendulum on the rim with the upright support, floor at theta = 0, 30 ms rotor
-    lag, sensor noise; a vehicle starting upright stands on its gimbals."""
+    lag, sensor noise; a vehicle starting upright stands on its gimbals. During ``stall``
+    (t0, t1) [s] the plant freezes (as the fakes' plant does when its process stalls) and the
+    controller gets the last measurement again, marked stale if ``say_stale``."""
     rng = np.random.default_rng(seed)
+    meas = (theta, rate)
     thrust = np.zeros(4)
     out = Run()
     ctl.start(target, theta, rate, 0.0)  # type: ignore[arg-type]
@@ -65,9 +69,15 @@ def simulate(vehicle: Vehicle, ctl: TransitionController, target: str, theta: fl
     engaged = abs(theta - math.pi / 2) < 1e-9
     for i in range(round(seconds / DT)):
         t = i * DT
-        meas = (theta + rng.normal(0, 0.002), rate + rng.normal(0, 0.005))
-        cmd, st = ctl.compute(meas, target, t)  # type: ignore[arg-type]
+        stalled = stall is not None and stall[0] <= t < stall[1]
+        if not stalled:
+            meas = (theta + rng.normal(0, 0.002), rate + rng.normal(0, 0.005))
+        cmd, st = ctl.compute(meas, target, t,  # type: ignore[arg-type]
+                              fresh=not (stalled and say_stale))
         out.saturated |= set(st.saturated)
+        if stalled:
+            out.theta.append(theta)
+            continue
         out.min_torque = min(out.min_torque, cmd.torque)
         for _ in range(5):
             h = DT / 5
@@ -225,3 +235,45 @@ def test_on_the_floor_the_rotors_hand_over_the_weight(sim_config: Config) -> Non
     n_ramp = round(tc.done_time / DT) + 1
     assert all(tq == pytest.approx(0.0, abs=1e-9) for tq in torques[n_ramp:])
     assert ctl.phase == "done" and ctl.touchdown_rate == 0.0
+
+
+def test_a_stalled_attitude_holds_the_reference_instead_of_aborting(sim_config: Config) -> None:
+    """0.3 s without attitude in the middle of standing up (a stalled process: the fakes'
+    plant freezes with it): the reference waits and the last command repeats, so the stand-up
+    finishes as if nothing happened. Judged on the stale value instead, the reference runs
+    away from it and the tracking error aborts (what a loaded CI host showed)."""
+    v = sim_config.vehicle
+    tc = sim_config.controllers.transition
+    stall = (0.8, 1.1)  # mid-lift, near the reference's top speed
+    held = simulate(v, TransitionController(tc, v), "upright", 0.0, stall=stall)
+    assert held.phase == "done", held.reason
+    assert math.degrees(max(held.theta) - math.pi / 2) <= 3.0
+    assert held.contact_violations == 0
+    blind = simulate(v, TransitionController(tc, v), "upright", 0.0, stall=stall,
+                     say_stale=False)
+    assert blind.phase == "aborted" and "tracking error" in blind.reason
+
+
+def test_stale_theta_repeats_the_last_command_and_times_out(sim_config: Config) -> None:
+    v = sim_config.vehicle
+    tc = sim_config.controllers.transition
+    ctl = TransitionController(tc, v)
+    ctl.start("upright", 0.0, 0.0, 0.0)
+    first, _ = ctl.compute((0.0, 0.0), "upright", 0.0)
+    cmd, st = ctl.compute((0.0, 0.0), "upright", 0.5, fresh=False)
+    assert np.array_equal(cmd.thrusts, first.thrusts) and cmd.theta_ref == first.theta_ref
+    assert st.ok and "theta stale" in st.reason and ctl.held == pytest.approx(0.5)
+    # fresh again: the reference resumes where it waited (0.5 s of 0.6 s ran on fresh time)
+    _, _ = ctl.compute((0.0, 0.0), "upright", 0.6)
+    assert ctl.last_cmd is not None
+    assert ctl.last_cmd.theta_ref == pytest.approx(min_jerk(0.0, math.pi / 2, tc.duration,
+                                                            0.1)[0])
+    # stale for ever: the leg's timeout still runs (wall time) and heads back flat
+    cmd, st = ctl.compute((0.0, 0.0), "upright", tc.timeout + 0.1, fresh=False)
+    assert cmd.phase == "aborting" and "timeout" in st.reason and not st.ok
+
+
+def test_a_transition_that_starts_stale_commands_nothing(sim_config: Config) -> None:
+    ctl = TransitionController(sim_config.controllers.transition, sim_config.vehicle)
+    cmd, st = ctl.compute((0.0, 0.0), "upright", 0.0, fresh=False)
+    assert np.all(cmd.thrusts == 0.0) and "theta stale" in st.reason
