@@ -19,7 +19,12 @@ Measurements:
   (c) gyro z = r + b, the world-vertical component of the body rates (:func:`vertical_rate`;
       upright this is the body-y gyro, so b is that gyro's bias), R = sg^2.
 Updates use the Joseph form and are gated by the chi-square value of the normalised innovation
-squared (NIS); a gated sample leaves the state untouched and is counted. While a source is
+squared (NIS); a gated sample leaves the state untouched and is counted. Except the gyro:
+past its gate it is a manoeuvre (a yaw acceleration beyond what ``yaw_accel_psd`` allows, as
+when the vehicle pivots round at 20-30 rad/s^2 to reverse on a line), not an outlier, so the
+yaw-rate variance grows until the innovation sits on the gate and the sample is fused
+(``manoeuvres`` counts them). Gating it instead froze the rate, the heading ran away and the
+mocap was gated next: the filter locked itself out within 0.15 s. While a source is
 missing nothing but the process noise acts, so the covariance grows as the model says. Inputs
 that are non-finite or beyond the configured limits are refused with a reason, never raised.
 The covariance is kept symmetric and bounded (a row/column whose variance exceeds the square
@@ -438,6 +443,10 @@ class RollingEstimator:
         self._streak = 0
         self._reset_t = -math.inf
         self.resets = 0
+        self.manoeuvres = 0
+        """Gyro samples beyond the gate fused with a grown yaw-rate variance (hard yaw
+        accelerations: the yaw_accel_psd model's limit)."""
+        self._replaying = False
         self._dmin = _WindowMin(cfg.clock_window)
         self._dmean = math.nan
         self._offset = 0.0
@@ -704,6 +713,20 @@ class RollingEstimator:
         elif kind == _GYRO:
             ok, nis, xn, pn = _update_scalar(x, p, _H_GYRO, z[0], c.gyro_std ** 2,
                                              c.gate_gyro)
+            if not ok and math.isfinite(nis):
+                # a manoeuvre, not an outlier: the gyro is the filter's yaw-rate sensor, and a
+                # jump beyond the gate means the vehicle yaw-accelerated harder than
+                # yaw_accel_psd says. Gating it would freeze the rate, the heading would run
+                # off and the mocap would be gated next (the filter locks out in a fast pivot).
+                # So the rate's variance grows until the innovation sits on the gate, and the
+                # sample is fused (adaptive process noise, as tracking filters do).
+                s_now = float(_H_GYRO @ p @ _H_GYRO) + c.gyro_std ** 2
+                p = p.copy()
+                p[IR, IR] += s_now * (nis / c.gate_gyro - 1.0)
+                ok, nis, xn, pn = _update_scalar(x, p, _H_GYRO, z[0], c.gyro_std ** 2,
+                                                 c.gate_gyro * (1.0 + 1e-6))
+                if not self._replaying:
+                    self.manoeuvres += 1
         else:
             return True, math.nan, x, p
         if ok:
@@ -750,10 +773,14 @@ class RollingEstimator:
             return Update(True, "ok", nis, 0, t)
         self._hist.insert(i, ev)
         self._times.insert(i, t)
-        for j in range(i + 1, len(self._hist)):
-            prev, e = self._hist[j - 1], self._hist[j]
-            xj, pj = self._predict(prev.x, prev.p, e.t - prev.t)
-            _, _, e.x, e.p = self._apply(e.kind, xj, pj, e.z)
+        self._replaying = True
+        try:
+            for j in range(i + 1, len(self._hist)):
+                prev, e = self._hist[j - 1], self._hist[j]
+                xj, pj = self._predict(prev.x, prev.p, e.t - prev.t)
+                _, _, e.x, e.p = self._apply(e.kind, xj, pj, e.z)
+        finally:
+            self._replaying = False
         self._prune()
         return Update(True, "ok", nis, replayed, t)
 

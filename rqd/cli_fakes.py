@@ -52,11 +52,21 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    runner, seen = hw.runner, 0
     try:
         while not stop.wait(0.2):
             if hw.error is not None:
                 print(f"rqd fakes: plant thread failed: {hw.error!r}", file=sys.stderr)
                 return 1
+            if runner.stalls > seen:  # the host starved the plant: say so where logs go
+                seen = runner.stalls
+                t, behind = runner.last_stall
+                print(f"rqd fakes: the plant fell {behind:.3f} s behind real time at plant "
+                      f"t = {t:.2f} s and skipped ahead (stall {seen}); the vehicle stood "
+                      "still meanwhile", file=sys.stderr, flush=True)
     finally:
         hw.stop_all()
+        if runner.stalls:
+            print(f"rqd fakes: {runner.stalls} stalls, the longest {runner.longest_stall:.3f} "
+                  "s", file=sys.stderr)
     return 0

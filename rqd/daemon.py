@@ -16,6 +16,8 @@ import asyncio
 import json
 import logging
 import math
+import os
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -71,6 +73,40 @@ class LoopStats:
     mocap_forwarded: int = 0
 
 
+def _rss_mib() -> float:
+    """This process's resident set [MiB] (/proc/self/statm; nan where there is none)."""
+    try:
+        with open("/proc/self/statm", "rb") as f:
+            pages = int(f.read().split()[1])
+    except (OSError, ValueError, IndexError):
+        return math.nan
+    return pages * _PAGE / 2**20
+
+
+_PAGE = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
+
+
+@dataclass
+class ProcessStats:
+    """What the daemon's process holds, sampled at most every ``period`` [s] (PX4's
+    cpuload topic carries the same): resident memory [MiB] and the blocks Python's allocator
+    has handed out (flat blocks with a growing RSS point below Python: native libraries or
+    the C allocator)."""
+
+    period: float = 2.0
+    rss_mib: float = math.nan
+    py_blocks: int = 0
+    _at: float = -math.inf
+
+    def sample(self, t: float) -> dict[str, float | int]:
+        """The figures at t [s] (fresh if ``period`` has passed)."""
+        if t - self._at >= self.period:
+            self._at = t
+            self.rss_mib = _rss_mib()
+            self.py_blocks = sys.getallocatedblocks()
+        return {"rss_mib": round(self.rss_mib, 2), "py_blocks": self.py_blocks}
+
+
 @dataclass
 class Daemon:
     """One vehicle's daemon."""
@@ -87,6 +123,7 @@ class Daemon:
     recorder: Recorder | None = field(init=False, default=None)
     supervisor: Supervisor = field(default_factory=Supervisor)
     stats: LoopStats = field(default_factory=LoopStats)
+    process: ProcessStats = field(default_factory=ProcessStats)
     timing: LoopTiming = field(init=False)
     last_state: dict[str, Any] | None = field(init=False, default=None)
     ready_at: float | None = field(init=False, default=None)
@@ -259,6 +296,7 @@ class Daemon:
             "period_s": self.tick.period(), "late_median_s": rep.late_median_s,
             "late_p99_s": rep.late_p99_s, "missed": rep.missed, "stalls": rep.stalls,
             "ticks": rep.ticks, "tick_errors": self.stats.tick_errors}, self.cfg.vehicle)
+        msg["process"] = self.process.sample(t)
         if self.api is not None:
             msg["api"] = self.api.stats.__dict__.copy()
             msg["api"]["operators"] = sorted(self.api.operators)

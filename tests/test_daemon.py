@@ -121,6 +121,8 @@ async def test_commands_state_and_systemd(sim_config: Config, tmp_path: Path) ->
         st = await asyncio.to_thread(states.wait, lambda s: s["mode"] == "landed", 5)
         assert st is not None and st["armed"] is True
         assert st["health"]["fc"]["ok"] and st["loop"]["ticks"] > 0
+        # the process's own figures: this test process's memory, within reason
+        assert 20 < st["process"]["rss_mib"] < 4096 and st["process"]["py_blocks"] > 10_000
         bad = await asyncio.to_thread(client.command, "takeoff", {"altitude": -3}, timeout=5)
         assert bad["ok"] is False and bad["error"]["code"] == "invalid"
         assert "altitude" in bad["error"]["message"]

@@ -20,6 +20,7 @@ from rqd.config.estimator import Estimator as EstimatorConfig
 from rqd.config.vehicle import Vehicle
 from rqd.controllers.base import wrap_angle
 from rqd.controllers.estimator import (
+    IPSI,
     MocapSample,
     RollingEstimator,
     ThetaEstimator,
@@ -232,6 +233,59 @@ def test_mocap_dropout_coasts_on_odometry_and_gyro_then_recovers() -> None:
     assert np.median(r.pos_std[after]) < 1.5 * np.median(r.pos_std[before])
     first = next(u for t, u in r.mocap if t >= 6.0)
     assert first.accepted, first  # the first sample after the gap is taken
+
+
+@pytest.mark.parametrize("accel", [8.0, 30.0, 60.0])
+def test_a_fast_pivot_is_followed_not_locked_out(accel: float) -> None:
+    """Turning on the spot, the yaw rate ramps at ``accel`` rad/s^2 to 3 rad/s and back (the
+    rolling vehicle reversing on a line does 20-30): the FC's gyro at 50 Hz jumps past its
+    gate at each sample. Gating it froze the filter's yaw rate, the heading ran off, the mocap
+    was gated next and the pose went stale in 0.15 s (a soak run's failsafe); the gyro is
+    fused with a grown yaw-rate variance instead, and the mocap keeps being accepted."""
+    rng = np.random.default_rng(3)
+    ramp = 3.0 / accel
+
+    def rate(t: float) -> float:
+        if t < 1.0:
+            return 0.0
+        u = t - 1.0
+        return -min(accel * u, 3.0, max(0.0, 3.0 - accel * (u - 0.5 - ramp)))
+
+    ts = np.arange(0.0, 3.0, H_TRUTH)
+    yaw = np.concatenate([[0.4], 0.4 + np.cumsum([rate(t) for t in ts[:-1]]) * H_TRUTH])
+    ev: list[tuple[float, str, Any]] = []
+    for k in range(300):
+        tc = k * 0.01
+        q = upright(float(yaw[round(tc / H_TRUTH)]) + rng.normal(0, 0.0087))
+        ev.append((tc + 0.02, "mocap", MocapSample(tc, (0.2 + rng.normal(0, 0.001),
+                                                        rng.normal(0, 0.001), 0.18), q)))
+    for k in range(150):
+        tc = k * 0.02
+        ev.append((tc + 0.004, "gyro", (tc, rate(tc) + BIAS + rng.normal(0, 0.005))))
+        ev.append((tc + 0.004, "wheel", (tc, rng.normal(0, 0.005))))
+    ev.sort(key=lambda e: e[0])
+    est = RollingEstimator(EstimatorConfig(), vehicle())
+    worst_yaw = worst_std = 0.0
+    for ta, kind, pay in ev:
+        if kind == "mocap":
+            u = est.mocap(ta, pay)
+            assert u.accepted or u.reason in ("initialised", "gated"), (ta, u)
+        elif kind == "gyro":
+            est.gyro(*pay)
+        else:
+            est.odometry(*pay)
+        s = est.state(ta)
+        if s is not None and ta > 0.5:
+            worst_yaw = max(worst_yaw, abs(wrap_angle(s.yaw - float(
+                yaw[min(round(ta / H_TRUTH), len(yaw) - 1)]))))
+            worst_std = max(worst_std, float(math.sqrt(s.cov[IPSI, IPSI])))
+    assert est.health(3.0).ok
+    assert worst_std < 0.01 and worst_yaw < 0.05
+    assert est.stats["gyro"].rejected == 0
+    assert (est.manoeuvres >= 1) == (accel >= 30.0)  # 8 rad/s^2 is inside the model
+    # what the 3-dof gate at p = 0.999 refuses of 300 good samples, no more (locked out, it
+    # refused every one after the pivot began)
+    assert est.stats["mocap"].rejected <= 3
 
 
 def test_outlier_rejected_counted_and_ignored() -> None:

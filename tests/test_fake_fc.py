@@ -858,3 +858,26 @@ def test_dataflash_written_when_configured(tmp_path: Path) -> None:
         files = [expect] if expect is not None else list((tmp_path / "logs").glob("fc-*.bin"))
         assert len(files) == 1 and files[0].stat().st_size > 1000
     assert build_fc(config(), make_plant(config())).log is None
+
+
+def test_a_starved_plant_thread_skips_ahead_and_says_how_far_behind() -> None:
+    """Holding the runner's lock for 0.3 s starves the plant the way a loaded host does: it
+    stands still, then skips ahead (no burst of catch-up physics under old commands), and the
+    stall is counted with how far behind real time it was (``rqd fakes`` logs it)."""
+    cfg = config()
+    plant = make_plant(cfg)
+    fc = FakeFC(cfg, plant)
+    srv = FcUdpServer(fc)
+    with RealTimeRunner(plant, fc, [srv]) as runner:
+        time.sleep(0.2)
+        with runner.lock:
+            t_frozen = plant.t
+            time.sleep(0.3)
+            assert plant.t == t_frozen
+        deadline = time.monotonic() + 2.0
+        while runner.stalls == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert runner.stalls >= 1
+        t, behind = runner.last_stall
+        assert t == pytest.approx(t_frozen, abs=0.01) and behind >= 0.25
+        assert runner.longest_stall >= behind

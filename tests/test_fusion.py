@@ -209,3 +209,31 @@ def test_theta_is_filtered_and_carried_to_the_tick_time(sim_config: Config) -> N
     assert old is not None
     est = f.step(late, snap, old, rolling=False).estimate
     assert est is not None and not est.theta_fresh and est.theta == old.theta
+
+
+def test_rolling_a_line_there_and_back_keeps_the_pose(sim_config: Config) -> None:
+    """The soak's script: 0.4 m forward, back, forward again. Each reversal pivots the vehicle
+    round at 20-30 rad/s^2 of yaw acceleration; the EKF follows it (a soak run once lost the
+    pose there, its gyro gated: tests/test_estimator.py's fast pivot)."""
+    sim = FaultSim(sim_config)
+    s = sim.to_rolling()
+    t0 = sim.t
+    worst = 0.0
+    for dx in (0.4, -0.4, 0.4, -0.4):
+        x, y = s["position"][:2]
+        r = sim.command("roll", {"path": {"kind": "line", "from": [x, y], "to": [x + dx, y],
+                                          "speed": 0.18}})
+        assert r["ok"], r
+        t1 = sim.t
+
+        def held(s: dict[str, Any], t1: float = t1) -> bool:
+            nonlocal worst
+            e = (s.get("health") or {}).get("estimator") or {}
+            worst = max(worst, float(e.get("yaw_std") or 0.0))
+            return s["substate"] == "holding" and sim.t - t1 > 0.5
+
+        s = sim.wait(held, 15)
+        assert abs(s["position"][0] - (x + dx)) < 0.05
+    assert not sim.failsafe_events("pose_stale", t0)
+    assert worst < 0.01
+    assert sim.tick.fusion.ekf.manoeuvres >= 1

@@ -526,6 +526,10 @@ class RealTimeRunner(_Runner):
         self.max_catch_up = max_catch_up
         self.stalls = 0
         """Times the runner fell more than max_catch_up behind and skipped ahead."""
+        self.last_stall = (0.0, 0.0)
+        """(plant time [s], how far behind real time it was [s]) of the latest stall."""
+        self.longest_stall = 0.0
+        """[s] the most the plant has been behind real time when it skipped ahead."""
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.error: BaseException | None = None
@@ -546,6 +550,9 @@ class RealTimeRunner(_Runner):
                 with self.lock:
                     self.poll()
                     if target - self.plant.t > self.max_catch_up:
+                        behind = (target - self.plant.t) / self.speed
+                        self.last_stall = (self.plant.t, behind)
+                        self.longest_stall = max(self.longest_stall, behind)
                         self.stalls += 1
                         t_wall0 = time.monotonic()
                         t_plant0 = self.plant.t

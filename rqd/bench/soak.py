@@ -233,8 +233,11 @@ def _pct(xs: list[float], q: float) -> float:
     return s[min(len(s) - 1, int(len(s) * q))]
 
 
-def run(quick: bool = False, seconds: float | None = None) -> dict[str, Any]:
-    """Soak for ``seconds`` (default 1800, quick 60) and return the figures."""
+def run(quick: bool = False, seconds: float | None = None,
+        keep: Path | None = None) -> dict[str, Any]:
+    """Soak for ``seconds`` (default 1800, quick 60) and return the figures; the run's
+    config, daemon and fakes logs and flight log go to ``keep`` if given (else a temporary
+    folder that is removed)."""
     duration = seconds if seconds is not None else (60.0 if quick else 1800.0)
     warmup = max(WARMUP_MIN, WARMUP_FRACTION * duration)
     cfg = load_config(bundled_config_dir() / "sim.toml")
@@ -242,8 +245,11 @@ def run(quick: bool = False, seconds: float | None = None) -> dict[str, Any]:
     res: dict[str, Any] = {"duration_s": duration, "warmup_s": warmup,
                            "command_period_s": COMMAND_PERIOD, "state_rate_hz": rate,
                            "rss_target_mib": RSS_TARGET_MIB}
-    with tempfile.TemporaryDirectory(prefix="rqd-soak-") as tmp:
+    with (contextlib.nullcontext(str(keep)) if keep is not None
+          else tempfile.TemporaryDirectory(prefix="rqd-soak-")) as tmp:
         out = Path(tmp)
+        out.mkdir(parents=True, exist_ok=True)
+        res["out"] = str(keep) if keep is not None else None
         fc_port, servo_port, z_port = choose_ports(cfg, free=True)
         conf = write_run_config(cfg, out, fc_port, servo_port, z_port)
         fakes = daemon = None
@@ -334,6 +340,8 @@ def _soak(client: Client, states: _States, sentinel: _Sentinel, pid: int,
     t0 = time.monotonic()
     end = t0 + duration
     rss: list[tuple[float, float]] = [(0.0, _rss_mib(pid))]
+    blocks: list[tuple[float, int]] = []
+    """(t, blocks Python's allocator has out in the daemon, from its state's ``process``)"""
     next_rss = t0 + RSS_PERIOD
     sent: dict[str, int] = {}
     late_slots = 0
@@ -369,6 +377,9 @@ def _soak(client: Client, states: _States, sentinel: _Sentinel, pid: int,
         b = time.monotonic()
         if b >= next_rss:
             rss.append((b - t0, _rss_mib(pid)))
+            proc = (states.latest or {}).get("process") or {}
+            if isinstance(proc.get("py_blocks"), int):
+                blocks.append((b - t0, proc["py_blocks"]))
             next_rss += RSS_PERIOD
         slot += COMMAND_PERIOD
         d = slot - time.monotonic()
@@ -382,8 +393,8 @@ def _soak(client: Client, states: _States, sentinel: _Sentinel, pid: int,
     # warm-up: the first full cycle (every code path once), and at least warmup_min
     warmup = max(warmup_min, first_cycle if first_cycle is not None else duration / 2)
     after = [m for t, m in rss if t >= warmup]
-    growth = (statistics.median(after[-5:]) - statistics.median(after[:5])
-              if len(after) >= 10 else float("nan"))
+    growth = _growth(after)
+    blocks_growth = _growth([float(n) for t, n in blocks if t >= warmup])
     # loop deadlines
     t_warm = t0 + warmup
     unexplained = explained = 0
@@ -428,6 +439,10 @@ def _soak(client: Client, states: _States, sentinel: _Sentinel, pid: int,
                     "end": rss[-1][1], "max": max(m for _, m in rss),
                     "growth_after_warmup": growth, "samples": len(rss)},
         "rss_trace": [[round(t, 1), round(m, 2)] for t, m in rss],
+        "py_blocks": {"at_warmup": next((n for t, n in blocks if t >= warmup), None),
+                      "end": blocks[-1][1] if blocks else None,
+                      "growth_after_warmup": blocks_growth},
+        "py_blocks_trace": [[round(t, 1), n] for t, n in blocks],
         "deadlines": {"missed_total": loop.get("missed"), "daemon_stalls": loop.get("stalls"),
                       "ticks": loop.get("ticks"), "missed_after_warmup_in_host_stalls":
                       explained, "missed_after_warmup_outside_host_stalls": unexplained,
@@ -452,6 +467,12 @@ def _soak(client: Client, states: _States, sentinel: _Sentinel, pid: int,
     }
 
 
+def _growth(xs: list[float]) -> float:
+    """Median of the last five samples minus median of the first five (nan under ten)."""
+    return (statistics.median(xs[-5:]) - statistics.median(xs[:5]) if len(xs) >= 10
+            else float("nan"))
+
+
 def render(res: dict[str, Any]) -> str:
     """The figures as a table."""
     m, d, st, c, h = (res["rss_mib"], res["deadlines"], res["state_rate"], res["commands"],
@@ -463,6 +484,10 @@ def render(res: dict[str, Any]) -> str:
              f"{m['start']:.1f} / {m['at_warmup']:.1f} / {m['end']:.1f} MiB", ""],
             ["RSS growth after warm-up", f"{m['growth_after_warmup']:+.2f} MiB",
              f"<= {res['rss_target_mib']:.0f} MiB"],
+            ["Python allocator blocks growth after warm-up (of those at warm-up)",
+             f"{res['py_blocks']['growth_after_warmup']:+.0f} "
+             f"(of {res['py_blocks']['at_warmup']})",
+             "flat: growth is native"],
             ["missed deadlines after warm-up, outside host stalls",
              str(d["missed_after_warmup_outside_host_stalls"]), "0"],
             ["missed deadlines after warm-up, in host stalls",
@@ -518,14 +543,15 @@ def _sentinel_main(hz: float, seconds: float) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``python -m rqd.bench.soak [--quick | --seconds S]`` or the ``sentinel HZ SECONDS``
-    helper."""
+    """``python -m rqd.bench.soak [--quick | --seconds S] [--keep DIR] [--json]`` or the
+    ``sentinel HZ SECONDS`` helper."""
     a = sys.argv[1:] if argv is None else argv
     if a and a[0] == "sentinel":
         _sentinel_main(float(a[1]), float(a[2]))
         return
     seconds = float(a[a.index("--seconds") + 1]) if "--seconds" in a else None
-    res = run(quick="--quick" in a, seconds=seconds)
+    keep = Path(a[a.index("--keep") + 1]) if "--keep" in a else None
+    res = run(quick="--quick" in a, seconds=seconds, keep=keep)
     print(render(res))
     if "--json" in a:
         print(json.dumps(res, default=str))
