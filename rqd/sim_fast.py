@@ -62,7 +62,7 @@ class SimResult:
 READY_TIMEOUT = 10.0  # s: links and pose must be up by then
 
 
-def _ready(state: dict[str, Any] | None) -> bool:
+def links_ready(state: dict[str, Any] | None) -> bool:
     """The links are up and the pose is known: what READY=1 means for the daemon."""
     if state is None or state.get("theta") is None or state.get("battery") is None:
         return False
@@ -139,7 +139,7 @@ class FastVehicle:
             fc.heartbeat(t)
             snap = snapshot(t, fc, servo)
             envs = []
-            if self.ready_at is None and _ready(self.last_state):
+            if self.ready_at is None and links_ready(self.last_state):
                 self.ready_at = t
                 self.metrics.ready_at = t
             step = runner.poll(t, self.last_state) if self.ready_at is not None else None

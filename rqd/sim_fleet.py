@@ -21,7 +21,6 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import os
 import signal
 import socket
 import subprocess
@@ -39,7 +38,7 @@ from rqd.drivers.fake.world import Box, Collider, World, body_axis, wheel_box, w
 from rqd.fakes import TRUTH_RATE, place, truth_key, truth_sample
 from rqd.scenario import Criterion, Scenario, load_scenario
 from rqd.sim_fast import FastVehicle, SimResult
-from rqd.sim_realtime import _Truth
+from rqd.sim_realtime import TruthSamples
 
 OBSTACLE_RATE = TRUTH_RATE  # Hz: how often a vehicle's plant learns where the others are
 ROUTER_TIMEOUT = 20.0  # s for the router and each fakes process to print its first line
@@ -303,7 +302,7 @@ def _spec(m: Member, members: list[Member], config: Path, router: str) -> dict[s
             "movers": m.movers}
 
 
-class _FleetTruth(_Truth):
+class _FleetTruth(TruthSamples):
     """A vehicle's ground truth as the runner receives it: for its metrics (the latest sample,
     events gathered) and for the fleet's proximity (world pose, contacts)."""
 
@@ -325,32 +324,13 @@ class _FleetTruth(_Truth):
                 self.prox.contact(self.vid, str(ev.get("detail", "")))
 
 
-def _stop_all(procs: list[subprocess.Popen[str]], timeout: float = 10.0) -> list[int | None]:
-    """SIGTERM to all at once, then wait; SIGKILL (the whole group) for any still running."""
-    for p in procs:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-    end = time.monotonic() + timeout
-    for p in procs:
-        try:
-            p.wait(max(0.1, end - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            try:
-                os.killpg(p.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            p.wait(5)
-        if p.stdout is not None:
-            p.stdout.close()
-    return [p.returncode for p in procs]
-
-
 def run_fleet_realtime(lead: Scenario, members: list[Member], out: Path,
                        progress: Progress | None = None,
                        announce: Callable[[str], None] | None = None) -> FleetResult:
     """N daemons and N fakes processes, all Zenoh clients of one ``rqd router``."""
     from rqd.client import Client, StateWaiter
-    from rqd.sim_realtime import Drive, _first_line, _spawn, finish, free_port, write_run_config
+    from rqd.procs import first_line, free_port, spawn, stop_all
+    from rqd.sim_realtime import Drive, finish, write_run_config
     wall0 = time.monotonic()
     out.mkdir(parents=True, exist_ok=True)
     g = members[0].cfg.vehicle.geometry
@@ -369,9 +349,9 @@ def run_fleet_realtime(lead: Scenario, members: list[Member], out: Path,
     rcs: dict[str, tuple[int | None, int | None]] = {}
     router_rc: int | None = None
     try:
-        router = _spawn(["router", "--config", str(bundled_config_dir() / "router.toml"),
+        router = spawn(["router", "--config", str(bundled_config_dir() / "router.toml"),
                          "--listen", router_ep], out / "router.log")
-        line = _first_line(router, ROUTER_TIMEOUT)
+        line = first_line(router, ROUTER_TIMEOUT)
         if not line.startswith("{"):
             raise RuntimeError(f"rqd router did not start: {line!r}; see {out / 'router.log'}")
         if announce is not None:
@@ -385,16 +365,16 @@ def run_fleet_realtime(lead: Scenario, members: list[Member], out: Path,
             cfg_path = write_run_config(m.cfg, vout, fc, free_port(), 0, router=router_ep)
             spec = vout / "fleet-fakes.json"
             spec.write_text(json.dumps(_spec(m, members, cfg_path, router_ep)))
-            fakes[m.vid] = _spawn(["fakes", str(spec)], vout / "fakes.log",
+            fakes[m.vid] = spawn(["fakes", str(spec)], vout / "fakes.log",
                                   module="rqd.sim_fleet")
         for m in members:
-            line = _first_line(fakes[m.vid], ROUTER_TIMEOUT)
+            line = first_line(fakes[m.vid], ROUTER_TIMEOUT)
             if not line.startswith("{"):
                 raise RuntimeError(f"{m.vid}: the fakes did not start: {line!r}; see "
                                    f"{out / m.vid / 'fakes.log'}")
         for m in members:
             vout = out / m.vid
-            daemons[m.vid] = _spawn(["run", "--config", str(vout / "run-config.toml"),
+            daemons[m.vid] = spawn(["run", "--config", str(vout / "run-config.toml"),
                                      "--log", str(vout / "log.mcap")], vout / "daemon.log")
         client = Client(members[0].cfg.zenoh, connect=(router_ep,))
         barrier = threading.Barrier(len(members))
@@ -446,9 +426,9 @@ def run_fleet_realtime(lead: Scenario, members: list[Member], out: Path,
                 sub.undeclare()
         if client is not None:
             client.close()
-        d_rc = _stop_all([daemons[m.vid] for m in members if m.vid in daemons])
-        f_rc = _stop_all([fakes[m.vid] for m in members if m.vid in fakes])
-        router_rc = _stop_all([router])[0] if router is not None else None
+        d_rc = stop_all([daemons[m.vid] for m in members if m.vid in daemons])
+        f_rc = stop_all([fakes[m.vid] for m in members if m.vid in fakes])
+        router_rc = stop_all([router])[0] if router is not None else None
         dmap = dict(zip([m.vid for m in members if m.vid in daemons], d_rc, strict=True))
         fmap = dict(zip([m.vid for m in members if m.vid in fakes], f_rc, strict=True))
         rcs = {m.vid: (dmap.get(m.vid), fmap.get(m.vid)) for m in members}

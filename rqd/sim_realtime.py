@@ -10,11 +10,8 @@ for every link; both children are stopped (SIGTERM, then SIGKILL) whatever happe
 from __future__ import annotations
 
 import json
-import os
-import signal
 import socket
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -27,18 +24,12 @@ from rqd.config import Config
 from rqd.fakes import truth_key
 from rqd.metrics import Metrics
 from rqd.pilot import MavlinkPilot, angle_max_of
+from rqd.procs import first_line, free_port, port_free, spawn, stop
 from rqd.scenario import Scenario, ScriptRunner
-from rqd.sim_fast import SimResult, _ready
+from rqd.sim_fast import SimResult, links_ready
 
 READY_TIMEOUT = 45.0  # s for fakes + daemon to come up and the links to be ok
 COMMAND_TIMEOUT = 5.0  # s per command round trip
-
-
-def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    """A loopback port free a moment ago (TCP or UDP)."""
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _toml_value(v: Any) -> str:
@@ -85,36 +76,10 @@ def write_run_config(cfg: Config, out: Path, fc_port: int, servo_port: int,
     return p
 
 
-def _spawn(args: list[str], log: Path, module: str = "rqd") -> subprocess.Popen[str]:
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    with open(log, "w") as err:
-        return subprocess.Popen([sys.executable, "-m", module, *args], stdout=subprocess.PIPE,
-                                stderr=err, text=True, env=env, start_new_session=True)
+class TruthSamples:
+    """The fakes' ground truth as it arrives on ``rqd/<vid>/sim/truth`` (a Zenoh callback):
+    the latest sample and the plant events since the last :meth:`take`."""
 
-
-def _stop(p: subprocess.Popen[str] | None, timeout: float = 10.0) -> int | None:
-    if p is None:
-        return None
-    if p.poll() is None:
-        p.send_signal(signal.SIGTERM)
-        try:
-            p.wait(timeout)
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait(5)
-    return p.returncode
-
-
-def _first_line(p: subprocess.Popen[str], timeout: float) -> str:
-    box: list[str] = []
-    th = threading.Thread(target=lambda: box.append(p.stdout.readline() if p.stdout else ""),
-                          daemon=True)
-    th.start()
-    th.join(timeout)
-    return box[0] if box else ""
-
-
-class _Truth:
     def __init__(self) -> None:
         self.latest: dict[str, Any] | None = None
         self.events: list[dict[str, Any]] = []
@@ -133,16 +98,6 @@ class _Truth:
             out = dict(self.latest, events=self.events)
             self.events = []
             return out
-
-
-def port_free(port: int, kind: int = socket.SOCK_STREAM) -> bool:
-    """Whether ``port`` on 127.0.0.1 can be bound now."""
-    with socket.socket(socket.AF_INET, kind) as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
 
 
 def _zenoh_port(cfg: Config) -> int:
@@ -177,7 +132,7 @@ class Drive:
     client: Client
     vid: str
     states: StateWaiter
-    truth: _Truth
+    truth: TruthSamples
     fc_port: int
     procs: list[tuple[str, subprocess.Popen[str], Path]]
     """(name, process, log) that must keep running."""
@@ -197,7 +152,7 @@ class Drive:
     def run(self) -> None:
         """Play the script to its end; RuntimeError names what broke."""
         states, runner, metrics, sc = self.states, self.runner, self.metrics, self.sc
-        first = states.wait(lambda s: _ready(s), READY_TIMEOUT)
+        first = states.wait(lambda s: links_ready(s), READY_TIMEOUT)
         if first is None:
             raise RuntimeError(f"{self.vid}: the daemon's links did not come up within "
                                f"{READY_TIMEOUT:g} s; see {self.logs}")
@@ -275,13 +230,13 @@ def run_realtime(cfg: Config, sc: Scenario, out: Path,
     events: list[dict[str, Any]] = []
     failure = ""
     try:
-        fakes = _spawn(["fakes", "--config", str(run_cfg), "--scenario", sc.name,
+        fakes = spawn(["fakes", "--config", str(run_cfg), "--scenario", sc.name,
                         "--truth", f"tcp/127.0.0.1:{truth_port}"],
                        out / "fakes.log")
-        line = _first_line(fakes, 20.0)
+        line = first_line(fakes, 20.0)
         if not line.startswith("{"):
             raise RuntimeError(f"rqd fakes did not start: {line!r}; see {out / 'fakes.log'}")
-        daemon = _spawn(["run", "--config", str(run_cfg), "--log", str(out / "log.mcap")],
+        daemon = spawn(["run", "--config", str(run_cfg), "--log", str(out / "log.mcap")],
                         out / "daemon.log")
         z = cfg.zenoh.model_copy(update={"listen": (f"tcp/127.0.0.1:{z_port}",),
                                          "connect": ()})
@@ -289,7 +244,7 @@ def run_realtime(cfg: Config, sc: Scenario, out: Path,
         states = StateWaiter()
         client.on_state(states)
         client.on_event(events.append)
-        truth = _Truth()
+        truth = TruthSamples()
         sub = client.session.declare_subscriber(truth_key(z.vehicle_id), truth)
         drive = Drive(cfg, sc, client, z.vehicle_id, states, truth, fc_port,
                       [("daemon", daemon, out / "daemon.log"),
@@ -302,8 +257,8 @@ def run_realtime(cfg: Config, sc: Scenario, out: Path,
     finally:
         if client is not None:
             client.close()
-        rc_daemon = _stop(daemon)
-        rc_fakes = _stop(fakes)
+        rc_daemon = stop(daemon)
+        rc_fakes = stop(fakes)
     return finish(drive, cfg, sc, failure, rc_daemon, rc_fakes, events, out,
                   time.monotonic() - wall0)
 

@@ -24,6 +24,7 @@ from rqd.cli_sim import scenario_config
 from rqd.config import Config
 from rqd.drivers.fake.plant import Plant
 from rqd.drivers.fake.world import Box, Collider, World, body_axis, wheel_box, wheel_gap
+from rqd.procs import port_free
 from rqd.scenario import Fleet, FleetVehicle, Scenario, load_scenario
 from rqd.sim_fleet import (
     Proximity,
@@ -35,7 +36,6 @@ from rqd.sim_fleet import (
     run_fleet_realtime,
     start_pose,
 )
-from rqd.sim_realtime import port_free
 
 ROOT = Path(__file__).resolve().parent.parent
 R, HW = 0.18, 0.06

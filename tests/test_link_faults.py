@@ -17,8 +17,8 @@ from rqd.config import Config
 from rqd.daemon import Daemon
 from rqd.driver_io import DriverIO
 from rqd.fakes import FakeHardware
+from rqd.procs import free_port
 from rqd.scenario import Start
-from rqd.sim_realtime import free_port
 
 
 def _config(base: Config, tmp: Path) -> Config:

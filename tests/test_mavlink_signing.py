@@ -338,7 +338,7 @@ async def test_a_missing_key_file_is_named(tmp_path: Path) -> None:
 def test_udpin_answers_only_a_peer_whose_frames_verified() -> None:
     import socket
 
-    from rqd.sim_realtime import free_port
+    from rqd.procs import free_port
     port = free_port(socket.SOCK_DGRAM)
     hop = SigningHop(f"udpin://127.0.0.1:{port}", Signing(KEY))
     hop.open()

@@ -5,14 +5,16 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import selectors
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 from rqd.config.zenoh import Zenoh
-from rqd.sim_realtime import free_port  # noqa: F401 (re-exported for the tests)
+from rqd.procs import (
+    ProcessError,
+    free_port,  # noqa: F401 (re-exported for the tests)
+    json_line,
+)
 
 
 def daemon_zenoh(port: int, vid: str = "rq1", **kw: object) -> Zenoh:
@@ -30,29 +32,17 @@ def _python() -> str:
 
 
 def read_json_line(proc: subprocess.Popen[str], timeout: float) -> dict[str, object]:
-    """The first stdout line of ``proc`` that is a JSON object, within ``timeout`` seconds."""
-    assert proc.stdout is not None
-    sel = selectors.DefaultSelector()
-    sel.register(proc.stdout, selectors.EVENT_READ)
-    end = time.monotonic() + timeout
+    """The first stdout line of ``proc`` that is a JSON object, within ``timeout`` seconds
+    (:func:`rqd.procs.json_line`); fails the test with the process's stderr otherwise."""
     try:
-        while time.monotonic() < end:
-            if not sel.select(max(0.0, end - time.monotonic())):
-                break
-            line = proc.stdout.readline()
-            if not line:
-                break
-            if line.lstrip().startswith("{"):
-                obj: dict[str, object] = json.loads(line)
-                return obj
-    finally:
-        sel.close()
-    err = ""
-    with contextlib.suppress(subprocess.TimeoutExpired):
-        proc.wait(1.0)
-    if proc.poll() is not None and proc.stderr is not None:
-        err = proc.stderr.read()
-    raise AssertionError(f"no JSON line from {proc.args!r} within {timeout} s; stderr: {err}")
+        return json_line(proc, timeout)
+    except ProcessError as e:
+        err = ""
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.wait(1.0)
+        if proc.poll() is not None and proc.stderr is not None:
+            err = proc.stderr.read()
+        raise AssertionError(f"{e}; stderr: {err}") from None
 
 
 def start_router(config: str | os.PathLike[str], listen: str = "tcp/127.0.0.1:0",

@@ -18,13 +18,10 @@ or the time budget is spent. The figure is the largest N that met the bar.
 
 from __future__ import annotations
 
-import contextlib
 import heapq
 import json
 import math
 import os
-import selectors
-import socket
 import subprocess
 import sys
 import tempfile
@@ -34,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from rqd.bench.stats import summarize, table
+from rqd.procs import free_port, json_line, spawn, stop
 
 P99_BAR = 0.010  # s: the bar on publish-to-receive latency
 STALL = 0.020  # s: a latency at or above this is a host stall, counted apart (as rqd.bench.zenoh)
@@ -46,12 +44,6 @@ STEPS = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512)
 START_TIMEOUT = 60.0  # s for the publishers to open their sessions
 TIME_SIZE = 20  # characters of the send time at the front of the payload
 HEAD = '{"sent": '
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def state_message() -> dict[str, Any]:
@@ -140,46 +132,6 @@ def worker(spec: dict[str, Any]) -> int:
 
 # -- the bench --------------------------------------------------------------------------------
 
-def _name(p: subprocess.Popen[str]) -> str:
-    args = p.args if isinstance(p.args, list | tuple) else [p.args]
-    return " ".join(str(a) for a in args[1:4])
-
-
-def _readline(p: subprocess.Popen[str], timeout: float) -> dict[str, Any]:
-    assert p.stdout is not None
-    sel = selectors.DefaultSelector()
-    sel.register(p.stdout, selectors.EVENT_READ)
-    end = time.monotonic() + timeout
-    try:
-        while time.monotonic() < end:
-            if not sel.select(max(0.0, end - time.monotonic())):
-                break
-            line = p.stdout.readline()
-            if not line:
-                raise RuntimeError(f"{_name(p)} exited ({p.wait()})")
-            if line.startswith("{"):
-                out: dict[str, Any] = json.loads(line)
-                return out
-    finally:
-        sel.close()
-    raise RuntimeError(f"no reply from {_name(p)} within {timeout:g} s")
-
-
-def _stop(p: subprocess.Popen[str]) -> int | None:
-    if p.poll() is None:
-        p.terminate()
-        try:
-            p.wait(5)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(5)
-    for f in (p.stdin, p.stdout):
-        if f is not None:
-            with contextlib.suppress(OSError):
-                f.close()
-    return p.returncode
-
-
 def _cpu_s(pid: int) -> float | None:
     """User + system CPU seconds of ``pid`` so far (Linux /proc; None elsewhere)."""
     try:
@@ -207,7 +159,6 @@ class _Receiver:
 
 def _step(n: int, router: str, template: Path, rate: float, seconds: float, warmup: float,
           router_pid: int, receiver: _Receiver) -> dict[str, Any]:
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
     workers: list[subprocess.Popen[str]] = []
     logs = template.parent
     vids = [f"bench{i + 1}" for i in range(n)]
@@ -216,14 +167,12 @@ def _step(n: int, router: str, template: Path, rate: float, seconds: float, warm
             spec = {"vids": vids[first:first + SESSIONS_PER_WORKER], "first": first, "n_all": n,
                     "rate": rate, "seconds": warmup + seconds, "router": router,
                     "template": str(template)}
-            with open(logs / f"worker-{n}-{first}.log", "w") as err:
-                workers.append(subprocess.Popen(
-                    [sys.executable, "-m", "rqd.bench.fleet", "worker", json.dumps(spec)],
-                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err, text=True,
-                    env=env))
+            workers.append(spawn(["worker", json.dumps(spec)],
+                                 logs / f"worker-{n}-{first}.log", module="rqd.bench.fleet",
+                                 stdin=True))
         try:
             for w in workers:
-                _readline(w, START_TIMEOUT)
+                json_line(w, START_TIMEOUT)
         except RuntimeError as e:
             errs = [ln for f in sorted(logs.glob(f"worker-{n}-*.log"))
                     for ln in f.read_text().splitlines() if ln.strip()]
@@ -240,12 +189,12 @@ def _step(n: int, router: str, template: Path, rate: float, seconds: float, warm
             assert w.stdin is not None
             w.stdin.write("go\n")
             w.stdin.flush()
-        reports = [_readline(w, warmup + seconds + 60.0) for w in workers]
+        reports = [json_line(w, warmup + seconds + 60.0) for w in workers]
         time.sleep(0.2)  # the last messages in flight
         cpu1, t1 = _cpu_s(router_pid), time.monotonic()
     finally:
         for w in workers:
-            _stop(w)
+            stop(w)
     with receiver.lock:
         lat, received = list(receiver.lat), receiver.count
     sent = sum(int(r["sent"]) for r in reports)
@@ -291,16 +240,13 @@ def run(quick: bool = False) -> dict[str, Any]:
     tmp = tempfile.TemporaryDirectory(prefix="rqd-bench-fleet-")
     template_file = Path(tmp.name) / "payload.txt"
     template_file.write_text(template)
-    router_ep = f"tcp/127.0.0.1:{_free_port()}"
-    router = subprocess.Popen(
-        [sys.executable, "-m", "rqd", "router", "--config",
-         str(bundled_config_dir() / "router.toml"), "--listen", router_ep],
-        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-        env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    router_ep = f"tcp/127.0.0.1:{free_port()}"
+    router = spawn(["router", "--config", str(bundled_config_dir() / "router.toml"),
+                    "--listen", router_ep], Path(tmp.name) / "router.log")
     results: list[dict[str, Any]] = []
     stop_why = "all steps done"
     try:
-        _readline(router, 20.0)
+        json_line(router, 20.0)
         op = open_session(Zenoh(mode="client", vehicle_id="operator", connect=(router_ep,),
                                 listen=()))
         receiver = _Receiver()
@@ -334,7 +280,7 @@ def run(quick: bool = False) -> dict[str, Any]:
             sub.undeclare()
             op.close()
     finally:
-        _stop(router)
+        stop(router)
         tmp.cleanup()
     ok = [r["vehicles"] for r in results if r["ok"]]
     carried = 0

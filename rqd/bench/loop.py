@@ -13,13 +13,13 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
-import socket
 import sys
 import time
 from typing import Any
 
 from rqd.bench.stats import summarize, table
 from rqd.clock import LoopTiming, MonotonicClock
+from rqd.procs import free_port
 
 STALL = 0.005  # s: lateness counted as a host stall, not in the percentiles
 FLOOD_RATE = 1000.0  # commands/s (issue 10, item 3)
@@ -99,12 +99,6 @@ class _StandInIO:
         return []
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 async def _helper(*args: str) -> asyncio.subprocess.Process:
     """``python -m rqd.bench.loop ARGS`` with its stdout piped."""
     return await asyncio.create_subprocess_exec(sys.executable, "-m", "rqd.bench.loop", *args,
@@ -126,7 +120,7 @@ async def _daemon_vs_bare(hz: int, seconds: float, flood: bool) -> dict[str, Any
     from rqd.daemon import Daemon
 
     base = load_config(bundled_config_dir() / "sim.toml")
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     cfg = base.model_copy(update={
         "zenoh": Zenoh(mode="peer", vehicle_id="bench", listen=(endpoint,)),
         "logging": base.logging.model_copy(update={"enabled": False}),

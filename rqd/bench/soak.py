@@ -43,8 +43,9 @@ import zenoh
 from rqd.bench.stats import table
 from rqd.client import Client
 from rqd.config import bundled_config_dir, load_config
-from rqd.sim_fast import _ready
-from rqd.sim_realtime import _first_line, _spawn, _stop, choose_ports, write_run_config
+from rqd.procs import first_line, spawn, stop
+from rqd.sim_fast import links_ready
+from rqd.sim_realtime import choose_ports, write_run_config
 from rqd.zenoh_session import cmd_key
 
 COMMAND_PERIOD = 0.05  # s: one command every 50 ms (the issue's)
@@ -256,20 +257,20 @@ def run(quick: bool = False, seconds: float | None = None,
         client: Client | None = None
         sentinel: _Sentinel | None = None
         try:
-            fakes = _spawn(["fakes", "--config", str(conf), "--scenario", SCENARIO],
+            fakes = spawn(["fakes", "--config", str(conf), "--scenario", SCENARIO],
                            out / "fakes.log")
-            line = _first_line(fakes, 30.0)
+            line = first_line(fakes, 30.0)
             if not line.startswith("{"):
                 raise RuntimeError(f"rqd fakes did not start: {line!r}: "
                                    + (out / "fakes.log").read_text()[-2000:])
-            daemon = _spawn(["run", "--config", str(conf), "--log", str(out / "log.mcap")],
+            daemon = spawn(["run", "--config", str(conf), "--log", str(out / "log.mcap")],
                             out / "daemon.log")
             z = cfg.zenoh.model_copy(update={"listen": (), "connect": ()})
             client = Client(z, connect=(f"tcp/127.0.0.1:{z_port}",))
             states = _States()
             client.on_state(states)
             t_ready0 = time.monotonic()
-            while not _ready(states.latest):
+            while not links_ready(states.latest):
                 if time.monotonic() - t_ready0 > READY_TIMEOUT or daemon.poll() is not None:
                     raise RuntimeError("the daemon did not come up: "
                                        + (out / "daemon.log").read_text()[-2000:])
@@ -287,8 +288,8 @@ def run(quick: bool = False, seconds: float | None = None,
                 client.close()
             if sentinel is not None:
                 sentinel.stop()
-            res["daemon_exit"] = _stop(daemon)
-            res["fakes_exit"] = _stop(fakes)
+            res["daemon_exit"] = stop(daemon)
+            res["fakes_exit"] = stop(fakes)
     return res
 
 

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import socket
 import threading
 import time
 from typing import Any
@@ -17,18 +16,13 @@ from rqd.api import ZenohApi
 from rqd.bench.stats import summarize, table
 from rqd.client import Client
 from rqd.config.zenoh import Zenoh
+from rqd.procs import free_port
 
 STALL = 0.02
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 async def _measure(n_state: int, n_cmd: int) -> dict[str, Any]:
-    port = _free_port()
+    port = free_port()
     z = Zenoh(mode="peer", vehicle_id="bench", listen=(f"tcp/127.0.0.1:{port}",),
               command_rate_limit=100000.0)
     api = ZenohApi(z, ("status",), time.monotonic, max_pending=1000)
