@@ -70,6 +70,7 @@ import enum
 import json
 import logging
 import math
+import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -401,6 +402,11 @@ class FcDriver(Driver):
         self._tx: concurrent.futures.ThreadPoolExecutor | None = None
         self._session = 0
         self._mavsdk: Any = None
+        self._built: Any = None
+        """A Mavsdk the pool built for this session and no connect has taken yet: one whose
+        connect gave up on its deadline is destroyed by the next close, never left to the
+        garbage collector (its destructor aborts the process from the wrong thread)."""
+        self._build_lock = threading.Lock()
         self._system: Any = None
         self._tel: Any = None
         self._action: Any = None
@@ -474,12 +480,22 @@ class FcDriver(Driver):
                     hop.close()
                 m.destroy()
                 raise
-            self._hop = hop
+            with self._build_lock:
+                stale = session != self._session  # its connect was closed meanwhile
+                if not stale:
+                    self._built, self._hop = m, hop
+            if stale:
+                if hop is not None:
+                    hop.close()
+                m.destroy()
+                raise DriverError(f"fc: open {cfg.url}: given up while it was being opened")
             return m
 
         t0 = loop.time()
         try:
             self._mavsdk = await self._run("open " + cfg.url, build, timeout=self.connect_timeout)
+            with self._build_lock:
+                self._built = None
         except (MavsdkConnectionError, OSError) as e:
             raise DriverError(f"fc: cannot open {cfg.url}: {e}") from None
         except SecretFileError as e:
@@ -579,8 +595,10 @@ class FcDriver(Driver):
             await asyncio.sleep(min(nxt - now, self.timeout / 4))
 
     async def _close(self) -> None:
-        self._session += 1  # late callbacks of the old session are ignored
-        m, subs = self._mavsdk, self._subs
+        with self._build_lock:
+            self._session += 1  # late callbacks and builds of the old session are ignored
+            built, self._built = self._built, None
+        m, subs = self._mavsdk or built, self._subs
         self._mavsdk = self._system = self._tel = self._action = None
         self._offboard = self._direct = self._mocap = None
         self._subs = []

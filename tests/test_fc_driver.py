@@ -359,3 +359,43 @@ async def test_missing_serial_device_is_a_clear_error() -> None:
         await d.wait_state(LinkState.LOST, timeout=2.0)
     finally:
         await d.stop()
+
+
+async def test_an_open_that_outlives_its_deadline_is_destroyed_not_leaked(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """MAVSDK taking longer to open than the connect deadline (a loaded host): the connect
+    gives up, and the Mavsdk the pool thread finishes building afterwards is destroyed by the
+    driver, on the driver's thread, instead of being left to the garbage collector (whose
+    call of its destructor aborted a CI run)."""
+    import threading
+
+    import mavsdk
+
+    made: list[SlowMavsdk] = []
+
+    class SlowMavsdk:
+        def __init__(self, _conf: object) -> None:
+            time.sleep(0.4)
+            self.destroyed_on: str | None = None
+            made.append(self)
+
+        def add_any_connection_with_handle(self, _url: str) -> None:
+            pass
+
+        def destroy(self) -> None:
+            assert self.destroyed_on is None, "destroyed twice"
+            self.destroyed_on = threading.current_thread().name
+
+    monkeypatch.setattr(mavsdk, "Mavsdk", SlowMavsdk)
+    d = FcDriver(_cfg("udpin://127.0.0.1:1", timeout=0.3, connect_timeout=0.2), time.monotonic)
+    await d.start()
+    try:
+        await until(lambda: len(made) >= 2, 5.0, "two slow opens")
+        await until(lambda: made[0].destroyed_on is not None, 2.0, "the first destroyed")
+        assert "timeout" in (d.health().last_error or "").lower() or \
+            "given up" in (d.health().last_error or "")
+    finally:
+        await d.stop()
+    await asyncio.sleep(0.6)  # a build still running when stop() returned finishes
+    assert made and all(m.destroyed_on is not None for m in made)
+    assert all(m.destroyed_on != threading.main_thread().name for m in made)

@@ -3,6 +3,7 @@ walk through the modes, the miss accounting from state messages, the host-stall 
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 from rqd.bench import soak
@@ -89,3 +90,39 @@ def test_a_host_stall_explains_misses_near_it_only() -> None:
     assert s.explains(10.1, 10.2)  # the stall just before the state that carried the miss
     assert s.explains(9.8, 9.95)  # just after
     assert not s.explains(11.0, 11.02) and not s.explains(8.0, 9.0)
+
+
+def test_memtrace_names_the_line_whose_allocations_grow(tmp_path: Any) -> None:
+    """rqd.bench.memtrace's watcher: after its first snapshot, a list that keeps growing
+    shows up as the top growth with this file's line."""
+    import json
+    import threading
+    import time
+    import tracemalloc
+
+    from rqd.bench import memtrace
+
+    out = tmp_path / "trace.json"
+    hoard: list[bytes] = []
+    tracemalloc.start(1)
+    stop = threading.Event()
+    th = threading.Thread(target=memtrace._watch, args=(out, 0.1, stop), daemon=True)
+    th.start()
+    try:
+        time.sleep(0.15)  # the first snapshot
+        for _ in range(40):
+            hoard.append(bytes(64 * 1024))  # 2.5 MiB over 0.4 s
+            time.sleep(0.01)
+        time.sleep(0.3)
+    finally:
+        stop.set()
+        th.join(5)
+        tracemalloc.stop()
+    doc = json.loads(out.read_text())
+    top = doc["top_growth"][0]
+    src = Path(__file__).read_text().splitlines()
+    line = next(i + 1 for i, text in enumerate(src) if text.endswith("# 2.5 MiB over 0.4 s"))
+    assert top["where"].endswith(f"test_soak.py:{line}"), top
+    assert top["growth_kib"] > 1024 and doc["traced_mib"] > 1
+    assert memtrace.main(["x.json", "1"]) == 2  # usage
+

@@ -53,6 +53,7 @@ RSS_PERIOD = 2.0  # s between memory samples
 WARMUP_FRACTION = 0.2
 WARMUP_MIN = 10.0  # s
 RSS_TARGET_MIB = 5.0
+TRACE_EVERY = 30.0  # s between tracemalloc snapshots with --trace
 SENTINEL_HZ = 200.0
 SENTINEL_LATE = 0.004  # s: a bare loop this late is a host stall
 STALL_BEFORE, STALL_AFTER = 0.3, 0.1  # s: window around a state message that carries a miss
@@ -235,10 +236,12 @@ def _pct(xs: list[float], q: float) -> float:
 
 
 def run(quick: bool = False, seconds: float | None = None,
-        keep: Path | None = None) -> dict[str, Any]:
+        keep: Path | None = None, trace: bool = False) -> dict[str, Any]:
     """Soak for ``seconds`` (default 1800, quick 60) and return the figures; the run's
     config, daemon and fakes logs and flight log go to ``keep`` if given (else a temporary
-    folder that is removed)."""
+    folder that is removed). ``trace``: the daemon runs under :mod:`rqd.bench.memtrace`
+    (``memtrace.json`` in the folder: which lines' allocations grew; its timing figures then
+    mean nothing)."""
     duration = seconds if seconds is not None else (60.0 if quick else 1800.0)
     warmup = max(WARMUP_MIN, WARMUP_FRACTION * duration)
     cfg = load_config(bundled_config_dir() / "sim.toml")
@@ -263,8 +266,10 @@ def run(quick: bool = False, seconds: float | None = None,
             if not line.startswith("{"):
                 raise RuntimeError(f"rqd fakes did not start: {line!r}: "
                                    + (out / "fakes.log").read_text()[-2000:])
-            daemon = spawn(["run", "--config", str(conf), "--log", str(out / "log.mcap")],
-                            out / "daemon.log")
+            run_args = ["run", "--config", str(conf), "--log", str(out / "log.mcap")]
+            daemon = (spawn([str(out / "memtrace.json"), str(TRACE_EVERY), "--", *run_args],
+                            out / "daemon.log", module="rqd.bench.memtrace") if trace
+                      else spawn(run_args, out / "daemon.log"))
             z = cfg.zenoh.model_copy(update={"listen": (), "connect": ()})
             client = Client(z, connect=(f"tcp/127.0.0.1:{z_port}",))
             states = _States()
@@ -544,7 +549,7 @@ def _sentinel_main(hz: float, seconds: float) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``python -m rqd.bench.soak [--quick | --seconds S] [--keep DIR] [--json]`` or the
+    """``python -m rqd.bench.soak [--quick | --seconds S] [--keep DIR] [--trace] [--json]`` or the
     ``sentinel HZ SECONDS`` helper."""
     a = sys.argv[1:] if argv is None else argv
     if a and a[0] == "sentinel":
@@ -552,7 +557,7 @@ def main(argv: list[str] | None = None) -> None:
         return
     seconds = float(a[a.index("--seconds") + 1]) if "--seconds" in a else None
     keep = Path(a[a.index("--keep") + 1]) if "--keep" in a else None
-    res = run(quick="--quick" in a, seconds=seconds, keep=keep)
+    res = run(quick="--quick" in a, seconds=seconds, keep=keep, trace="--trace" in a)
     print(render(res))
     if "--json" in a:
         print(json.dumps(res, default=str))
