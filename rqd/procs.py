@@ -56,16 +56,33 @@ def spawn(args: list[str], log: Path, module: str = "rqd",
                                 text=True, env=env, start_new_session=True)
 
 
+def _line(p: subprocess.Popen[str], timeout: float) -> bytes | None:
+    """The next stdout line of ``p`` as bytes (b"" at end of file), None if none within
+    ``timeout`` [s]. Reads the pipe a byte at a time so that nothing past the newline is
+    taken from it: a buffered reader would swallow the next lines into its buffer, where
+    select() cannot see them, and whoever reads the pipe later keeps what follows."""
+    if p.stdout is None:
+        return b""
+    fd = p.stdout.fileno()
+    end = time.monotonic() + timeout
+    buf = bytearray()
+    with selectors.DefaultSelector() as sel:
+        sel.register(fd, selectors.EVENT_READ)
+        while True:
+            left = end - time.monotonic()
+            if left <= 0 or not sel.select(left):
+                return None
+            b = os.read(fd, 1)
+            buf += b
+            if not b or b == b"\n":
+                return bytes(buf)
+
+
 def first_line(p: subprocess.Popen[str], timeout: float) -> str:
     """The next line ``p`` writes to stdout within ``timeout`` [s] ("" if none: it said
     nothing in time or exited)."""
-    if p.stdout is None:
-        return ""
-    with selectors.DefaultSelector() as sel:
-        sel.register(p.stdout, selectors.EVENT_READ)
-        if not sel.select(max(0.0, timeout)):
-            return ""
-        return p.stdout.readline()
+    line = _line(p, timeout)
+    return "" if line is None else line.decode("utf-8", errors="replace")
 
 
 def json_line(p: subprocess.Popen[str], timeout: float) -> dict[str, Any]:
@@ -73,11 +90,14 @@ def json_line(p: subprocess.Popen[str], timeout: float) -> dict[str, Any]:
     lines are skipped. ProcessError names the process when it exits or stays silent."""
     end = time.monotonic() + timeout
     while (left := end - time.monotonic()) > 0:
-        line = first_line(p, left)
-        if not line:
-            if p.poll() is not None or (p.stdout is not None and _at_eof(p)):
-                raise ProcessError(f"{name(p)} exited ({p.wait()}) before saying anything")
+        raw = _line(p, left)
+        if raw is None:
             break
+        if not raw:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                p.wait(1.0)
+            raise ProcessError(f"{name(p)} exited ({p.poll()}) before saying anything")
+        line = raw.decode("utf-8", errors="replace")
         if line.lstrip().startswith("{"):
             try:
                 out: dict[str, Any] = json.loads(line)
@@ -85,13 +105,6 @@ def json_line(p: subprocess.Popen[str], timeout: float) -> dict[str, Any]:
                 raise ProcessError(f"{name(p)} said {line[:200]!r}: not JSON ({e})") from None
             return out
     raise ProcessError(f"no JSON line from {name(p)} within {timeout:g} s")
-
-
-def _at_eof(p: subprocess.Popen[str]) -> bool:
-    """stdout is readable but empty: the child closed it (exited)."""
-    with contextlib.suppress(subprocess.TimeoutExpired):
-        p.wait(1.0)
-    return p.poll() is not None
 
 
 def stop(p: subprocess.Popen[str] | None, timeout: float = 10.0) -> int | None:

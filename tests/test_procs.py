@@ -20,10 +20,13 @@ def _py(code: str, tmp: Path) -> subprocess.Popen[str]:
 
 
 def test_json_line_skips_chatter_and_names_a_silent_or_dead_child(tmp_path: Path) -> None:
-    p = _py("import json, time; print('starting'); print(json.dumps({'port': 7}), flush=True);"
-            " time.sleep(30)", tmp_path)
+    # three lines in one write: a reader that buffers would take them all off the pipe and
+    # then wait in select() for more (what a CI run caught)
+    p = _py("import sys, time; sys.stdout.write('starting\\n{\"port\": 7}\\nafter\\n');"
+            " sys.stdout.flush(); time.sleep(30)", tmp_path)
     try:
         assert json_line(p, 10.0) == {"port": 7}
+        assert p.stdout is not None and p.stdout.readline() == "after\n"  # left in the pipe
     finally:
         assert stop(p, 5.0) is not None
     quiet = _py("import time; time.sleep(30)", tmp_path)
