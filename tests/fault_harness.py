@@ -298,14 +298,20 @@ class FaultSim:
         return self.wait(lambda s: s["health"]["fc"]["ok"] and s["health"]["servo"]["ok"]
                          and s.get("battery") is not None and s.get("theta") is not None, 10)
 
-    def to_rolling(self) -> dict[str, Any]:
-        """Arm flat and stand up: rolling/holding."""
+    def begin_standing_up(self) -> float:
+        """Arm flat and ask to stand up; the time [s] the transition was asked for."""
         self.ready()
         r = self.command("arm")
         assert r["ok"], r
         self.wait(lambda s: s["mode"] == "landed", 10)
+        t0 = self.t
         r = self.command("transition", {"to": "rolling"})
         assert r["ok"], r
+        return t0
+
+    def to_rolling(self) -> dict[str, Any]:
+        """Arm flat and stand up: rolling/holding."""
+        self.begin_standing_up()
         return self.wait(lambda s: s["mode"] == "rolling" and s["substate"] == "holding", 15)
 
     def roll_circle(self, radius: float = 0.25, speed: float = 0.15) -> dict[str, Any]:

@@ -17,11 +17,7 @@ def _push_during_stand_up(cfg: Config, push: float) -> tuple[FaultSim, float]:
     """Arm flat, stand up; on the way (theta 1.2..1.5 rad) the wheel plane gets an extra
     ``push`` rad/s toward and past upright (a gust, a hand)."""
     sim = FaultSim(cfg)
-    sim.ready()
-    assert sim.command("arm")["ok"]
-    sim.wait(lambda s: s["mode"] == "landed", 10)
-    t0 = sim.t
-    assert sim.command("transition", {"to": "rolling"})["ok"]
+    t0 = sim.begin_standing_up()
     done: list[float] = []
 
     def hook(sim: FaultSim) -> None:
@@ -53,11 +49,7 @@ def test_a_stalled_fakes_process_mid_stand_up_does_not_abort_it(sim_config: Conf
     run): theta goes stale, the transition controller holds its reference and last command,
     and the stand-up completes; only the pose's staleness is reported."""
     sim = FaultSim(sim_config)
-    sim.ready()
-    assert sim.command("arm")["ok"]
-    sim.wait(lambda s: s["mode"] == "landed", 10)
-    t0 = sim.t
-    assert sim.command("transition", {"to": "rolling"})["ok"]
+    t0 = sim.begin_standing_up()
     sim.wait(lambda s: s["theta"] is not None and s["theta"] > 0.5, 5)
     sim.frozen_until = sim.t + stall
     s = sim.wait(lambda s: s["mode"] == "rolling" and s["substate"] == "holding", 10)
