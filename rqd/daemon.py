@@ -141,7 +141,8 @@ class Daemon:
         if self.cfg.logging.enabled:
             path = self.log_path or (Path(self.cfg.logging.directory)
                                      / time.strftime("rqd-%Y%m%d-%H%M%S.mcap"))
-            self.recorder = Recorder(path, self.cfg.logging.chunk_seconds)
+            self.recorder = Recorder(path, self.cfg.logging.chunk_seconds,
+                                     rotate_seconds=self.cfg.logging.rotate_seconds)
             self.recorder.start()
         await self.io.start()
         if self.api_enabled:

@@ -5,7 +5,11 @@ Channels (JSON messages with JSON schemas): ``/state``, ``/command``, ``/referen
 ``foxglove.PoseInFrame`` so Foxglove and PlotJuggler show it as a 3D pose. Writing happens on
 a thread fed by a bounded queue, so the control loop never waits on the disk; the writer
 finishes a chunk every ``chunk_seconds``, so a killed process loses at most about that much
-(plus the queue). :func:`read_log` reads a finished file or one cut short by a kill.
+(plus the queue). An MCAP writer keeps every chunk's index for the footer (about 1.4 kB a
+chunk here, 5 MB an hour at 2 chunks a second), so a run longer than ``rotate_seconds``
+continues in the next file of its series, ``X.mcap``, ``X.001.mcap``, ``X.002.mcap``, ...
+(:func:`log_series`), each a complete log. :func:`read_log` reads a finished file or one cut
+short by a kill.
 """
 
 from __future__ import annotations
@@ -78,14 +82,33 @@ class RecorderStats:
     dropped: int = 0
     chunks: int = 0
     errors: int = 0
+    files: int = 0
+    """Files of the series begun (1 until the first rotation)."""
+
+
+def segment_path(path: Path, k: int) -> Path:
+    """The ``k``-th file of the log series that starts at ``path`` (k = 0: ``path``)."""
+    return path if k == 0 else path.with_name(f"{path.stem}.{k:03d}{path.suffix}")
+
+
+def log_series(path: Path) -> list[Path]:
+    """``path`` and the files it continued in, in order (those that exist)."""
+    out: list[Path] = []
+    while (p := segment_path(path, len(out))).exists():
+        out.append(p)
+    return out
 
 
 class Recorder:
     """An MCAP flight log written on its own thread."""
 
-    def __init__(self, path: Path, chunk_seconds: float = 0.5, max_queue: int = 20000) -> None:
+    def __init__(self, path: Path, chunk_seconds: float = 0.5, max_queue: int = 20000,
+                 rotate_seconds: float = 0.0) -> None:
         self.path = path
         self.chunk_seconds = chunk_seconds
+        self.rotate_seconds = rotate_seconds
+        """[s] of log time after which the log continues in the next file of its series, at a
+        chunk boundary (0: never)"""
         self.stats = RecorderStats()
         self._q: queue.Queue[tuple[str, int, Any] | None] = queue.Queue(maxsize=max_queue)
         self._thread: threading.Thread | None = None
@@ -120,7 +143,25 @@ class Recorder:
 
     def _run(self) -> None:
         assert self._stream is not None
-        w = Writer(self._stream, compression=CompressionType.ZSTD, chunk_size=4 * 1024 * 1024)
+        stream, k = self._stream, 0
+        while True:
+            self.stats.files = k + 1
+            ended = self._write_file(stream)
+            stream.close()
+            if ended:
+                return
+            k += 1
+            try:
+                stream = open(segment_path(self.path, k), "wb")  # noqa: SIM115 (closed above)
+            except OSError as e:
+                log.error("log: cannot open %s, logging stops: %s", segment_path(self.path, k), e)
+                self._drain()
+                return
+
+    def _write_file(self, stream: IO[bytes]) -> bool:
+        """One file of the series; True at the end of the log, False when it is time for the
+        next file."""
+        w = Writer(stream, compression=CompressionType.ZSTD, chunk_size=4 * 1024 * 1024)
         w.start(profile="", library="rqd")
         ids: dict[str, int] = {}
         for topic, (name, schema) in CHANNELS.items():
@@ -130,13 +171,16 @@ class Recorder:
         w.flush()
         seq = 0
         last_flush = time.monotonic()
+        first_ns: int | None = None  # log time of the file's first message
+        last_ns = 0
         while True:
             try:
                 item = self._q.get(timeout=self.chunk_seconds / 2)
             except queue.Empty:
                 item = ("", 0, None)
             if item is None:
-                break
+                w.finish()
+                return True
             topic, t_ns, msg = item
             if topic:
                 try:
@@ -145,15 +189,26 @@ class Recorder:
                                   data=data, sequence=seq)
                     seq += 1
                     self.stats.written += 1
+                    first_ns = t_ns if first_ns is None else first_ns
+                    last_ns = max(last_ns, t_ns)
                 except (TypeError, ValueError) as e:
                     self.stats.errors += 1
                     log.warning("log: cannot encode a %s message: %s", topic, e)
-            if time.monotonic() - last_flush >= self.chunk_seconds:
+            now = time.monotonic()
+            if now - last_flush >= self.chunk_seconds:
                 w.flush()
                 self.stats.chunks += 1
-                last_flush = time.monotonic()
-        w.finish()
-        self._stream.close()
+                last_flush = now
+                if (self.rotate_seconds > 0 and first_ns is not None
+                        and last_ns - first_ns >= self.rotate_seconds * 1e9):
+                    w.finish()
+                    return False
+
+    def _drain(self) -> None:
+        """Nothing can be written any more: count what comes as dropped until the end."""
+        while (item := self._q.get()) is not None:
+            if item[0]:
+                self.stats.dropped += 1
 
 
 def _default(o: Any) -> Any:

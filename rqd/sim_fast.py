@@ -101,7 +101,8 @@ class FastVehicle:
         self.metrics = Metrics(cfg, sc)
         self.rec: Recorder | None = None
         if out is not None and cfg.logging.enabled:
-            self.rec = Recorder(out / "log.mcap", cfg.logging.chunk_seconds)
+            self.rec = Recorder(out / "log.mcap", cfg.logging.chunk_seconds,
+                                rotate_seconds=cfg.logging.rotate_seconds)
             self.rec.start()
         self.h = 1.0 / cfg.fakes.plant_rate
         self.state_dt = 1.0 / cfg.zenoh.state_rate

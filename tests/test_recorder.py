@@ -12,7 +12,7 @@ from pathlib import Path
 
 from mcap.reader import make_reader
 
-from rqd.recorder import CHANNELS, Recorder, pose_message, read_log
+from rqd.recorder import CHANNELS, Recorder, log_series, pose_message, read_log
 
 
 def test_round_trip(tmp_path: Path) -> None:
@@ -39,6 +39,33 @@ def test_round_trip(tmp_path: Path) -> None:
     poses = list(m for m in read_log(p) if m.topic == "/pose")
     assert poses[-1].data["pose"]["position"]["x"] == 1.99
     assert poses[-1].data["pose"]["orientation"]["w"] == 1.0
+
+
+def test_a_long_log_continues_in_the_next_file_of_its_series(tmp_path: Path) -> None:
+    """With rotate_seconds, each span of log time is a complete file of its own (footer and
+    index: the writer's index no longer grows with the run); together they hold every
+    message, in order, none twice."""
+    p = tmp_path / "log.mcap"
+    r = Recorder(p, chunk_seconds=0.05, rotate_seconds=0.4)
+    r.start()
+    n, t0 = 0, time.monotonic()
+    while (t := time.monotonic() - t0) < 1.5:  # log time is the wall clock, as the daemon's
+        r.write("/state", t, {"t": t, "i": n})
+        n += 1
+        time.sleep(0.01)
+    r.close()
+    files = log_series(p)
+    assert files[0] == p and [f.name for f in files[1:3]] == ["log.001.mcap", "log.002.mcap"]
+    assert r.stats.files == len(files) >= 3 and r.stats.written == n
+    seen: list[int] = []
+    for f in files:
+        with open(f, "rb") as fh:
+            assert make_reader(fh).get_summary() is not None  # finished, with its index
+        ts = [m.t for m in read_log(f)]
+        assert ts and ts[-1] - ts[0] < 0.4 + 0.3  # one span (rotated at a chunk boundary)
+        seen += [m.data["i"] for m in read_log(f)]
+    assert seen == list(range(n))
+    assert log_series(tmp_path / "none.mcap") == []
 
 
 def test_unknown_topic_refused(tmp_path: Path) -> None:

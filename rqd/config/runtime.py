@@ -94,6 +94,11 @@ class Logging(Model):
     level: Literal["debug", "info", "warning", "error"] = "info"
     chunk_seconds: float = Field(0.5, gt=0, le=10,
                                  description="MCAP chunk length: at most this much is lost on a kill [s]")
+    rotate_seconds: float = Field(900.0, ge=0, le=86400,
+                                  description="A log running longer than this continues in a "
+                                              "new file (X.001.mcap, X.002.mcap, ...), so the "
+                                              "writer's index, kept for each file's footer, "
+                                              "stays bounded on a long run; 0: never [s]")
     enabled: bool = True
 
 
