@@ -45,13 +45,14 @@ def name(p: subprocess.Popen[str]) -> str:
     return " ".join(str(a) for a in args[1:4])
 
 
-def spawn(args: list[str], log: Path, module: str = "rqd",
-          stdin: bool = False) -> subprocess.Popen[str]:
+def spawn(args: list[str], log: Path, module: str = "rqd", stdin: bool = False,
+          wrapper: tuple[str, ...] = ()) -> subprocess.Popen[str]:
     """``python -m module *args`` in a session of its own, stdout a pipe, stderr to ``log``
-    (``stdin`` a pipe too if asked)."""
+    (``stdin`` a pipe too if asked), behind ``wrapper`` if given (e.g. ``chrt -f 50``)."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     with open(log, "w") as err:
-        return subprocess.Popen([sys.executable, "-m", module, *args], stdout=subprocess.PIPE,
+        return subprocess.Popen([*wrapper, sys.executable, "-m", module, *args],
+                                stdout=subprocess.PIPE,
                                 stdin=subprocess.PIPE if stdin else None, stderr=err,
                                 text=True, env=env, start_new_session=True)
 

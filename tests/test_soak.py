@@ -126,3 +126,13 @@ def test_memtrace_names_the_line_whose_allocations_grow(tmp_path: Any) -> None:
     assert top["growth_kib"] > 1024 and doc["traced_mib"] > 1
     assert memtrace.main(["x.json", "1"]) == 2  # usage
 
+
+
+def test_the_soak_runs_on_a_bench_supply(sim_config: Any) -> None:
+    """A pack big enough for the soak's duration, everything else the sim config's."""
+    one = sim_config.vehicle.battery.capacity_mah
+    assert soak.bench_supply(sim_config, 60.0).vehicle.battery.capacity_mah == one
+    big = soak.bench_supply(sim_config, 1800.0)
+    assert big.vehicle.battery.capacity_mah == 3 * one
+    assert big.vehicle.battery.cells == sim_config.vehicle.battery.cells
+    assert big.vehicle.mass == sim_config.vehicle.mass and big.fakes == sim_config.fakes

@@ -14,7 +14,9 @@ Zenoh, while watching what a long run wears out:
   ``zenoh.state_rate`` (steady: every window within 10 %), and the longest gap;
 - the commands: sent, accepted, refused (by code), round trip median and p99.
 
-The script: arm, stand up (``transition rolling``), roll 0.4 m forward and back, lie down
+The vehicle runs on a bench supply (:func:`bench_supply`: the sim pack's capacity times the
+number of 10-minute spans, so battery_low never stops the stand-ups). The script: arm, stand
+up (``transition rolling``), roll 0.4 m forward and back, lie down
 (``transition flying``), stand up again, ... with ``status`` filling every other 50 ms slot;
 a step that does not finish within its timeout is counted, ``stop`` sent, and the script
 resumes from whatever mode the vehicle is in. Nothing here asserts: it prints and returns the
@@ -28,6 +30,7 @@ from __future__ import annotations
 import contextlib
 import itertools
 import json
+import math
 import statistics
 import subprocess
 import sys
@@ -42,7 +45,7 @@ import zenoh
 
 from rqd.bench.stats import table
 from rqd.client import Client
-from rqd.config import bundled_config_dir, load_config
+from rqd.config import Config, bundled_config_dir, load_config
 from rqd.procs import first_line, spawn, stop
 from rqd.sim_fast import links_ready
 from rqd.sim_realtime import choose_ports, write_run_config
@@ -54,6 +57,8 @@ WARMUP_FRACTION = 0.2
 WARMUP_MIN = 10.0  # s
 RSS_TARGET_MIB = 5.0
 TRACE_EVERY = 30.0  # s between tracemalloc snapshots with --trace
+REALTIME = ("chrt", "-f", "50")  # the scheduling of systemd/rqd.service
+PACK_SECONDS = 600.0  # s of the script one sim pack carries, with margin (low after ~15 min)
 SENTINEL_HZ = 200.0
 SENTINEL_LATE = 0.004  # s: a bare loop this late is a host stall
 STALL_BEFORE, STALL_AFTER = 0.3, 0.1  # s: window around a state message that carries a miss
@@ -235,16 +240,29 @@ def _pct(xs: list[float], q: float) -> float:
     return s[min(len(s) - 1, int(len(s) * q))]
 
 
+def bench_supply(cfg: Config, seconds: float) -> Config:
+    """``cfg`` with a pack big enough for ``seconds`` of the script (a bench supply): one
+    2000 mAh pack reaches battery_low after about 15 minutes of stand-ups and rolls, and
+    from then on standing up is refused, so a longer soak would stop changing modes."""
+    b = cfg.vehicle.battery
+    packs = max(1.0, math.ceil(seconds / PACK_SECONDS))
+    v = cfg.vehicle.model_copy(update={"battery": b.model_copy(
+        update={"capacity_mah": b.capacity_mah * packs})})
+    return cfg.model_copy(update={"vehicle": v})
+
+
 def run(quick: bool = False, seconds: float | None = None,
-        keep: Path | None = None, trace: bool = False) -> dict[str, Any]:
+        keep: Path | None = None, trace: bool = False,
+        realtime: bool = False) -> dict[str, Any]:
     """Soak for ``seconds`` (default 1800, quick 60) and return the figures; the run's
     config, daemon and fakes logs and flight log go to ``keep`` if given (else a temporary
     folder that is removed). ``trace``: the daemon runs under :mod:`rqd.bench.memtrace`
     (``memtrace.json`` in the folder: which lines' allocations grew; its timing figures then
-    mean nothing)."""
+    mean nothing). ``realtime``: the daemon runs SCHED_FIFO 50 as systemd/rqd.service starts
+    it on the vehicle (``chrt``; needs CAP_SYS_NICE)."""
     duration = seconds if seconds is not None else (60.0 if quick else 1800.0)
     warmup = max(WARMUP_MIN, WARMUP_FRACTION * duration)
-    cfg = load_config(bundled_config_dir() / "sim.toml")
+    cfg = bench_supply(load_config(bundled_config_dir() / "sim.toml"), duration)
     rate = cfg.zenoh.state_rate
     res: dict[str, Any] = {"duration_s": duration, "warmup_s": warmup,
                            "command_period_s": COMMAND_PERIOD, "state_rate_hz": rate,
@@ -267,9 +285,12 @@ def run(quick: bool = False, seconds: float | None = None,
                 raise RuntimeError(f"rqd fakes did not start: {line!r}: "
                                    + (out / "fakes.log").read_text()[-2000:])
             run_args = ["run", "--config", str(conf), "--log", str(out / "log.mcap")]
+            rt = REALTIME if realtime else ()
             daemon = (spawn([str(out / "memtrace.json"), str(TRACE_EVERY), "--", *run_args],
-                            out / "daemon.log", module="rqd.bench.memtrace") if trace
-                      else spawn(run_args, out / "daemon.log"))
+                            out / "daemon.log", module="rqd.bench.memtrace", wrapper=rt)
+                      if trace else spawn(run_args, out / "daemon.log", wrapper=rt))
+            res["daemon_scheduling"] = " ".join(rt) or "default"
+
             z = cfg.zenoh.model_copy(update={"listen": (), "connect": ()})
             client = Client(z, connect=(f"tcp/127.0.0.1:{z_port}",))
             states = _States()
@@ -518,6 +539,7 @@ def render(res: dict[str, Any]) -> str:
              ""],
             ["failsafes seen", ", ".join(f"{k} x{v}" for k, v in sc["failsafes_seen"].items())
              or "none", ""],
+            ["daemon scheduling", str(res.get("daemon_scheduling", "default")), ""],
             ["daemon / fakes exit", f"{res.get('daemon_exit')} / {res.get('fakes_exit')}", "0"]]
     return (f"Soak: {res['duration_s'] / 60:.0f} min of rolling and mode changes, a command "
             f"every {1e3 * res['command_period_s']:.0f} ms over Zenoh\n" + table(rows))
@@ -549,7 +571,8 @@ def _sentinel_main(hz: float, seconds: float) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``python -m rqd.bench.soak [--quick | --seconds S] [--keep DIR] [--trace] [--json]`` or the
+    """``python -m rqd.bench.soak [--quick | --seconds S] [--keep DIR] [--trace] [--realtime]
+    [--json]`` or the
     ``sentinel HZ SECONDS`` helper."""
     a = sys.argv[1:] if argv is None else argv
     if a and a[0] == "sentinel":
@@ -557,7 +580,8 @@ def main(argv: list[str] | None = None) -> None:
         return
     seconds = float(a[a.index("--seconds") + 1]) if "--seconds" in a else None
     keep = Path(a[a.index("--keep") + 1]) if "--keep" in a else None
-    res = run(quick="--quick" in a, seconds=seconds, keep=keep, trace="--trace" in a)
+    res = run(quick="--quick" in a, seconds=seconds, keep=keep, trace="--trace" in a,
+              realtime="--realtime" in a)
     print(render(res))
     if "--json" in a:
         print(json.dumps(res, default=str))
