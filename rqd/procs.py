@@ -35,17 +35,6 @@ def port_free(port: int, kind: int = socket.SOCK_STREAM) -> bool:
     return True
 
 
-def rss_mib(pid: int | str = "self") -> float:
-    """Resident memory of process ``pid`` [MiB] (VmRSS; nan when it is gone or has none)."""
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    except (OSError, ValueError, IndexError):
-        pass
-    return float("nan")
-
-
 class ProcessError(RuntimeError):
     """A child did not say what it should have in time, or exited first."""
 

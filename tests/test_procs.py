@@ -66,12 +66,3 @@ def test_free_port_is_free_and_port_free_sees_a_bound_one() -> None:
         assert not port_free(port)
     udp = free_port(socket.SOCK_DGRAM)
     assert port_free(udp, socket.SOCK_DGRAM)
-
-
-def test_rss_of_this_process_and_of_one_that_is_gone(tmp_path: Path) -> None:
-    from rqd.procs import rss_mib
-
-    assert 10 < rss_mib() < 8192
-    p = _py("pass", tmp_path)
-    p.wait(10)
-    assert rss_mib(p.pid) != rss_mib(p.pid)  # nan: no such process any more
