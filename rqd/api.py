@@ -1,9 +1,11 @@
 """The daemon's Zenoh API: state and events out, commands and mocap in, a liveliness token.
 
-Zenoh calls the handlers on its own threads; they only hand the query or sample to the
-asyncio loop (``call_soon_threadsafe``) and never block. On the loop, a token bucket limits
-commands per second and a bounded queue holds the accepted ones until the control loop takes
-them, so a flooding client is refused, never queued without bound, and cannot stall the loop.
+Zenoh calls the handlers on its own threads; they never block. A command first meets the
+token bucket there, on the Zenoh thread: past ``command_rate_limit`` it is refused
+(``rate_limited``) on that thread and never reaches the loop, so a flood costs the control loop
+nothing. What the bucket admits, and every sample, is handed to the asyncio loop
+(``call_soon_threadsafe``), where a bounded queue holds accepted commands until the control loop
+takes them: a flooding client is refused, never queued without bound, and cannot stall the loop.
 Replies are JSON ``{"ok": true, ...}`` or ``{"ok": false, "error": {"code", "message"}}``.
 """
 
@@ -13,6 +15,7 @@ import asyncio
 import json
 import logging
 import math
+import threading
 from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -111,6 +114,8 @@ class ZenohApi:
         self._mocap: deque[tuple[float, Any]] = deque(maxlen=256)
         self._bucket = TokenBucket(cfg.command_rate_limit, max(5.0, cfg.command_rate_limit / 2),
                                    clock())
+        self._admit_lock = threading.Lock()
+        """Guards the bucket and the two counters the Zenoh threads update."""
         self._loop: asyncio.AbstractEventLoop | None = None
         self._session: zenoh.Session | None = None
         self._entities: list[Any] = []
@@ -178,6 +183,17 @@ class ZenohApi:
         if loop is None or loop.is_closed():
             query.drop()
             return
+        with self._admit_lock:
+            self.stats.commands += 1
+            admitted = self._bucket.take(self.clock())
+            if not admitted:
+                self.stats.refused_rate += 1
+        if not admitted:
+            verb = str(query.key_expr).rsplit("/", 1)[-1]
+            CommandRequest(verb=verb, payload=None, received=0.0, query=query).reply(
+                error_reply("rate_limited", f"more than {self.cfg.command_rate_limit:g} "
+                                            "commands per second: refused"))
+            return
         try:
             loop.call_soon_threadsafe(self._accept, query)
         except RuntimeError:  # loop closing
@@ -224,12 +240,6 @@ class ZenohApi:
         now = self.clock()
         verb = str(query.key_expr).rsplit("/", 1)[-1]
         req = CommandRequest(verb=verb, payload=None, received=now, query=query)
-        self.stats.commands += 1
-        if not self._bucket.take(now):
-            self.stats.refused_rate += 1
-            req.reply(error_reply("rate_limited", f"more than {self.cfg.command_rate_limit:g} "
-                                                  "commands per second: refused"))
-            return
         if verb not in self.verbs:
             self.stats.malformed += 1
             req.reply(error_reply("unknown_verb", f"unknown command {verb!r}; known: "

@@ -184,7 +184,11 @@ def _bare_main(hz: float, seconds: float) -> None:
 
 def _flood_main(endpoint: str, vid: str, rate: float, seconds: float) -> None:
     """Helper process: a Zenoh client sending ``rate`` commands/s (not waiting for replies,
-    counting them); prints "connected", then a JSON summary."""
+    counting them by outcome); prints "connected", then a JSON summary: ``sent``, ``rate``,
+    ``replies`` by code ("ok", or the refusal's error code), ``unanswered``, and the flood's
+    window ``t0``/``t1`` on CLOCK_MONOTONIC (the same clock in every process here)."""
+    import threading
+
     from rqd.client import Client
     from rqd.config.zenoh import Zenoh
     from rqd.zenoh_session import cmd_key
@@ -195,25 +199,40 @@ def _flood_main(endpoint: str, vid: str, rate: float, seconds: float) -> None:
             if client.command(FLOOD_VERB, timeout=1.0).get("ok") is True:
                 break
         print("connected", flush=True)
-        replies = {"ok": 0, "refused": 0}
+        replies: dict[str, int] = {}
+        lock = threading.Lock()
 
         def on_reply(r: Any) -> None:
-            ok = r.ok is not None and json.loads(r.ok.payload.to_bytes()).get("ok") is True
-            replies["ok" if ok else "refused"] += 1
+            code = "zenoh_error"
+            if r.ok is not None:
+                try:
+                    body = json.loads(r.ok.payload.to_bytes())
+                    code = "ok" if body.get("ok") is True else str(body["error"]["code"])
+                except (ValueError, KeyError, TypeError):
+                    code = "unreadable"
+            with lock:
+                replies[code] = replies.get(code, 0) + 1
 
         sel, batch = cmd_key(vid, FLOOD_VERB), 10
-        sent, t = 0, time.monotonic()
-        end = t + seconds
+        sent, t0 = 0, time.monotonic()
+        t, end = t0, t0 + seconds
         while t < end:
             for _ in range(batch):
-                client.session.get(sel, on_reply, payload="{}", timeout=1.0)
+                client.session.get(sel, on_reply, payload="{}", timeout=2.0)
             sent += batch
             t += batch / rate
             d = t - time.monotonic()
             if d > 0:
                 time.sleep(d)
-        time.sleep(0.5)
-        print(json.dumps({"sent": sent, "rate": sent / seconds, **replies}), flush=True)
+        t1 = time.monotonic()
+        wait_end = t1 + 3.0
+        while sum(replies.values()) < sent and time.monotonic() < wait_end:
+            time.sleep(0.05)
+        with lock:
+            got = dict(replies)
+        print(json.dumps({"sent": sent, "rate": sent / (t1 - t0), "replies": got,
+                          "unanswered": sent - sum(got.values()), "t0": t0, "t1": t1}),
+              flush=True)
     finally:
         client.close()
 
