@@ -64,10 +64,16 @@ def test_explicit_step_is_the_qp_answer(sim_config: Config,
         np.testing.assert_allclose(mpc._prev_y, y_ref, atol=1e-6 * max(1.0, np.abs(y_ref).max()))
         assert cmd.accel == pytest.approx(u_ref[0], abs=1e-8)
         assert cmd.yaw_rate == pytest.approx(u_ref[1], abs=1e-8)
-    else:  # some bound active at the optimum: OSQP answered
+    else:  # some bound active at the optimum: OSQP answered, to its tolerances (eps 1e-3)
         assert stat.iterations > 0
-        assert cmd.accel == pytest.approx(u_ref[0], abs=5e-3)
-        assert cmd.yaw_rate == pytest.approx(u_ref[1], abs=5e-3)
+        assert mpc._prev_x is not None
+        p, q, _, _, _ = mpc.qp()
+        cost, best = (float(0.5 * z @ (p @ z) + q @ z) for z in (mpc._prev_x, z_ref))
+        assert abs(cost - best) <= 0.01 * abs(best), (cost, best)
+        m = mpc.cfg
+        assert abs(cmd.accel) <= m.accel_max and abs(cmd.yaw_rate) <= m.yaw_rate_max
+        assert cmd.accel == pytest.approx(u_ref[0], abs=0.02 * m.accel_max)
+        assert cmd.yaw_rate == pytest.approx(u_ref[1], abs=0.02 * m.yaw_rate_max)
 
 
 def test_small_errors_take_the_explicit_step_large_ones_osqp(sim_config: Config) -> None:

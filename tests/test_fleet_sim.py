@@ -276,10 +276,15 @@ def test_realtime_fleet_of_two(tmp_path: Path) -> None:
     assert said and "through the router tcp/127.0.0.1:" in said[0]
     for m, r in zip(members, res.results, strict=True):
         f = r.figures
-        # both came up over the real protocols and took commands through the router (the
-        # whole mission is test_sim_realtime's: on a loaded host its stalls can rightly trip
-        # a pose or transition failsafe, and the fleet runner then reports the vehicle failed)
-        assert f["steps_completed_fraction"] >= 0.4, (m.vid, r.failure)
+        # both came up over the real protocols and took commands through the router: armed
+        # (step 1) and started standing up (step 2). The whole mission is test_sim_realtime's
+        # and, in virtual time, test_fast_fleet_of_three's: two real-time vehicles take about
+        # 1.5 of this machine's 2 cores, so on a loaded host a daemon starved to a 50 Hz loop
+        # can rightly trip the transition's tracking or servo-link failsafe; the vehicle then
+        # lies back down, the runner reports it failed, and that is what is checked here.
+        assert f["steps_completed_fraction"] >= 0.2, (m.vid, r.failure)
+        assert f["transitions"] >= 1, (m.vid, r.failure)
+        assert f["tip_overs"] == 0, (m.vid, r.failure)
         assert r.passed == (not r.failure and all(c["pass"] for c in r.criteria))
         assert f["daemon_exit"] == 0 and f["fakes_exit"] == 0 and f["router_exit"] == 0
         # each saw the other through the truth both fakes publish over the router

@@ -560,7 +560,9 @@ class RealTimeRunner(_Runner):
                     while self.plant.t + 0.5 * self.dt <= target:
                         self.step_once()
                     self.poll()
-                time.sleep(0.0005)
+                    due = t_wall0 + (self.plant.t + 0.5 * self.dt - t_plant0) / self.speed
+                # until the next step is due (so one wake-up per step), polling at least at 1 kHz
+                time.sleep(min(max(due - time.monotonic(), 0.0), 0.001))
         except BaseException as e:  # surfaced to the owner through .error
             self.error = e
 
