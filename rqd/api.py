@@ -115,7 +115,10 @@ class ZenohApi:
         self._bucket = TokenBucket(cfg.command_rate_limit, max(5.0, cfg.command_rate_limit / 2),
                                    clock())
         self._admit_lock = threading.Lock()
-        """Guards the bucket and the two counters the Zenoh threads update."""
+        """Guards the bucket, the two counters the Zenoh threads update and ``_closing``: a
+        Zenoh thread replies under it, so once close() has set ``_closing`` no thread but
+        close's own touches the session."""
+        self._closing = False
         self._loop: asyncio.AbstractEventLoop | None = None
         self._session: zenoh.Session | None = None
         self._entities: list[Any] = []
@@ -155,7 +158,12 @@ class ZenohApi:
         ]
 
     async def close(self) -> None:
-        """Refuse what is pending, undeclare everything and close the session."""
+        """Refuse what is pending, undeclare everything and close the session. From here on
+        queries get ``shutting_down`` and publishing is a no-op, so nothing uses a publisher
+        or the session while another thread undeclares and closes them."""
+        with self._admit_lock:
+            self._closing = True
+        self._state_pub = self._event_pub = None
         for req in self.take_commands():
             req.reply(error_reply("shutting_down", "rqd is shutting down"))
         s, self._session = self._session, None
@@ -184,16 +192,21 @@ class ZenohApi:
             query.drop()
             return
         with self._admit_lock:
-            self.stats.commands += 1
-            admitted = self._bucket.take(self.clock())
-            if not admitted:
-                self.stats.refused_rate += 1
-        if not admitted:
-            verb = str(query.key_expr).rsplit("/", 1)[-1]
-            CommandRequest(verb=verb, payload=None, received=0.0, query=query).reply(
-                error_reply("rate_limited", f"more than {self.cfg.command_rate_limit:g} "
-                                            "commands per second: refused"))
-            return
+            refusal: dict[str, Any] | None
+            if self._closing:
+                refusal = error_reply("shutting_down", "rqd is shutting down")
+            else:
+                self.stats.commands += 1
+                refusal = None if self._bucket.take(self.clock()) else error_reply(
+                    "rate_limited", f"more than {self.cfg.command_rate_limit:g} commands per "
+                                    "second: refused")
+                if refusal is not None:
+                    self.stats.refused_rate += 1
+            if refusal is not None:
+                verb = str(query.key_expr).rsplit("/", 1)[-1]
+                CommandRequest(verb=verb, payload=None, received=0.0, query=query).reply(
+                    refusal)
+                return
         try:
             loop.call_soon_threadsafe(self._accept, query)
         except RuntimeError:  # loop closing
@@ -240,6 +253,9 @@ class ZenohApi:
         now = self.clock()
         verb = str(query.key_expr).rsplit("/", 1)[-1]
         req = CommandRequest(verb=verb, payload=None, received=now, query=query)
+        if self._closing:
+            req.reply(error_reply("shutting_down", "rqd is shutting down"))
+            return
         if verb not in self.verbs:
             self.stats.malformed += 1
             req.reply(error_reply("unknown_verb", f"unknown command {verb!r}; known: "

@@ -16,7 +16,6 @@ import asyncio
 import json
 import logging
 import math
-import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -29,6 +28,7 @@ from rqd.config import Config
 from rqd.controllers.estimator import parse_mocap
 from rqd.core import Envelope, Link
 from rqd.fusion import MocapArrival
+from rqd.procs import rss_mib as read_rss_mib
 from rqd.recorder import Recorder, pose_message
 from rqd.requests import VERBS, RequestError, parse_request
 from rqd.sdnotify import Notifier
@@ -73,19 +73,6 @@ class LoopStats:
     mocap_forwarded: int = 0
 
 
-def _rss_mib() -> float:
-    """This process's resident set [MiB] (/proc/self/statm; nan where there is none)."""
-    try:
-        with open("/proc/self/statm", "rb") as f:
-            pages = int(f.read().split()[1])
-    except (OSError, ValueError, IndexError):
-        return math.nan
-    return pages * _PAGE / 2**20
-
-
-_PAGE = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
-
-
 @dataclass
 class ProcessStats:
     """What the daemon's process holds, sampled at most every ``period`` [s] (PX4's
@@ -102,7 +89,7 @@ class ProcessStats:
         """The figures at t [s] (fresh if ``period`` has passed)."""
         if t - self._at >= self.period:
             self._at = t
-            self.rss_mib = _rss_mib()
+            self.rss_mib = read_rss_mib()
             self.py_blocks = sys.getallocatedblocks()
         return {"rss_mib": round(self.rss_mib, 2), "py_blocks": self.py_blocks}
 

@@ -1,12 +1,13 @@
 """The child processes of real-time runs, benches and tests (``rqd fakes``, ``rqd run``,
 ``rqd router``, bench workers) and the loopback ports they listen on: start one with its
-stderr in a log, read the JSON line it announces itself with, stop it; find a free port.
-Every wait has a deadline."""
+stderr in a log, read the JSON line it announces itself with, stop it; find a free port;
+read a process's resident memory. Every wait has a deadline."""
 
 from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import selectors
 import signal
@@ -33,6 +34,20 @@ def port_free(port: int, kind: int = socket.SOCK_STREAM) -> bool:
         except OSError:
             return False
     return True
+
+
+_PAGE = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
+
+
+def rss_mib(pid: int | str = "self") -> float:
+    """Resident memory of process ``pid`` [MiB] (/proc/<pid>/statm: one short read, cheap
+    enough for the daemon's loop); nan when the process is gone or there is no /proc."""
+    try:
+        with open(f"/proc/{pid}/statm", "rb") as f:
+            pages = int(f.read().split()[1])
+    except (OSError, ValueError, IndexError):
+        return math.nan
+    return pages * _PAGE / 2**20
 
 
 class ProcessError(RuntimeError):

@@ -125,6 +125,77 @@ def test_a_half_metre_mocap_outlier_is_rejected(sim_config: Config) -> None:
     assert not sim.failsafe_events("pose_stale", t0)
 
 
+def _held_after(sim: FaultSim, t0: float, within: float) -> tuple[float, dict[str, Any]]:
+    """Run until pose_stale has put the vehicle in failsafe.hold (at most ``within`` s after
+    ``t0``); (when it fired [s], its triggering event)."""
+    sim.wait(lambda s: s["mode"] == "failsafe" and s["wheel"]["command"] == "hold",
+             within - (sim.t - t0))
+    ev = [e for e in sim.events_since(t0) if e.get("failsafe") == "pose_stale"
+          and e.get("what") == "triggered"]
+    assert ev, [e.get("message") for e in sim.events_since(t0)]
+    return float(ev[0]["t"]), ev[0]
+
+
+def _true_xy(sim: FaultSim) -> np.ndarray:
+    return np.array([float(c) for c in sim.plant.position()[:2]])
+
+
+def test_a_frozen_mocap_pose_is_not_followed(sim_config: Config) -> None:
+    """The tracker sticks on its last pose (fresh stamps, the same pose) while the vehicle
+    rolls on: the wheel odometry and the gyro disagree with it, the EKF gates it, and half of
+    ``reject_streak`` gated samples in a row make the estimator diverged: pose_stale stops the
+    vehicle and holds it. Once the tracker moves again a stop leaves the hold."""
+    sim, _ = rolling_sim(sim_config)
+    sim.run(2.0)
+    assert sim.mocap is not None
+    t0 = sim.t
+    f = sim.mocap.faults
+    f.frozen_from, f.frozen_until = t0, t0 + 30.0
+    gated0 = sim.tick.fusion.ekf.stats["mocap"].rejected
+    t_fs, ev = _held_after(sim, t0, 1.0)
+    assert "estimator diverged" in ev["message"] and "gated" in ev["message"], ev
+    assert t_fs - t0 < 0.5  # 25 samples at 100 Hz, plus the first few inside the gate
+    assert sim.tick.fusion.ekf.stats["mocap"].rejected >= gated0 + 20
+    held = _true_xy(sim)
+    sim.run(2.0)  # still frozen: the vehicle stays where it stopped
+    assert float(np.hypot(*(_true_xy(sim) - held))) < 0.02
+    assert sim.state is not None and sim.state["mode"] == "failsafe"
+    f.frozen_until = sim.t
+    sim.run(1.0)
+    r = sim.command("stop")
+    assert r["ok"], r
+    sim.wait(lambda s: s["mode"] == "rolling" and not s["failsafes"], 3.0)
+
+
+def test_mocap_arriving_a_second_late_is_refused_then_stops_the_vehicle(
+        sim_config: Config) -> None:
+    """A network that buffers: the samples carry their capture stamps but arrive 1 s late.
+    For 1 s nothing arrives (the EKF coasts on odometry and the gyro); then every sample is
+    refused as too old (latency past ``latency_max``). With an unsynced sender clock,
+    ``reject_streak`` of those look like a clock jump and the offset is learnt again, after
+    which the 1 s old poses disagree with where the vehicle is and are gated: the estimator
+    is diverged and pose_stale holds the vehicle, about 1.8 s after the fault began. It never
+    steers on a pose from the past."""
+    sim, rec = rolling_sim(sim_config)
+    sim.run(2.0)
+    assert sim.mocap is not None
+    t0 = sim.t
+    st = sim.tick.fusion.ekf.stats["mocap"]
+    late0 = st.late
+    f = sim.mocap.faults
+    f.late_from, f.late_until, f.late_by = t0, t0 + 30.0, 1.0
+    t_fs, ev = _held_after(sim, t0, 3.0)
+    assert st.late - late0 >= sim_config.estimator.reject_streak  # refused as too old first
+    assert "estimator diverged" in ev["message"], ev
+    assert 1.0 < t_fs - t0 < 2.5
+    # until the hold the estimate stayed on the vehicle (the old poses were never fused)
+    pos, _ = rec.errors(t0, t_fs - 0.02)
+    assert float(pos.max()) < 0.01, float(pos.max())
+    held = _true_xy(sim)
+    sim.run(1.5)
+    assert float(np.hypot(*(_true_xy(sim) - held))) < 0.02
+
+
 def test_without_forwarded_mocap_the_fc_on_external_nav_has_no_position(
         sim_config: Config) -> None:
     """The sim's FC takes its position from external navigation only: with rqd's mocap path

@@ -66,3 +66,20 @@ def test_free_port_is_free_and_port_free_sees_a_bound_one() -> None:
         assert not port_free(port)
     udp = free_port(socket.SOCK_DGRAM)
     assert port_free(udp, socket.SOCK_DGRAM)
+
+
+def test_rss_mib_reads_this_process_and_a_child_and_nan_for_none() -> None:
+    import math
+    import os
+
+    from rqd.procs import rss_mib
+
+    me = rss_mib()
+    assert 5.0 < me < 4096.0 and rss_mib(os.getpid()) == pytest.approx(me, rel=0.2)
+    with subprocess.Popen([sys.executable, "-c", "import time; b = bytearray(64 << 20); "
+                           "print(1, flush=True); time.sleep(5)"], stdout=subprocess.PIPE) as p:
+        assert p.stdout is not None and p.stdout.readline()
+        child = rss_mib(p.pid)
+        p.kill()
+    assert child > 64.0  # the 64 MiB it allocated are resident
+    assert math.isnan(rss_mib(2**22 + 12345))  # no such process

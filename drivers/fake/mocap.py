@@ -56,13 +56,22 @@ def _small_rotation(q: Quat, e: Vec3) -> Quat:
 
 @dataclass
 class MocapFaults:
-    """Fault hooks: no samples during [drop_from, drop_until) [s, plant time]; one sample
-    displaced by ``outlier`` [m] along x at the first capture after ``outlier_at`` [s]."""
+    """Fault hooks [s, plant time]: no samples during [drop_from, drop_until); one sample
+    displaced by ``outlier`` [m] along x at the first capture after ``outlier_at``; during
+    [frozen_from, frozen_until) every sample repeats the pose of the window's first capture
+    with fresh stamps (a tracker stuck on a lost rigid body); samples captured during
+    [late_from, late_until) arrive ``late_by`` later than ``mocap_latency`` (a network that
+    buffers), their stamps still the capture time."""
 
     drop_from: float = math.inf
     drop_until: float = math.inf
     outlier_at: float = math.inf
     outlier: float = 0.0
+    frozen_from: float = math.inf
+    frozen_until: float = math.inf
+    late_from: float = math.inf
+    late_until: float = math.inf
+    late_by: float = 0.0
 
 
 class MocapSensor:
@@ -83,6 +92,7 @@ class MocapSensor:
         self._rng = np.random.default_rng(seed + 7919)
         self._next = 0.0
         self._queue: deque[tuple[float, MocapSample]] = deque()
+        self._frozen: tuple[tuple[float, float, float], Quat] | None = None
         self.captured = 0
 
     def poll(self, plant: SensedPlant) -> list[tuple[float, MocapSample]]:
@@ -113,6 +123,14 @@ class MocapSensor:
         a = plant.attitude()
         q = _small_rotation((float(a[0]), float(a[1]), float(a[2]), float(a[3])),
                             (float(n[3]) * sa, float(n[4]) * sa, float(n[5]) * sa))
+        f = self.faults
+        if f.frozen_from <= now < f.frozen_until:
+            if self._frozen is None:
+                self._frozen = ((x, y, z), q)
+            (x, y, z), q = self._frozen
+        else:
+            self._frozen = None
         self.captured += 1
         stamp = self.stamp_clock() if self.stamp_clock is not None else now + self.clock_offset
-        self._queue.append((now + c.mocap_latency, MocapSample(stamp, (x, y, z), q)))
+        late = f.late_by if f.late_from <= now < f.late_until else 0.0
+        self._queue.append((now + c.mocap_latency + late, MocapSample(stamp, (x, y, z), q)))

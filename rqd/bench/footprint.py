@@ -17,15 +17,8 @@ from typing import Any
 
 from rqd.bench.stats import table
 from rqd.config import bundled_config_dir, load_config
+from rqd.procs import rss_mib
 from rqd.sim_realtime import choose_ports, write_run_config
-
-
-def _rss_mib(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024.0
-    return float("nan")
-
 
 HOLD_S = 600.0
 """How long the daemon runs before its second RSS reading [s] (``rqd bench footprint``)."""
@@ -62,9 +55,9 @@ def run(quick: bool = False, hold: float | None = None) -> dict[str, Any]:
                     break
                 if time.monotonic() - t0 > 60:
                     break
-            rss0 = _rss_mib(daemon.pid)
+            rss0 = rss_mib(daemon.pid)
             time.sleep(hold)
-            rss1 = _rss_mib(daemon.pid)
+            rss1 = rss_mib(daemon.pid)
         finally:
             for p in (daemon, fakes):
                 if p is not None and p.poll() is None:

@@ -46,7 +46,7 @@ import zenoh
 from rqd.bench.stats import table
 from rqd.client import Client
 from rqd.config import Config, bundled_config_dir, load_config
-from rqd.procs import first_line, spawn, stop
+from rqd.procs import first_line, rss_mib, spawn, stop
 from rqd.sim_fast import links_ready
 from rqd.sim_realtime import choose_ports, write_run_config
 from rqd.zenoh_session import cmd_key
@@ -69,13 +69,6 @@ STEP_TIMEOUT = 30.0  # s for a scripted step to finish
 ROLL_DISTANCE = 0.4  # m
 ROLL_SPEED = 0.18  # m/s
 SCENARIO = "exp3"  # its world and flat start pose
-
-
-def _rss_mib(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024.0
-    return float("nan")
 
 
 @dataclass
@@ -366,7 +359,7 @@ def _soak(client: Client, states: _States, sentinel: _Sentinel, pid: int,
     vid = client.z.vehicle_id
     t0 = time.monotonic()
     end = t0 + duration
-    rss: list[tuple[float, float]] = [(0.0, _rss_mib(pid))]
+    rss: list[tuple[float, float]] = [(0.0, rss_mib(pid))]
     blocks: list[tuple[float, int]] = []
     """(t, blocks Python's allocator has out in the daemon, from its state's ``process``)"""
     next_rss = t0 + RSS_PERIOD
@@ -403,7 +396,7 @@ def _soak(client: Client, states: _States, sentinel: _Sentinel, pid: int,
             script.on_reply(verb, reply, time.monotonic())
         b = time.monotonic()
         if b >= next_rss:
-            rss.append((b - t0, _rss_mib(pid)))
+            rss.append((b - t0, rss_mib(pid)))
             proc = (states.latest or {}).get("process") or {}
             if isinstance(proc.get("py_blocks"), int):
                 blocks.append((b - t0, proc["py_blocks"]))
