@@ -139,13 +139,23 @@ def test_command_flood_is_refused_and_the_loop_keeps_time(rig: LiveRig,
     vid = rig.cfg.zenoh.vehicle_id
     p = spawn(["flood", rig.cfg.zenoh.listen[0], vid, "1000", str(window)],
               tmp_path / "flood.log", module="rqd.bench.loop")
+    api = rig.daemon.api
+    assert api is not None
+    reached: list[int] = [0]  # queries the Zenoh thread handed to the loop
+    accept = api._accept
+
+    def counted(query: Any) -> None:
+        reached[0] += 1
+        accept(query)
+
     try:
         assert first_line(p, 30).strip() == "connected", (tmp_path / "flood.log").read_text()
-        accepted0 = _loop_accepted(rig)
+        api._accept = counted  # type: ignore[method-assign]
         rep = json_line(p, window + 30)
     finally:
+        api._accept = accept  # type: ignore[method-assign]
         stop(p)
-    accepted = _loop_accepted(rig) - accepted0
+    accepted = reached[0]
     f0, f1 = rep["t0"], rep["t1"]
     busy = [lat for t, lat in rig.late if f0 <= t < f1]
     codes: dict[str, int] = rep["replies"]
@@ -166,14 +176,6 @@ def test_command_flood_is_refused_and_the_loop_keeps_time(rig: LiveRig,
     # and afterwards commands work again
     time.sleep(1.0)
     assert rig.cmd("status")["ok"]
-
-
-def _loop_accepted(rig: LiveRig) -> int:
-    """How many commands the daemon's loop has handled (admitted by the bucket)."""
-    api = rig.daemon.api
-    assert api is not None
-    st = api.stats
-    return st.commands - st.refused_rate
 
 
 def test_corrupted_mavlink_bytes_are_survived(rig: LiveRig) -> None:
