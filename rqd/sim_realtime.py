@@ -10,6 +10,7 @@ for every link; both children are stopped (SIGTERM, then SIGKILL) whatever happe
 from __future__ import annotations
 
 import json
+import re
 import socket
 import subprocess
 import threading
@@ -275,6 +276,22 @@ def with_trail(failure: str, runner: ScriptRunner, events: list[dict[str, Any]],
     return f"{failure}; since it was sent: {' | '.join(said[-most:])}" if said else failure
 
 
+def plant_stalls(log: Path) -> tuple[int, float]:
+    """(how many times, the longest [s]) the host starved the fakes' plant so that it fell
+    behind real time and skipped ahead, from the summary ``rqd fakes`` writes to its log as it
+    stops; (0, 0.0) when it wrote none. While the plant stands still the daemon's reference runs
+    on, so tracking figures of such a run measure the host as much as the vehicle."""
+    try:
+        text = log.read_text(errors="replace")
+    except OSError:
+        return 0, 0.0
+    m = _STALL_SUMMARY.search(text)
+    return (int(m.group(1)), float(m.group(2))) if m else (0, 0.0)
+
+
+_STALL_SUMMARY = re.compile(r"rqd fakes: (\d+) stalls, the longest ([0-9.]+) s")
+
+
 def finish(drive: Drive | None, cfg: Config, sc: Scenario, failure: str,
            rc_daemon: int | None, rc_fakes: int | None, events: list[dict[str, Any]],
            out: Path, wall: float) -> SimResult:
@@ -288,6 +305,7 @@ def finish(drive: Drive | None, cfg: Config, sc: Scenario, failure: str,
     figures["daemon_exit"] = rc_daemon
     figures["fakes_exit"] = rc_fakes
     figures["daemon_loop"] = drive.loop_stats if drive is not None else {}
+    figures["plant_stalls"], figures["plant_longest_stall_s"] = plant_stalls(out / "fakes.log")
     crit = metrics.judge(figures)
     passed = not failure and all(c["pass"] for c in crit)
     return SimResult(sc.name, passed, drive.t_sim if drive is not None else 0.0, wall,

@@ -141,8 +141,12 @@ def test_soak_rolling_circles_with_frame_loss(sim_config: Config, tmp_path: Path
             rig.until(lambda s: not s["failsafes"], 5)
             assert rig.cmd("stop")["ok"]
             rig.until(lambda s: s["mode"] == "rolling" and s["substate"] == "holding", 10)
-            assert rig.cmd("roll", {"path": {"kind": "circle", "radius": 0.3,
-                                             "clockwise": False, "speed": 0.15}})["ok"]
+            # as an operator would: roll again once the estimator says ok (after a pose_stale
+            # hold it starts afresh and needs fresh odometry and mocap first)
+            rig.until(lambda s: s["health"].get("estimator", {}).get("state") == "ok", 5)
+            r = rig.cmd("roll", {"path": {"kind": "circle", "radius": 0.3,
+                                          "clockwise": False, "speed": 0.15}})
+            assert r["ok"], (r, why)
         s1 = rig.states.latest
         assert s1 is not None
         rss1 = _rss_kb()
