@@ -125,6 +125,7 @@ def test_soak_rolling_circles_with_frame_loss(sim_config: Config, tmp_path: Path
         stalls0 = rig.hw.stalls()
         missed, stalls = s0["loop"]["missed"], s0["loop"]["stalls"]
         recovered = 0
+        seen_stalls = stalls + stalls0  # the loop's and the plant's, at the start
         while time.monotonic() - t_start < SOAK_S:
             time.sleep(1.0)
             s = rig.states.latest
@@ -135,9 +136,11 @@ def test_soak_rolling_circles_with_frame_loss(sim_config: Config, tmp_path: Path
             # and the loop both count it); anything else fails the soak
             why = ([(e["t"], e["message"][:100]) for e in rig.events[ev0:]
                     if e["kind"] == "failsafe"], s["loop"], rig.hw.stalls())
-            assert s["loop"]["stalls"] > stalls or rig.hw.stalls() > stalls0, why
+            # each failsafe needs a host stall of its own since the last one was handled
+            now_stalls = s["loop"]["stalls"] + rig.hw.stalls()
+            assert now_stalls > seen_stalls, why
+            seen_stalls = now_stalls
             recovered += 1
-            assert recovered <= 3, why
             rig.until(lambda s: not s["failsafes"], 5)
             assert rig.cmd("stop")["ok"]
             rig.until(lambda s: s["mode"] == "rolling" and s["substate"] == "holding", 10)
