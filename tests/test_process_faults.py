@@ -55,7 +55,7 @@ def test_sigkill_mid_roll_then_restart_then_sigterm(sim_config: Config, tmp_path
         states = StateWaiter()
         client.on_state(states)
         _wait(states, lambda s: s["health"]["fc"]["ok"] and s["health"]["servo"]["ok"]
-              and s.get("battery"), 40)
+              and s.get("battery") and s.get("theta") is not None, 40)  # arm needs theta
         r = client.command("arm", timeout=5)
         assert r["ok"], r
         _wait(states, lambda s: s["mode"] == "landed", 10)
