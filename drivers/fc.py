@@ -92,7 +92,7 @@ from rqd.drivers.base import (
     deadline,
 )
 from rqd.drivers.mavlink_signing import SigningHop, signing_of
-from rqd.secret_files import SecretFileError
+from rqd.runtime.secrets import SecretFileError
 
 F64 = NDArray[np.float64]
 

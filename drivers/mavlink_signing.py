@@ -45,7 +45,7 @@ from typing import Any
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from rqd.config.links import FlightControllerLink, MavlinkSigning
-from rqd.secret_files import SecretFileError, read_secret
+from rqd.runtime.secrets import SecretFileError, read_secret
 
 # ---- protocol constants ----------------------------------------------------------------------
 STX_V1 = 0xFE
@@ -315,7 +315,7 @@ class Signing:
 
 def signing_of(s: MavlinkSigning, wall: Callable[[], float] = time.time) -> Signing:
     """The :class:`Signing` of a ``links.fc.signing`` section; raises
-    :class:`rqd.secret_files.SecretFileError` naming a bad key file."""
+    :class:`rqd.runtime.secrets.SecretFileError` naming a bad key file."""
     return Signing(load_key(s.key_file), s.link_id, wall)
 
 

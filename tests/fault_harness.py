@@ -16,18 +16,18 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from rqd.clock import LoopTiming
 from rqd.config import Config
+from rqd.core.requests import RequestError, parse_request
 from rqd.drivers.fake.fc import FakeFC
 from rqd.drivers.fake.mocap import MocapSensor
 from rqd.drivers.fake.plant import Plant
 from rqd.drivers.fake.servo import FakeRmdx
 from rqd.drivers.fake.world import World
-from rqd.fakes import place
-from rqd.inproc import InProcessFc, InProcessServo, apply, snapshot
-from rqd.requests import RequestError, parse_request
-from rqd.scenario import Start
-from rqd.tick import Tick, TickResult, state_message
+from rqd.pipeline.tick import Tick, TickResult, state_message
+from rqd.runtime.clock import LoopTiming
+from rqd.sim.inproc import InProcessFc, InProcessServo, apply, snapshot
+from rqd.sim.rig import place
+from rqd.sim.scenario import Start
 
 Frame = tuple[int, bytes]
 
@@ -401,11 +401,11 @@ class LiveRig:
 
         from zenoh_util import free_port
 
-        from rqd.client import Client, StateWaiter
-        from rqd.clock import MonotonicClock, RelativeClock
-        from rqd.daemon import Daemon
-        from rqd.driver_io import DriverIO
-        from rqd.fakes import FakeHardware
+        from rqd.net.client import Client, StateWaiter
+        from rqd.runtime.clock import MonotonicClock, RelativeClock
+        from rqd.runtime.daemon import Daemon
+        from rqd.runtime.hardware import DriverIO
+        from rqd.sim.rig import FakeHardware
 
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             s.bind(("127.0.0.1", 0))

@@ -12,7 +12,7 @@ import threading
 
 from rqd.config.vehicle import Wheel
 from rqd.controllers import wheel as gear
-from rqd.procs import free_port  # noqa: F401 (re-exported for the tests)
+from rqd.runtime.procs import free_port  # noqa: F401 (re-exported for the tests)
 
 
 class WheelPlant:

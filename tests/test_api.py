@@ -9,9 +9,9 @@ from typing import Any
 
 from zenoh_util import daemon_zenoh, free_port
 
-from rqd.api import ZenohApi, error_reply
-from rqd.client import Client, StateWaiter
-from rqd.zenoh_session import build_config, config_dict, mocap_key
+from rqd.net.api import ZenohApi, error_reply
+from rqd.net.client import Client, StateWaiter
+from rqd.net.session import build_config, config_dict, mocap_key
 
 VERBS = ("arm", "status", "takeoff")
 

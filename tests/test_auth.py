@@ -20,13 +20,13 @@ from typing import Any
 import pytest
 from zenoh_util import free_port
 
-from rqd.api import ZenohApi
 from rqd.cli import main as rqd_main
-from rqd.client import Client
 from rqd.config import bundled_config_dir, load_config
 from rqd.config.zenoh import UserPassword, Zenoh
-from rqd.secret_files import SecretFileError
-from rqd.zenoh_session import REDACTED, config_dict, mocap_key
+from rqd.net.api import ZenohApi
+from rqd.net.client import Client
+from rqd.net.session import REDACTED, config_dict, mocap_key
+from rqd.runtime.secrets import SecretFileError
 
 OPERATOR_PW = "op-Pa55-\u00e9-long-enough"
 OBSERVER_PW = "obs-Pa55-also-long"
@@ -215,7 +215,7 @@ def test_secrets_never_printed(tmp_path: Path, capsys: pytest.CaptureFixture[str
 
 
 def test_every_secret_of_a_config_is_checked_up_front(tmp_path: Path) -> None:
-    from rqd.secret_files import check_config_secrets
+    from rqd.runtime.secrets import check_config_secrets
     d = load_config(bundled_config_dir() / "jetson.toml").model_dump(mode="json")
     dic = _secret(tmp_path / "users.txt", "operator:x\n")
     d["zenoh"]["usrpwd"]["dictionary_file"] = str(dic)

@@ -15,7 +15,6 @@ from hypothesis import given
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from rqd import cli_calibrate
 from rqd.calibrate import (
     CalibrationError,
     calibrate_rotors,
@@ -23,6 +22,7 @@ from rqd.calibrate import (
     pwm_from_dshot,
     throttle_from_pwm,
 )
+from rqd.cli import calibrate as cli_calibrate
 from rqd.config import Config, load_config, parse_config
 from rqd.controllers.dshot import speed_from_dshot
 from rqd.drivers.fake.dataflash import DataFlashWriter

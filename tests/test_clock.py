@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from rqd.clock import LoopTiming, MonotonicClock, VirtualClock
+from rqd.runtime.clock import LoopTiming, MonotonicClock, VirtualClock
 
 
 @pytest.mark.parametrize("use_timerfd", [True, False])

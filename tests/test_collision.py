@@ -1,4 +1,4 @@
-"""The rolling collision check (rqd.collision): a deceleration the MPC's torque cannot give."""
+"""The rolling collision check (rqd.pipeline.collision): a deceleration the MPC's torque cannot give."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import math
 from hypothesis import given
 from hypothesis import strategies as st
 
-from rqd.collision import CollisionDetector
 from rqd.config.runtime import Failsafe
+from rqd.pipeline.collision import CollisionDetector
 
 CFG = Failsafe()
 DT = 0.02  # the rolling tick

@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 
 from rqd.config import bundled_config_dir, load_config
 from rqd.controllers.paths import CirclePath
-from rqd.core import (
+from rqd.core.machine import (
     Attitude,
     Battery,
     Core,
@@ -41,8 +41,8 @@ from rqd.core import (
     WheelSpeed,
     WheelStop,
 )
-from rqd.modes import SUBSTATES, Mode, Substate
-from rqd.requests import parse_request
+from rqd.core.modes import SUBSTATES, Mode, Substate
+from rqd.core.requests import parse_request
 
 CFG = load_config(bundled_config_dir() / "sim.toml")
 UP = math.pi / 2

@@ -11,13 +11,9 @@ from typing import Any
 
 from zenoh_util import daemon_zenoh, free_port
 
-from rqd.client import Client, StateWaiter
-from rqd.clock import MonotonicClock, RelativeClock
 from rqd.config import Config
-from rqd.daemon import Daemon
-from rqd.recorder import read_log
-from rqd.sdnotify import Notifier
-from rqd.vehicle_io import (
+from rqd.net.client import Client, StateWaiter
+from rqd.pipeline.ports import (
     Actuation,
     AttitudeSample,
     BatterySample,
@@ -26,6 +22,10 @@ from rqd.vehicle_io import (
     Snapshot,
     WheelSample,
 )
+from rqd.runtime.clock import MonotonicClock, RelativeClock
+from rqd.runtime.daemon import Daemon
+from rqd.runtime.recorder import read_log
+from rqd.runtime.sdnotify import Notifier
 
 
 class StandInIO:
@@ -167,6 +167,6 @@ async def test_tick_failure_makes_safe(sim_config: Config, tmp_path: Path) -> No
 
 
 def test_safe_actuation_is_safe() -> None:
-    from rqd.daemon import SAFE
+    from rqd.runtime.daemon import SAFE
     assert SAFE.wheel == "hold" and SAFE.rotors == (0.0, 0.0, 0.0, 0.0)
     assert SAFE.setpoint is None and not SAFE.flight_actions and SAFE.disarm is None

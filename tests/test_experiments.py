@@ -17,20 +17,20 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from rqd.bench.plant import hover_power
 from rqd.cli import main
-from rqd.cli_sim import scenario_config
+from rqd.cli.sim import scenario_config
 from rqd.config import Config, ConfigError
 from rqd.controllers.paths import parse_path
+from rqd.core.requests import RequestError, parse_request
 from rqd.drivers.fake.fc import FakeFC
 from rqd.drivers.fake.plant import Plant
 from rqd.drivers.fake.world import tunnel
-from rqd.pilot import Pilot, PilotObs, PilotSpec, Sine, envelope, tracking_errors
-from rqd.plots import write_plots
-from rqd.recorder import read_log
-from rqd.report import all_table, report_dict, summary_table
-from rqd.requests import RequestError, parse_request
-from rqd.scenario import Scenario, list_scenarios, load_scenario
-from rqd.sim_fast import SimResult, run_fast
-from rqd.sim_realtime import run_realtime
+from rqd.runtime.recorder import read_log
+from rqd.sim.fast import SimResult, run_fast
+from rqd.sim.pilot import Pilot, PilotObs, PilotSpec, Sine, envelope, tracking_errors
+from rqd.sim.plots import write_plots
+from rqd.sim.realtime import run_realtime
+from rqd.sim.report import all_table, report_dict, summary_table
+from rqd.sim.scenario import Scenario, list_scenarios, load_scenario
 
 EXPERIMENTS = ("exp1", "exp2", "exp3", "exp4", "exp5_1", "exp5_2", "exp6", "exp7")
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -241,7 +241,7 @@ def test_roll_request_carries_a_corridor() -> None:
 
 
 def test_too_narrow_corridor_is_refused_by_the_controller(sim_config: Config) -> None:
-    from rqd.dispatch import Dispatcher
+    from rqd.pipeline.dispatch import Dispatcher
     d = Dispatcher(sim_config)
     narrow = parse_path({"kind": "line", "from": [0, 0], "to": [2, 0], "speed": 0.18,
                          "corridor": {"start": [0.7, 0], "end": [1.2, 0], "width": 0.1}})

@@ -6,8 +6,9 @@ from __future__ import annotations
 import pytest
 from test_core import CFG, UP, Drive, to_flying, to_landed, to_rolling
 
-from rqd import failsafe as fs
-from rqd.core import (
+from rqd.core import failsafe as fs
+from rqd.core.failsafe import SPECS, Action, Clear, Spec, Thresholds
+from rqd.core.machine import (
     Core,
     FlightAction,
     FlightSetpoint,
@@ -18,8 +19,7 @@ from rqd.core import (
     TransitionStatus,
     WheelStop,
 )
-from rqd.failsafe import SPECS, Action, Clear, Spec, Thresholds
-from rqd.modes import Mode
+from rqd.core.modes import Mode
 
 TH = Thresholds.from_config(CFG)
 COVERED = {"fc_link_lost", "servo_link_lost", "servo_fault", "pose_stale", "setpoint_stale", "battery_low",

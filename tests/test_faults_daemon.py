@@ -21,8 +21,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from rqd.config import Config
-from rqd.requests import RequestError, parse_request
-from rqd.zenoh_session import cmd_key
+from rqd.core.requests import RequestError, parse_request
+from rqd.net.session import cmd_key
 
 pytestmark = pytest.mark.slow
 
@@ -129,7 +129,7 @@ def test_command_flood_is_refused_and_the_loop_keeps_time(rig: LiveRig,
     busy processes on this machine's 2 cores the flooder's own CPU alone moved the median from
     0.2-0.7 ms to 0.9-2.1 ms. The bound below only catches the flood stalling the loop (an
     in-process flooder holding the GIL cost it 4.5-18 ms under the same load)."""
-    from rqd.procs import first_line, json_line, spawn, stop
+    from rqd.runtime.procs import first_line, json_line, spawn, stop
 
     window = 3.0
     time.sleep(0.5)

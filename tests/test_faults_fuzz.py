@@ -37,6 +37,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from rqd.cli import main as rqd_main
 from rqd.config import Config, ConfigError, load_config
+from rqd.core.requests import VERBS, ErrorCode, RequestError, parse_request
 from rqd.drivers import fc as fcd
 from rqd.drivers import odrive, rmdx
 from rqd.drivers.fake.dataflash import DataFlashWriter
@@ -45,8 +46,7 @@ from rqd.drivers.fake.fc_link import Codec, FastRunner, InProcessLink
 from rqd.drivers.fake.plant import Plant
 from rqd.drivers.fake.servo import FakeRmdx
 from rqd.drivers.mavlink_signing import Signing, SigningHop, strip_signature
-from rqd.inproc import InProcessServo
-from rqd.requests import VERBS, ErrorCode, RequestError, parse_request
+from rqd.sim.inproc import InProcessServo
 
 EXAMPLES = int(os.environ.get("RQD_FUZZ_EXAMPLES", "0")) or None
 """Set RQD_FUZZ_EXAMPLES (e.g. 100000) for a long fuzz pass; CI runs the default."""

@@ -15,11 +15,11 @@ import zenoh
 from fault_harness import LiveRig
 from zenoh_util import free_port
 
-from rqd.client import Client
 from rqd.config import Config
 from rqd.config.zenoh import Zenoh
-from rqd.scenario import Start
-from rqd.zenoh_session import build_config
+from rqd.net.client import Client
+from rqd.net.session import build_config
+from rqd.sim.scenario import Start
 
 pytestmark = pytest.mark.slow
 

@@ -31,14 +31,14 @@ import pytest
 from test_daemon import StandInIO
 from zenoh_util import ROOT, free_port, read_json_line, start_router, start_vehicle, stop_process
 
-from rqd import cli_fleet
-from rqd.cli_fleet import FleetView, fleet_row, follow, format_table
-from rqd.client import Client, StateWaiter
+from rqd.cli import fleet as cli_fleet
+from rqd.cli.fleet import FleetView, fleet_row, follow, format_table
 from rqd.config import Config, ConfigError, load_config
 from rqd.config.zenoh import Access, Tls, UserPassword, Zenoh
-from rqd.daemon import Daemon
-from rqd.router import zenohd_config
-from rqd.zenoh_session import access_control, open_session, state_key
+from rqd.net.client import Client, StateWaiter
+from rqd.net.router import zenohd_config
+from rqd.net.session import access_control, open_session, state_key
+from rqd.runtime.daemon import Daemon
 
 USERS = {"router": "r-pw", "rq1": "v1-pw", "rq2": "v2-pw", "rq3": "v3-pw",
          "alice": "a-pw", "bob": "b-pw"}
@@ -460,8 +460,8 @@ def test_fleet_across_network_namespaces(netns: dict[str, str], tmp_path: Path) 
         ep = netns["operator:router"]
 
         def rqd(*argv: str) -> subprocess.CompletedProcess[str]:
-            # `rqd fleet` is rqd.cli_fleet until the lead adds it to rqd/cli.py
-            cmd = ["-m", "rqd.cli_fleet", *argv[1:]] if argv[0] == "fleet" else ["-m", "rqd",
+            # `rqd fleet` is rqd.cli.fleet until the lead adds it to rqd/cli/__init__.py
+            cmd = ["-m", "rqd.cli.fleet", *argv[1:]] if argv[0] == "fleet" else ["-m", "rqd",
                                                                                  *argv]
             return subprocess.run([*_exec(netns["operator"]), sys.executable, *cmd],
                                   capture_output=True, text=True, timeout=20, cwd=ROOT)
@@ -487,7 +487,7 @@ def test_fleet_across_network_namespaces(netns: dict[str, str], tmp_path: Path) 
         # an operator station holds its token (rqd/op/alice/alive) while it watches
         watch_out = (tmp_path / "watch.out").open("w")
         watcher = subprocess.Popen([*_exec(netns["operator"]), sys.executable, "-m",
-                                    "rqd.cli_fleet", "watch", "--config", str(alice)],
+                                    "rqd.cli.fleet", "watch", "--config", str(alice)],
                                    stdout=watch_out, stderr=subprocess.STDOUT, text=True,
                                    cwd=ROOT)
         time.sleep(3.0)  # the vehicles see alice
@@ -539,7 +539,7 @@ def test_router_reports_bad_endpoints(tmp_path: Path) -> None:
     cfg.write_text('include = ["router.toml"]\n')
 
     def router(listen: str) -> subprocess.CompletedProcess[str]:
-        return subprocess.run([sys.executable, "-m", "rqd.cli_router", "--config", str(cfg),
+        return subprocess.run([sys.executable, "-m", "rqd.cli.router", "--config", str(cfg),
                                "--listen", listen], capture_output=True, text=True,
                               timeout=20, cwd=ROOT)
 

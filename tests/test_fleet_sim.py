@@ -20,13 +20,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rqd.cli_sim import scenario_config
+from rqd.cli.sim import scenario_config
 from rqd.config import Config
 from rqd.drivers.fake.plant import Plant
 from rqd.drivers.fake.world import Box, Collider, World, body_axis, wheel_box, wheel_gap
-from rqd.procs import port_free
-from rqd.scenario import Fleet, FleetVehicle, Scenario, load_scenario
-from rqd.sim_fleet import (
+from rqd.runtime.procs import port_free
+from rqd.sim.fleet import (
     Proximity,
     collider_of,
     fleet_table,
@@ -36,6 +35,7 @@ from rqd.sim_fleet import (
     run_fleet_realtime,
     start_pose,
 )
+from rqd.sim.scenario import Fleet, FleetVehicle, Scenario, load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 R, HW = 0.18, 0.06

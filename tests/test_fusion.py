@@ -1,4 +1,4 @@
-"""The rolling EKF in the loop (rqd.fusion): on the plant with the sim's sensor model (mocap
+"""The rolling EKF in the loop (rqd.pipeline.pose_source): on the plant with the sim's sensor model (mocap
 1 mm / 0.5 deg at 100 Hz, 20 ms latency, unsynced clock; wheel and gyro noise), the MPC
 closed on the estimate, not on the truth."""
 
@@ -16,7 +16,7 @@ from rqd.config import Config
 from rqd.controllers.estimator import MocapSample, heading
 from rqd.controllers.frames import enu_to_ned
 from rqd.drivers.fake.mocap import mocap_payload, vision_message
-from rqd.fusion import Fusion
+from rqd.pipeline.pose_source import Fusion
 
 
 class Recorder:
@@ -251,8 +251,8 @@ def test_theta_is_filtered_and_carried_to_the_tick_time(sim_config: Config) -> N
     """The transition controller's theta: the pivot filter over the FC's attitude and gyro,
     extrapolated from the attitude's stamp to the tick; raw before the first attitude."""
     from rqd.controllers.frames import quat_about_x
-    from rqd.estimate import estimate
-    from rqd.vehicle_io import AttitudeSample, PoseSample, Snapshot
+    from rqd.pipeline.derived import estimate
+    from rqd.pipeline.ports import AttitudeSample, PoseSample, Snapshot
 
     f = Fusion(sim_config)
     r = sim_config.vehicle.geometry.wheel_radius

@@ -11,14 +11,14 @@ from typing import Any
 
 import pytest
 
-from rqd.client import Client, StateWaiter
-from rqd.clock import MonotonicClock, RelativeClock
 from rqd.config import Config
-from rqd.daemon import Daemon
-from rqd.driver_io import DriverIO
-from rqd.fakes import FakeHardware
-from rqd.procs import free_port
-from rqd.scenario import Start
+from rqd.net.client import Client, StateWaiter
+from rqd.runtime.clock import MonotonicClock, RelativeClock
+from rqd.runtime.daemon import Daemon
+from rqd.runtime.hardware import DriverIO
+from rqd.runtime.procs import free_port
+from rqd.sim.rig import FakeHardware
+from rqd.sim.scenario import Start
 
 
 def _config(base: Config, tmp: Path) -> Config:

@@ -34,7 +34,7 @@ from rqd.drivers.mavlink_signing import (
     strip_signature,
     timestamp_at,
 )
-from rqd.secret_files import SecretFileError
+from rqd.runtime.secrets import SecretFileError
 
 KEY = hashlib.sha256(b"rqd test key").digest()
 OTHER = hashlib.sha256(b"not the key").digest()
@@ -338,7 +338,7 @@ async def test_a_missing_key_file_is_named(tmp_path: Path) -> None:
 def test_udpin_answers_only_a_peer_whose_frames_verified() -> None:
     import socket
 
-    from rqd.procs import free_port
+    from rqd.runtime.procs import free_port
     port = free_port(socket.SOCK_DGRAM)
     hop = SigningHop(f"udpin://127.0.0.1:{port}", Signing(KEY))
     hop.open()

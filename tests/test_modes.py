@@ -8,9 +8,10 @@ from typing import Any
 import pytest
 from test_core import CFG, UP, Drive
 
-from rqd import failsafe as fs
 from rqd.controllers.paths import CirclePath
-from rqd.core import (
+from rqd.core import failsafe as fs
+from rqd.core.failsafe import Action, Clear, Spec
+from rqd.core.machine import (
     PHASES,
     Core,
     FlightAction,
@@ -21,8 +22,7 @@ from rqd.core import (
     TransitionState,
     TransitionStatus,
 )
-from rqd.failsafe import Action, Clear, Spec
-from rqd.modes import (
+from rqd.core.modes import (
     REQUESTS,
     REQUIREMENTS,
     SUBSTATES,

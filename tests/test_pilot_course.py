@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from rqd.pilot import STABILIZE, G, Pilot, PilotObs, PilotSpec
+from rqd.sim.pilot import STABILIZE, G, Pilot, PilotObs, PilotSpec
 
 AMAX = math.radians(65)
 

@@ -16,13 +16,13 @@ import pytest
 from mcap.reader import make_reader
 from test_link_faults import _config
 
-from rqd.client import Client, StateWaiter
 from rqd.config import Config
 from rqd.drivers.fake.servo import Mode as ServoMode
-from rqd.fakes import FakeHardware
-from rqd.recorder import read_log
-from rqd.scenario import Start
-from rqd.sim_realtime import write_run_config
+from rqd.net.client import Client, StateWaiter
+from rqd.runtime.recorder import read_log
+from rqd.sim.realtime import write_run_config
+from rqd.sim.rig import FakeHardware
+from rqd.sim.scenario import Start
 
 
 def _spawn(conf: Path, log: Path, err: Path) -> subprocess.Popen[bytes]:

@@ -1,4 +1,4 @@
-"""rqd.procs: the child-process helpers every real-time run, bench and test uses."""
+"""rqd.runtime.procs: the child-process helpers every real-time run, bench and test uses."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from rqd.procs import ProcessError, free_port, json_line, port_free, spawn, stop, stop_all
+from rqd.runtime.procs import ProcessError, free_port, json_line, port_free, spawn, stop, stop_all
 
 
 def _py(code: str, tmp: Path) -> subprocess.Popen[str]:
@@ -72,7 +72,7 @@ def test_rss_mib_reads_this_process_and_a_child_and_nan_for_none() -> None:
     import math
     import os
 
-    from rqd.procs import rss_mib
+    from rqd.runtime.procs import rss_mib
 
     me = rss_mib()
     assert 5.0 < me < 4096.0 and rss_mib(os.getpid()) == pytest.approx(me, rel=0.2)

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from rqd import failsafe
 from rqd.cli import COMMANDS
+from rqd.core import failsafe
 
 README = (Path(__file__).resolve().parent.parent / "README.md").read_text()
 

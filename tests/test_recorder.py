@@ -12,7 +12,7 @@ from pathlib import Path
 
 from mcap.reader import make_reader
 
-from rqd.recorder import CHANNELS, Recorder, log_series, pose_message, read_log
+from rqd.runtime.recorder import CHANNELS, Recorder, log_series, pose_message, read_log
 
 
 def test_round_trip(tmp_path: Path) -> None:
@@ -92,7 +92,7 @@ def test_unencodable_message_counted_not_fatal(tmp_path: Path) -> None:
 CHILD = """
 import sys, time
 from pathlib import Path
-from rqd.recorder import Recorder
+from rqd.runtime.recorder import Recorder
 r = Recorder(Path(sys.argv[1]), chunk_seconds=0.25)
 r.start()
 t0 = time.monotonic()

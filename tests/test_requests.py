@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rqd.requests import (
+from rqd.core.requests import (
     MAX_PAYLOAD_BYTES,
     VERBS,
     ErrorCode,

@@ -9,9 +9,9 @@ import pytest
 
 from rqd.cli import main
 from rqd.config import Config, ConfigError
-from rqd.recorder import read_log
-from rqd.scenario import ScriptRunner, list_scenarios, load_scenario
-from rqd.sim_fast import run_fast
+from rqd.runtime.recorder import read_log
+from rqd.sim.fast import run_fast
+from rqd.sim.scenario import ScriptRunner, list_scenarios, load_scenario
 
 
 @pytest.mark.slow

@@ -15,10 +15,10 @@ from typing import Any
 import pytest
 
 from rqd.config import Config
-from rqd.recorder import read_log
-from rqd.scenario import load_scenario
-from rqd.sim_fast import run_fast
-from rqd.sim_realtime import run_realtime
+from rqd.runtime.recorder import read_log
+from rqd.sim.fast import run_fast
+from rqd.sim.realtime import run_realtime
+from rqd.sim.scenario import load_scenario
 
 
 def _modes(trace_modes: list[str]) -> list[str]:
@@ -118,7 +118,7 @@ TRACKING = {"roll_rms_error_cm", "roll_max_error_cm", "circle_radial_rms_cm",
 
 
 def test_plant_stalls_are_read_from_the_fakes_log(tmp_path: Path) -> None:
-    from rqd.sim_realtime import plant_stalls
+    from rqd.sim.realtime import plant_stalls
 
     log = tmp_path / "fakes.log"
     assert plant_stalls(log) == (0, 0.0)  # no log
@@ -133,8 +133,8 @@ def test_plant_stalls_are_read_from_the_fakes_log(tmp_path: Path) -> None:
 def test_a_timed_out_wait_says_what_the_vehicle_did_instead() -> None:
     """The failure of a step whose wait timed out carries the mode changes and failsafes since
     it was sent (what a CI log needs to tell a real fault from a slow host)."""
-    from rqd.scenario import ScriptRunner
-    from rqd.sim_realtime import with_trail
+    from rqd.sim.realtime import with_trail
+    from rqd.sim.scenario import ScriptRunner
 
     runner = ScriptRunner(load_scenario("fleet"))
     assert runner.poll(0.0, {"mode": "disarmed"}) is not None

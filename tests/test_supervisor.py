@@ -6,7 +6,7 @@ import asyncio
 import os
 import signal
 
-from rqd.supervisor import Supervisor
+from rqd.runtime.supervisor import Supervisor
 
 
 async def test_restarts_failing_task_and_runs_hooks_in_order() -> None:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from rqd.sdnotify import Notifier
+from rqd.runtime.sdnotify import Notifier
 
 ROOT = Path(__file__).resolve().parent.parent
 UNITS = ROOT / "systemd"

@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from rqd.config.zenoh import Zenoh
-from rqd.procs import (
+from rqd.runtime.procs import (
     ProcessError,
     free_port,  # noqa: F401 (re-exported for the tests)
     json_line,
@@ -33,7 +33,7 @@ def _python() -> str:
 
 def read_json_line(proc: subprocess.Popen[str], timeout: float) -> dict[str, object]:
     """The first stdout line of ``proc`` that is a JSON object, within ``timeout`` seconds
-    (:func:`rqd.procs.json_line`); fails the test with the process's stderr otherwise."""
+    (:func:`rqd.runtime.procs.json_line`); fails the test with the process's stderr otherwise."""
     try:
         return json_line(proc, timeout)
     except ProcessError as e:
@@ -49,7 +49,7 @@ def start_router(config: str | os.PathLike[str], listen: str = "tcp/127.0.0.1:0"
                  prefix: tuple[str, ...] = ()) -> tuple[subprocess.Popen[str], dict[str, object]]:
     """``rqd router`` as a subprocess (optionally under ``prefix``, e.g. ip netns exec NS);
     returns it and its start banner."""
-    p = subprocess.Popen([*prefix, _python(), "-m", "rqd.cli_router", "--config", str(config),
+    p = subprocess.Popen([*prefix, _python(), "-m", "rqd.cli.router", "--config", str(config),
                           "--listen", listen], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                          text=True, cwd=ROOT)
     try:
@@ -97,7 +97,7 @@ def _vehicle_main(config: str) -> int:
     from test_daemon import StandInIO
 
     from rqd.config import load_config
-    from rqd.daemon import Daemon
+    from rqd.runtime.daemon import Daemon
 
     cfg = load_config(config)
     import logging

@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from rqd.bench.stats import summarize, table
-from rqd.procs import free_port, json_line, spawn, stop
+from rqd.runtime.procs import free_port, json_line, spawn, stop
 
 P99_BAR = 0.010  # s: the bar on publish-to-receive latency
 STALL = 0.020  # s: a latency at or above this is a host stall, counted apart (as rqd.bench.zenoh)
@@ -50,7 +50,7 @@ def state_message() -> dict[str, Any]:
     """A real state message: the daemon's tick's, from a short fast run (rolling upright)."""
     from rqd.bench.sim import rolling_scenario
     from rqd.config import bundled_config_dir, load_config
-    from rqd.sim_fast import FastVehicle
+    from rqd.sim.fast import FastVehicle
 
     cfg = load_config(bundled_config_dir() / "sim.toml")
     cfg = cfg.model_copy(update={"logging": cfg.logging.model_copy(update={"enabled": False})})
@@ -82,7 +82,7 @@ def worker(spec: dict[str, Any]) -> int:
     """Open ``spec["vids"]`` client sessions of the router, print ready, wait for a line on
     stdin, publish each at ``rate`` for ``seconds``, print the counts and lateness."""
     from rqd.config.zenoh import Zenoh
-    from rqd.zenoh_session import open_session, state_key
+    from rqd.net.session import open_session, state_key
 
     vids: list[str] = spec["vids"]
     rate, seconds, n_all, first = (float(spec["rate"]), float(spec["seconds"]),
@@ -228,7 +228,7 @@ def run(quick: bool = False) -> dict[str, Any]:
     """Step N up until the bar breaks; the figure is ``vehicles_carried``."""
     from rqd.config import bundled_config_dir
     from rqd.config.zenoh import Zenoh
-    from rqd.zenoh_session import key, open_session
+    from rqd.net.session import key, open_session
 
     budget = 25.0 if quick else 170.0
     seconds, warmup = (2.0, 0.5) if quick else (6.0, 1.0)

@@ -17,8 +17,8 @@ from typing import Any
 
 from rqd.bench.stats import table
 from rqd.config import bundled_config_dir, load_config
-from rqd.procs import rss_mib
-from rqd.sim_realtime import choose_ports, write_run_config
+from rqd.runtime.procs import rss_mib
+from rqd.sim.realtime import choose_ports, write_run_config
 
 HOLD_S = 600.0
 """How long the daemon runs before its second RSS reading [s] (``rqd bench footprint``)."""

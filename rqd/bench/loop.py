@@ -1,6 +1,6 @@
 """Loop timing: lateness of rqd's deadline clock vs a bare ``time.sleep`` loop vs a bare
 ``asyncio.sleep`` loop, side by side in one run, at 50, 100 and 200 Hz; then the whole
-daemon's control loop (a :class:`rqd.daemon.Daemon` with its Zenoh API on loopback and a
+daemon's control loop (a :class:`rqd.runtime.daemon.Daemon` with its Zenoh API on loopback and a
 stand-in vehicle IO lying flat, disarmed) idle and under a flood of 1000 ``status`` commands/s
 from a Zenoh client process, with a bare ``time.sleep`` loop in a third process running over
 the very same window for the ratio.
@@ -18,8 +18,8 @@ import time
 from typing import Any
 
 from rqd.bench.stats import summarize, table
-from rqd.clock import LoopTiming, MonotonicClock
-from rqd.procs import free_port
+from rqd.runtime.clock import LoopTiming, MonotonicClock
+from rqd.runtime.procs import free_port
 
 STALL = 0.005  # s: lateness counted as a host stall, not in the percentiles
 FLOOD_RATE = 1000.0  # commands/s (issue 10, item 3)
@@ -76,7 +76,7 @@ class _StandInIO:
         return True
 
     def snapshot(self, now: float) -> Any:
-        from rqd.vehicle_io import (
+        from rqd.pipeline.ports import (
             AttitudeSample,
             BatterySample,
             LinkHealth,
@@ -117,7 +117,7 @@ async def _daemon_vs_bare(hz: int, seconds: float, flood: bool) -> dict[str, Any
     """The daemon's lateness [us] and a bare time.sleep loop's over the same window."""
     from rqd.config import bundled_config_dir, load_config
     from rqd.config.zenoh import Zenoh
-    from rqd.daemon import Daemon
+    from rqd.runtime.daemon import Daemon
 
     base = load_config(bundled_config_dir() / "sim.toml")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -189,9 +189,9 @@ def _flood_main(endpoint: str, vid: str, rate: float, seconds: float) -> None:
     window ``t0``/``t1`` on CLOCK_MONOTONIC (the same clock in every process here)."""
     import threading
 
-    from rqd.client import Client
     from rqd.config.zenoh import Zenoh
-    from rqd.zenoh_session import cmd_key
+    from rqd.net.client import Client
+    from rqd.net.session import cmd_key
 
     client = Client(Zenoh(mode="peer", vehicle_id=vid), connect=(endpoint,))
     try:

@@ -13,8 +13,8 @@ from typing import Any
 
 from rqd.bench.stats import table
 from rqd.config import bundled_config_dir, load_config
-from rqd.scenario import Scenario, Step, Wait, load_scenario
-from rqd.sim_fast import run_fast
+from rqd.sim.fast import run_fast
+from rqd.sim.scenario import Scenario, Step, Wait, load_scenario
 
 
 def rolling_scenario(seconds: float) -> Scenario:

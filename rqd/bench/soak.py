@@ -44,12 +44,12 @@ from typing import Any
 import zenoh
 
 from rqd.bench.stats import table
-from rqd.client import Client
 from rqd.config import Config, bundled_config_dir, load_config
-from rqd.procs import first_line, rss_mib, spawn, stop
-from rqd.sim_fast import links_ready
-from rqd.sim_realtime import choose_ports, write_run_config
-from rqd.zenoh_session import cmd_key
+from rqd.net.client import Client
+from rqd.net.session import cmd_key
+from rqd.runtime.procs import first_line, rss_mib, spawn, stop
+from rqd.sim.fast import links_ready
+from rqd.sim.realtime import choose_ports, write_run_config
 
 COMMAND_PERIOD = 0.05  # s: one command every 50 ms (the issue's)
 RSS_PERIOD = 2.0  # s between memory samples

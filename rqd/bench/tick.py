@@ -15,15 +15,15 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 from rqd.bench.stats import summarize, table
 from rqd.config import Config, bundled_config_dir, load_config
 from rqd.controllers import wheel as gear
+from rqd.core.requests import parse_request
 from rqd.drivers.fake.fc import FakeFC
 from rqd.drivers.fake.servo import FakeRmdx
 from rqd.drivers.rotors import rotor_command
 from rqd.drivers.servo import make_backend
-from rqd.inproc import InProcessFc, InProcessServo, snapshot
-from rqd.requests import parse_request
-from rqd.scenario import Start
-from rqd.sim_fast import build_plant
-from rqd.tick import Tick
+from rqd.pipeline.tick import Tick
+from rqd.sim.fast import build_plant
+from rqd.sim.inproc import InProcessFc, InProcessServo, snapshot
+from rqd.sim.scenario import Start
 
 STALL = 0.005
 
@@ -46,7 +46,7 @@ def _phase(cfg: Config, script: list[tuple[str, dict[str, Any], float]], seconds
     """Run the stack in virtual time and time only the tick + encoding of each control step:
     (wall times, CPU times of this thread) [s]. The CPU time leaves out what the host spent
     on other processes (on a loaded machine the wall median is theirs as much as ours)."""
-    from rqd.scenario import load_scenario
+    from rqd.sim.scenario import load_scenario
 
     sc = load_scenario("smoke").model_copy(update={"start": Start(posture="flat")})
     plant = build_plant(cfg, sc)
@@ -82,7 +82,7 @@ def _phase(cfg: Config, script: list[tuple[str, dict[str, Any], float]], seconds
             if t_measure is not None and t > t_measure + 0.2:
                 times.append(dt)
                 cpu.append(dc)
-            from rqd.inproc import apply
+            from rqd.sim.inproc import apply
             apply(res.actuation, res.estimate.heading if res.estimate else 0.0, t, fc, servo)
             nxt += tick.period()
             if t_measure is not None and t > t_measure + seconds:

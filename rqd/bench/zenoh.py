@@ -12,11 +12,11 @@ import threading
 import time
 from typing import Any
 
-from rqd.api import ZenohApi
 from rqd.bench.stats import summarize, table
-from rqd.client import Client
 from rqd.config.zenoh import Zenoh
-from rqd.procs import free_port
+from rqd.net.api import ZenohApi
+from rqd.net.client import Client
+from rqd.runtime.procs import free_port
 
 STALL = 0.02
 

@@ -1,7 +1,7 @@
 """Zenoh session settings: mode, endpoints, vehicle id, authentication, access control.
 
 Never multicast. ``access`` (on a router, or a listening daemon) names who may command and
-who may only observe which vehicle; rqd.zenoh_session turns it into Zenoh's own
+who may only observe which vehicle; rqd.net.session turns it into Zenoh's own
 ``access_control`` rules, so Zenoh enforces it and rqd adds nothing home-made.
 """
 

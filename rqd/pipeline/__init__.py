@@ -1,0 +1,1 @@
+"""One control tick's pipeline: ports, derived quantities, pose source, tick, dispatch, state."""

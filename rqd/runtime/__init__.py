@@ -1,0 +1,1 @@
+"""The daemon's runtime shell: clocked loop, supervision, systemd, flight log, secrets, processes."""

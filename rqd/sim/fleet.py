@@ -1,0 +1,577 @@
+"""``rqd sim --vehicles N``: N vehicles in one world, each its own daemon (or tick) and fakes.
+
+Vehicle i is ``rq<i+1>``. It flies its scenario in its own frame (its start is that frame's
+origin, as a real flight controller's position origin is where it boots); the scenario's
+``[fleet]`` table (:class:`rqd.sim.scenario.Fleet`) places the frames in one shared world. Each
+vehicle's plant sees the whole world: every vehicle's boxes, and every other vehicle as a
+moving obstacle, the box around its wheel (:func:`rqd.drivers.fake.world.wheel_box`) put where
+that vehicle is now, :data:`OBSTACLE_RATE` times a second. Touching one is a contact event of
+the plant (``collision`` with ``vehicle rqK``); the closest distance and gap between vehicles
+are measured from the ground truth.
+
+``--fast``: the N cores and plants stepped together in one process and one virtual time.
+Real time: one ``rqd router`` on loopback, N fake-hardware processes (``python -m
+rqd.sim.fleet fakes SPEC``: :class:`rqd.sim.rig.FakeHardware` plus the truth exchange over the
+router) and N daemons, all Zenoh clients of the router; ``rqd fleet --connect`` the router
+sees them. Every process is stopped whatever happens.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from rqd.config import Config, bundled_config_dir
+from rqd.drivers.fake.plant import Plant
+from rqd.drivers.fake.world import Box, Collider, World, body_axis, wheel_box, wheel_gap
+from rqd.sim.fast import FastVehicle, SimResult
+from rqd.sim.realtime import TruthSamples
+from rqd.sim.rig import TRUTH_RATE, place, truth_key, truth_sample
+from rqd.sim.scenario import Criterion, Scenario, load_scenario
+
+OBSTACLE_RATE = TRUTH_RATE  # Hz: how often a vehicle's plant learns where the others are
+ROUTER_TIMEOUT = 20.0  # s for the router and each fakes process to print its first line
+
+Vec2 = tuple[float, float]
+Vec3 = tuple[float, float, float]
+Progress = Callable[[str, float, dict[str, Any]], None]
+
+
+def vehicle_id(i: int) -> str:
+    """The id of vehicle ``i`` (from 0): rq1, rq2, ..."""
+    return f"rq{i + 1}"
+
+
+def mover_name(vid: str) -> str:
+    """The name of the obstacle that is vehicle ``vid`` (contact events carry it)."""
+    return f"vehicle {vid}"
+
+
+@dataclass
+class Member:
+    """One vehicle of the fleet as planned."""
+
+    vid: str
+    cfg: Config
+    sc: Scenario
+    offset: Vec2
+    """Its frame's origin in the shared world [m]."""
+    world: World = field(default_factory=World)
+    """Its plant's world (its frame): all vehicles' boxes, then one box per other vehicle."""
+    movers: dict[str, int] = field(default_factory=dict)
+    """Other vehicle id -> index of its box in :attr:`world`."""
+
+
+def _shift(b: Box, dx: float, dy: float, name: str) -> Box:
+    return b.model_copy(update={"center": (b.center[0] + dx, b.center[1] + dy, b.center[2]),
+                                "name": name})
+
+
+def start_pose(cfg: Config, sc: Scenario) -> tuple[Vec3, Vec3]:
+    """(centre, wheel axis) of a vehicle at its scenario's start, in its frame."""
+    plant = Plant(cfg.vehicle, rate=cfg.fakes.plant_rate, seed=cfg.fakes.seed)
+    place(plant, sc.start)
+    p = plant.position()
+    q = plant.attitude()
+    return (float(p[0]), float(p[1]), float(p[2])), body_axis(
+        (float(q[0]), float(q[1]), float(q[2]), float(q[3])))
+
+
+def plan(n: int, sc: Scenario, config_of: Callable[[Scenario, int], Config]) -> list[Member]:
+    """The fleet of ``n`` vehicles for ``sc``: each one's scenario (``[fleet]``'s override or
+    ``sc``), start heading, offset, config (``config_of(scenario, i)``, its vehicle id set)
+    and world. ValueError when ``n`` is out of range or the plants' rates differ."""
+    if not 1 <= n <= 256:
+        raise ValueError(f"--vehicles must be 1..256, not {n}")
+    members: list[Member] = []
+    for i in range(n):
+        vid = vehicle_id(i)
+        over = sc.fleet.vehicles[i].scenario if i < len(sc.fleet.vehicles) else None
+        sc_i = load_scenario(over) if over else sc
+        offset, yaw = sc.fleet.placement(i, sc_i.start.yaw)
+        sc_i = sc_i.model_copy(update={"start": sc_i.start.model_copy(update={"yaw": yaw})})
+        cfg = config_of(sc_i, i)
+        cfg = cfg.model_copy(update={"zenoh": cfg.zenoh.model_copy(update={"vehicle_id": vid})})
+        members.append(Member(vid, cfg, sc_i, offset))
+    rates = {m.cfg.fakes.plant_rate for m in members}
+    if len(rates) > 1:
+        raise ValueError(f"the vehicles' plant rates differ ({sorted(rates)}): one world "
+                         "steps at one rate")
+    poses = {m.vid: start_pose(m.cfg, m.sc) for m in members}
+    g = members[0].cfg.vehicle.geometry
+    for m in members:
+        boxes = list(m.sc.world.boxes)
+        for o in members:
+            if o is not m:
+                dx, dy = o.offset[0] - m.offset[0], o.offset[1] - m.offset[1]
+                boxes += [_shift(b, dx, dy, f"{b.name} ({o.vid})") for b in o.sc.world.boxes]
+        for o in members:
+            if o is not m:
+                (x, y, z), axis = poses[o.vid]
+                dx, dy = o.offset[0] - m.offset[0], o.offset[1] - m.offset[1]
+                m.movers[o.vid] = len(boxes)
+                boxes.append(wheel_box((x + dx, y + dy, z), axis, g.wheel_radius,
+                                       g.width_rolling / 2, mover_name(o.vid)))
+        m.world = World(name=f"fleet of {n} ({m.vid})", boxes=tuple(boxes))
+    return members
+
+
+def collider_of(plant: Plant) -> Collider:
+    """The plant's collider (its moving obstacles are moved through it)."""
+    return plant.collider
+
+
+class Proximity:
+    """The closest distance and gap between each pair of vehicles, from their world poses
+    (thread-safe: the real-time run feeds it from Zenoh threads)."""
+
+    def __init__(self, vids: list[str], radius: float, half_width: float) -> None:
+        self.vids = vids
+        self.radius, self.half_width = radius, half_width
+        self.latest: dict[str, tuple[Vec3, Vec3]] = {}
+        self.pairs: dict[tuple[str, str], dict[str, float]] = {}
+        self.contacts: dict[str, int] = dict.fromkeys(vids, 0)
+        self._lock = threading.Lock()
+
+    def update(self, vid: str, position: Vec3, axis: Vec3, t: float) -> None:
+        """Vehicle ``vid`` is at ``position`` (world) with wheel axis ``axis`` at time ``t``."""
+        with self._lock:
+            self.latest[vid] = (position, axis)
+            for other, (p, a) in self.latest.items():
+                if other == vid:
+                    continue
+                dist, gap = wheel_gap(position, axis, p, a, self.radius, self.half_width)
+                k = (min(vid, other), max(vid, other))
+                rec = self.pairs.get(k)
+                if rec is None or dist < rec["min_distance_m"]:
+                    rec = {"min_distance_m": dist, "t_min_distance": t,
+                           "min_gap_m": min(gap, rec["min_gap_m"]) if rec else gap}
+                    self.pairs[k] = rec
+                else:
+                    rec["min_gap_m"] = min(rec["min_gap_m"], gap)
+
+    def contact(self, vid: str, detail: str) -> None:
+        """A collision event of ``vid``'s plant with the box named ``detail``."""
+        if detail.startswith("vehicle "):
+            with self._lock:
+                self.contacts[vid] = self.contacts.get(vid, 0) + 1
+
+    def figures(self, vid: str) -> dict[str, Any]:
+        """``vid``'s fleet figures: vehicle_contacts, min_vehicle_distance_m,
+        min_vehicle_gap_m, nearest_vehicle."""
+        with self._lock:
+            mine = [(k[1] if k[0] == vid else k[0], r) for k, r in self.pairs.items()
+                    if vid in k]
+            out: dict[str, Any] = {"vehicle_contacts": self.contacts.get(vid, 0),
+                                   "min_vehicle_distance_m": None, "min_vehicle_gap_m": None,
+                                   "nearest_vehicle": None}
+            if mine:
+                near, rec = min(mine, key=lambda x: x[1]["min_distance_m"])
+                out.update(min_vehicle_distance_m=rec["min_distance_m"], nearest_vehicle=near,
+                           min_vehicle_gap_m=min(r["min_gap_m"] for _, r in mine))
+            return out
+
+    def table(self) -> list[dict[str, Any]]:
+        """Every pair's figures."""
+        with self._lock:
+            return [{"pair": list(k), **r} for k, r in sorted(self.pairs.items())]
+
+
+def judge(criteria: tuple[Criterion, ...], figures: dict[str, Any]) -> list[dict[str, Any]]:
+    """The fleet criteria judged on ``figures`` (the shape of :meth:`Metrics.judge`)."""
+    out = []
+    for c in criteria:
+        x = figures.get(c.metric)
+        xv = float(x) if isinstance(x, int | float) else None
+        ok = c.holds(xv)
+        out.append({"metric": c.metric, "label": c.label or c.metric, "op": c.op,
+                    "value": c.value, "paper": c.paper, "measured": x, "pass": ok or not c.gate,
+                    "met": ok, "gate": c.gate, "aim": c.aim, "aim_met": c.aim_met(xv),
+                    "note": c.note})
+    return out
+
+
+@dataclass
+class FleetResult:
+    """What a fleet run produced: one result per vehicle (fleet figures and criteria
+    included) and the pairs' closest approaches."""
+
+    mode: str
+    members: list[Member]
+    results: list[SimResult]
+    pairs: list[dict[str, Any]]
+    wall_time: float
+    failure: str = ""
+
+    @property
+    def passed(self) -> bool:
+        """Every vehicle passed."""
+        return not self.failure and all(r.passed for r in self.results)
+
+
+def _complete(lead: Scenario, members: list[Member], results: list[SimResult],
+              prox: Proximity) -> None:
+    n = len(members)
+    for m, r in zip(members, results, strict=True):
+        figs = prox.figures(m.vid)
+        r.figures.update(figs, fleet_vehicle=m.vid, fleet_offset=list(m.offset),
+                         fleet_start_yaw=m.sc.start.yaw, fleet_size=n)
+        if n > 1:
+            crit = judge(lead.fleet.criteria, r.figures)
+            r.criteria.extend(crit)
+            r.passed = r.passed and all(c["pass"] for c in crit)
+
+
+def _world_pose(plant: Plant, offset: Vec2) -> tuple[Vec3, Vec3]:
+    p = plant.position()
+    q = plant.attitude()
+    return ((float(p[0]) + offset[0], float(p[1]) + offset[1], float(p[2])),
+            body_axis((float(q[0]), float(q[1]), float(q[2]), float(q[3]))))
+
+
+def run_fleet_fast(lead: Scenario, members: list[Member], out: Path | None = None,
+                   progress: Progress | None = None) -> FleetResult:
+    """All vehicles in one virtual time: each plant step of one is a plant step of all."""
+    wall0 = time.perf_counter()
+    g = members[0].cfg.vehicle.geometry
+    radius, hw = g.wheel_radius, g.width_rolling / 2
+    prox = Proximity([m.vid for m in members], radius, hw)
+    vehicles: list[FastVehicle] = []
+    try:
+        for m in members:
+            plant = Plant(m.cfg.vehicle, rate=m.cfg.fakes.plant_rate, world=m.world,
+                          seed=m.cfg.fakes.seed)
+            place(plant, m.sc.start)
+            vout = None
+            if out is not None:
+                vout = out / m.vid
+                vout.mkdir(parents=True, exist_ok=True)
+            cb = None if progress is None else (
+                lambda t, s, vid=m.vid: progress(vid, t, s))
+            vehicles.append(FastVehicle(m.cfg, m.sc, vout, cb, plant=plant))
+        every = max(1, round(members[0].cfg.fakes.plant_rate / OBSTACLE_RATE))
+        colliders = [collider_of(v.plant) for v in vehicles]
+        seen = [0] * len(vehicles)
+        k = 0
+        while True:
+            if k % every == 0:
+                poses = [_world_pose(v.plant, m.offset) for v, m in zip(vehicles, members,
+                                                                         strict=True)]
+                for i, m in enumerate(members):
+                    prox.update(m.vid, *poses[i], vehicles[i].t)
+                    for j, o in enumerate(members):
+                        if j != i:
+                            (x, y, z), axis = poses[j]
+                            colliders[i].move(m.movers[o.vid], wheel_box(
+                                (x - m.offset[0], y - m.offset[1], z), axis, radius, hw,
+                                mover_name(o.vid)))
+            going = [v.advance() for v in vehicles]
+            for i, v in enumerate(vehicles):
+                for ev in v.contacts[seen[i]:]:
+                    if ev["kind"] == "collision":
+                        prox.contact(members[i].vid, str(ev["detail"]))
+                seen[i] = len(v.contacts)
+            if not any(going):
+                break
+            k += 1
+    finally:
+        for v in vehicles:
+            v.close()
+    results = [v.result() for v in vehicles]
+    _complete(lead, members, results, prox)
+    return FleetResult("fast", members, results, prox.table(), time.perf_counter() - wall0)
+
+
+# -- real time -----------------------------------------------------------------------------
+
+def _spec(m: Member, members: list[Member], config: Path, router: str) -> dict[str, Any]:
+    return {"vehicle": m.vid, "config": str(config), "router": router,
+            "world": m.world.model_dump(mode="json"), "start": m.sc.start.model_dump(mode="json"),
+            "offset": list(m.offset), "offsets": {o.vid: list(o.offset) for o in members},
+            "movers": m.movers}
+
+
+class _FleetTruth(TruthSamples):
+    """A vehicle's ground truth as the runner receives it: for its metrics (the latest sample,
+    events gathered) and for the fleet's proximity (world pose, contacts)."""
+
+    def __init__(self, vid: str, offset: Vec2, prox: Proximity) -> None:
+        super().__init__()
+        self.vid, self.offset, self.prox = vid, offset, prox
+
+    def __call__(self, sample: Any) -> None:
+        msg = json.loads(sample.payload.to_bytes())
+        with self.lock:
+            self.events += msg.get("events", [])
+            self.latest = msg
+        p, q = msg.get("position"), msg.get("attitude")
+        if p and q:
+            self.prox.update(self.vid, (p[0] + self.offset[0], p[1] + self.offset[1], p[2]),
+                             body_axis((q[0], q[1], q[2], q[3])), float(msg.get("t", 0.0)))
+        for ev in msg.get("events", []):
+            if ev.get("kind") == "collision":
+                self.prox.contact(self.vid, str(ev.get("detail", "")))
+
+
+def run_fleet_realtime(lead: Scenario, members: list[Member], out: Path,
+                       progress: Progress | None = None,
+                       announce: Callable[[str], None] | None = None) -> FleetResult:
+    """N daemons and N fakes processes, all Zenoh clients of one ``rqd router``."""
+    from rqd.net.client import Client, StateWaiter
+    from rqd.runtime.procs import first_line, free_port, spawn, stop_all
+    from rqd.sim.realtime import Drive, finish, write_run_config
+    wall0 = time.monotonic()
+    out.mkdir(parents=True, exist_ok=True)
+    g = members[0].cfg.vehicle.geometry
+    prox = Proximity([m.vid for m in members], g.wheel_radius, g.width_rolling / 2)
+    router_ep = f"tcp/127.0.0.1:{free_port()}"
+    router: subprocess.Popen[str] | None = None
+    fakes: dict[str, subprocess.Popen[str]] = {}
+    daemons: dict[str, subprocess.Popen[str]] = {}
+    client: Client | None = None
+    subs: list[Any] = []
+    drives: dict[str, Drive] = {}
+    events: dict[str, list[dict[str, Any]]] = {m.vid: [] for m in members}
+    failures: dict[str, str] = {}
+    failure = ""
+    fc_ports: dict[str, int] = {}
+    rcs: dict[str, tuple[int | None, int | None]] = {}
+    router_rc: int | None = None
+    try:
+        router = spawn(["router", "--config", str(bundled_config_dir() / "router.toml"),
+                         "--listen", router_ep], out / "router.log")
+        line = first_line(router, ROUTER_TIMEOUT)
+        if not line.startswith("{"):
+            raise RuntimeError(f"rqd router did not start: {line!r}; see {out / 'router.log'}")
+        if announce is not None:
+            announce(f"rqd sim: {len(members)} vehicles ({', '.join(m.vid for m in members)})"
+                     f" through the router {router_ep} (rqd fleet watch --connect "
+                     f"{router_ep})")
+        for m in members:
+            vout = out / m.vid
+            vout.mkdir(parents=True, exist_ok=True)
+            fc_ports[m.vid] = fc = free_port(socket.SOCK_DGRAM)
+            cfg_path = write_run_config(m.cfg, vout, fc, free_port(), 0, router=router_ep)
+            spec = vout / "fleet-fakes.json"
+            spec.write_text(json.dumps(_spec(m, members, cfg_path, router_ep)))
+            fakes[m.vid] = spawn(["fakes", str(spec)], vout / "fakes.log",
+                                  module="rqd.sim.fleet")
+        for m in members:
+            line = first_line(fakes[m.vid], ROUTER_TIMEOUT)
+            if not line.startswith("{"):
+                raise RuntimeError(f"{m.vid}: the fakes did not start: {line!r}; see "
+                                   f"{out / m.vid / 'fakes.log'}")
+        for m in members:
+            vout = out / m.vid
+            daemons[m.vid] = spawn(["run", "--config", str(vout / "run-config.toml"),
+                                     "--log", str(vout / "log.mcap")], vout / "daemon.log")
+        client = Client(members[0].cfg.zenoh, connect=(router_ep,))
+        barrier = threading.Barrier(len(members))
+        for m in members:
+            vout = out / m.vid
+            states = StateWaiter()
+            client.on_state(states, vehicle=m.vid)
+            client.on_event(events[m.vid].append, vehicle=m.vid)
+            truth = _FleetTruth(m.vid, m.offset, prox)
+            subs.append(client.session.declare_subscriber(truth_key(m.vid), truth))
+            cb = None if progress is None else (lambda t, s, vid=m.vid: progress(vid, t, s))
+
+            def ready(b: threading.Barrier = barrier) -> None:
+                # the fleet starts together (fast runs do too); a vehicle that never comes
+                # up breaks the barrier and the others go on
+                try:
+                    b.wait(timeout=READY_WAIT)
+                except threading.BrokenBarrierError:
+                    pass
+
+            drives[m.vid] = Drive(m.cfg, m.sc, client, m.vid, states, truth,
+                                  fc_ports[m.vid],
+                                  [("daemon", daemons[m.vid], vout / "daemon.log"),
+                                   ("fakes", fakes[m.vid], vout / "fakes.log"),
+                                   ("router", router, out / "router.log")],
+                                  f"{vout / 'daemon.log'} and {vout / 'fakes.log'}", cb, ready)
+
+        def drive(vid: str) -> None:
+            try:
+                drives[vid].run()
+            except RuntimeError as e:
+                failures[vid] = str(e)
+                barrier.abort()
+            except Exception as e:  # a thread must report, not vanish
+                failures[vid] = f"{vid}: {type(e).__name__}: {e}"
+                barrier.abort()
+
+        threads = [threading.Thread(target=drive, args=(m.vid,), name=f"drive-{m.vid}")
+                   for m in members]
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join()
+    except RuntimeError as e:
+        failure = str(e)
+    finally:
+        for sub in subs:
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+        if client is not None:
+            client.close()
+        d_rc = stop_all([daemons[m.vid] for m in members if m.vid in daemons])
+        f_rc = stop_all([fakes[m.vid] for m in members if m.vid in fakes])
+        router_rc = stop_all([router])[0] if router is not None else None
+        dmap = dict(zip([m.vid for m in members if m.vid in daemons], d_rc, strict=True))
+        fmap = dict(zip([m.vid for m in members if m.vid in fakes], f_rc, strict=True))
+        rcs = {m.vid: (dmap.get(m.vid), fmap.get(m.vid)) for m in members}
+    wall = time.monotonic() - wall0
+    results = []
+    for m in members:
+        why = failures.get(m.vid, "") or failure
+        r = finish(drives.get(m.vid), m.cfg, m.sc, why, rcs[m.vid][0], rcs[m.vid][1],
+                   events[m.vid], out / m.vid, wall)
+        r.figures["router_exit"] = router_rc
+        results.append(r)
+    _complete(lead, members, results, prox)
+    return FleetResult("realtime", members, results, prox.table(), wall, failure)
+
+
+READY_WAIT = 60.0  # s a ready vehicle waits for the others before it starts its script
+
+
+# -- the fake hardware of one fleet vehicle (a process of the real-time run) ----------------
+
+def fakes_main(spec_path: str) -> int:
+    """``python -m rqd.sim.fleet fakes SPEC``: :class:`rqd.sim.rig.FakeHardware` for one vehicle
+    of a fleet, its ground truth published through the router (with the attitude, which the
+    others need for its wheel's box), the others' truth moving their boxes in its world."""
+    from rqd.config import ConfigError, load_config
+    from rqd.net.session import open_session
+    from rqd.sim.rig import FakeHardware
+    from rqd.sim.scenario import Start
+
+    try:
+        spec = json.loads(Path(spec_path).read_text())
+        cfg = load_config(spec["config"])
+        world = World.model_validate(spec["world"])
+        start = Start.model_validate(spec["start"])
+    except (OSError, ValueError, KeyError, ConfigError) as e:
+        print(f"rqd.sim.fleet fakes: bad spec {spec_path}: {e}", file=sys.stderr)
+        return 2
+    vid: str = spec["vehicle"]
+    me = spec["offset"]
+    offsets: dict[str, list[float]] = spec["offsets"]
+    movers: dict[str, int] = spec["movers"]
+    g = cfg.vehicle.geometry
+    radius, hw_ = g.wheel_radius, g.width_rolling / 2
+    try:
+        hw = FakeHardware(cfg, world=world, start=start)
+        hw.start_all()
+    except OSError as e:
+        print(f"rqd.sim.fleet fakes: cannot open the fakes' ports (fc udp {cfg.fakes.fc_port}, "
+              f"servo tcp {cfg.fakes.servo_port}): {e}", file=sys.stderr)
+        return 1
+    collider = collider_of(hw.plant)
+    stop = threading.Event()
+    session = open_session(cfg.zenoh, mode="client", connect=(spec["router"],), listen=())
+
+    def on_truth(sample: Any) -> None:
+        other = str(sample.key_expr).split("/")[1]
+        if other == vid or other not in movers:
+            return
+        try:
+            msg = json.loads(sample.payload.to_bytes())
+            p, q = msg["position"], msg["attitude"]
+            off = offsets[other]
+            box = wheel_box((p[0] + off[0] - me[0], p[1] + off[1] - me[1], p[2]),
+                            body_axis((q[0], q[1], q[2], q[3])), radius, hw_,
+                            mover_name(other))
+        except (ValueError, KeyError, IndexError, TypeError):
+            return
+        with hw.runner.lock:
+            collider.move(movers[other], box)
+
+    sub = session.declare_subscriber(truth_key("*"), on_truth)
+
+    def publish() -> None:
+        pub = session.declare_publisher(truth_key(vid))
+        period = 1.0 / TRUTH_RATE
+        nxt = time.monotonic()
+        while not stop.is_set():
+            with hw.runner.lock:
+                evs = [{"kind": str(e.kind), "t": e.t, "detail": e.detail}
+                       for e in hw.plant.drain_events()]
+                msg = truth_sample(hw.plant, evs)
+                msg["attitude"] = [float(x) for x in hw.plant.attitude()]
+            pub.put(json.dumps(msg))
+            nxt += period
+            time.sleep(max(0.0, nxt - time.monotonic()))
+
+    th = threading.Thread(target=publish, name="fleet-truth", daemon=True)
+    th.start()
+    print(json.dumps({**hw.endpoints(), "vehicle": vid, "router": spec["router"]}), flush=True)
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, lambda *_: stop.set())
+    rc = 0
+    try:
+        while not stop.wait(0.2):
+            if hw.error is not None:
+                print(f"rqd.sim.fleet fakes: plant thread failed: {hw.error!r}",
+                      file=sys.stderr)
+                rc = 1
+                break
+    finally:
+        stop.set()
+        th.join(2.0)
+        sub.undeclare()
+        session.close()
+        hw.stop_all()
+    return rc
+
+
+# -- reports ---------------------------------------------------------------------------------
+
+def fleet_table(res: FleetResult) -> str:
+    """One row per vehicle: scenario, start, verdict, closest approach, contacts, why."""
+    from rqd.bench.stats import table
+
+    def num(x: Any, fmt: str = ".3f") -> str:
+        return format(x, fmt) if isinstance(x, int | float) and math.isfinite(x) else "-"
+
+    rows = [["vehicle", "scenario", "start [m]", "yaw [deg]", "pass", "sim [s]", "nearest",
+             "min dist [m]", "min gap [m]", "contacts", "why"]]
+    for m, r in zip(res.members, res.results, strict=True):
+        f = r.figures
+        rows.append([m.vid, r.scenario, f"({m.offset[0]:+.2f}, {m.offset[1]:+.2f})",
+                     f"{math.degrees(m.sc.start.yaw):.0f}", "PASS" if r.passed else "FAIL",
+                     f"{r.sim_time:.1f}", str(f.get("nearest_vehicle") or "-"),
+                     num(f.get("min_vehicle_distance_m")), num(f.get("min_vehicle_gap_m")),
+                     str(f.get("vehicle_contacts", 0)), (r.failure or "")[:60]])
+    n_ok = sum(1 for r in res.results if r.passed)
+    head = (f"fleet of {len(res.results)} ({res.mode}): {'PASSED' if res.passed else 'FAILED'}"
+            f"  {n_ok}/{len(res.results)} vehicles passed in {res.wall_time:.1f} s wall")
+    lines = [head, table(rows)]
+    if res.failure:
+        lines.insert(1, f"  why: {res.failure}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m rqd.sim.fleet fakes SPEC``."""
+    args = sys.argv[1:] if argv is None else argv
+    if len(args) == 2 and args[0] == "fakes":
+        return fakes_main(args[1])
+    print("usage: python -m rqd.sim.fleet fakes SPEC.json", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

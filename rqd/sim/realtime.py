@@ -1,0 +1,313 @@
+"""``rqd sim --realtime``: the daemon against the fakes over the real protocols on loopback.
+
+Three processes, as on the vehicle plus a ground station: ``rqd fakes`` (plant, fake flight
+controller on UDP, fake servo behind socketcand), ``rqd run`` (the daemon: MAVSDK to the fake
+FC, python-can to the fake servo, Zenoh for commands), and this one, which plays the
+scenario's script over Zenoh exactly as ``rqd cmd`` would and measures. Free ports are picked
+for every link; both children are stopped (SIGTERM, then SIGKILL) whatever happens.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import socket
+import subprocess
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from rqd.config import Config
+from rqd.net.client import Client, StateWaiter
+from rqd.runtime.procs import first_line, free_port, port_free, spawn, stop
+from rqd.sim.fast import SimResult, links_ready
+from rqd.sim.metrics import Metrics
+from rqd.sim.pilot import MavlinkPilot, angle_max_of
+from rqd.sim.rig import truth_key
+from rqd.sim.scenario import Scenario, ScriptRunner
+
+READY_TIMEOUT = 45.0  # s for fakes + daemon to come up and the links to be ok
+COMMAND_TIMEOUT = 5.0  # s per command round trip
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def write_run_config(cfg: Config, out: Path, fc_port: int, servo_port: int,
+                     zenoh_port: int, router: str | None = None) -> Path:
+    """A config for this run: the given config with fresh loopback ports and logs in ``out``;
+    the daemon a Zenoh peer listening on ``zenoh_port``, or a client of ``router``."""
+    data = cfg.model_dump(mode="json", exclude_none=True)
+    data["links"]["fc"]["url"] = f"udpout://127.0.0.1:{fc_port}"
+    data["links"]["servo"].update(interface="socketcand", host="127.0.0.1", port=servo_port)
+    data["fakes"].update(fc_port=fc_port, servo_port=servo_port)
+    if router is None:
+        data["zenoh"].update(listen=[f"tcp/127.0.0.1:{zenoh_port}"], connect=[], mode="peer")
+    else:
+        data["zenoh"].update(listen=[], connect=[router], mode="client")
+    data["logging"]["directory"] = str(out)
+    lines: list[str] = []
+
+    def emit(prefix: str, d: dict[str, Any]) -> None:
+        scalars = {k: v for k, v in d.items() if not isinstance(v, dict)}
+        tables = {k: v for k, v in d.items() if isinstance(v, dict)}
+        if scalars:
+            lines.append(f"[{prefix}]")
+            lines.extend(f"{k} = {_toml_value(v)}" for k, v in scalars.items())
+            lines.append("")
+        for k, v in tables.items():
+            emit(f"{prefix}.{k}" if prefix else k, v)
+
+    for section, body in data.items():
+        emit(section, body)
+    p = out / "run-config.toml"
+    p.write_text("# written by rqd sim --realtime for one run\n" + "\n".join(lines))
+    return p
+
+
+class TruthSamples:
+    """The fakes' ground truth as it arrives on ``rqd/<vid>/sim/truth`` (a Zenoh callback):
+    the latest sample and the plant events since the last :meth:`take`."""
+
+    def __init__(self) -> None:
+        self.latest: dict[str, Any] | None = None
+        self.events: list[dict[str, Any]] = []
+        self.lock = threading.Lock()
+
+    def __call__(self, sample: Any) -> None:
+        msg = json.loads(sample.payload.to_bytes())
+        with self.lock:
+            self.events += msg.get("events", [])
+            self.latest = msg
+
+    def take(self) -> dict[str, Any] | None:
+        with self.lock:
+            if self.latest is None:
+                return None
+            out = dict(self.latest, events=self.events)
+            self.events = []
+            return out
+
+
+def _zenoh_port(cfg: Config) -> int:
+    for e in cfg.zenoh.listen:
+        if e.startswith("tcp/") and e.rsplit(":", 1)[-1].isdigit():
+            return int(e.rsplit(":", 1)[-1])
+    return 0
+
+
+def choose_ports(cfg: Config, free: bool) -> tuple[int, int, int]:
+    """(fc UDP, servo TCP, Zenoh TCP): the config's own, so that ``rqd cmd`` and ``rqd watch``
+    find the run with their defaults, unless ``free`` or one is taken (then fresh ones)."""
+    want = (cfg.fakes.fc_port, cfg.fakes.servo_port, _zenoh_port(cfg))
+    kinds = (socket.SOCK_DGRAM, socket.SOCK_STREAM, socket.SOCK_STREAM)
+    out = []
+    for port, kind in zip(want, kinds, strict=True):
+        out.append(port if not free and port and port_free(port, kind) else free_port(kind))
+    return out[0], out[1], out[2]
+
+
+def _newer_than(states: StateWaiter, seen: int) -> Callable[[dict[str, Any]], bool]:
+    """A wait predicate: a state message arrived after the ``seen``-th."""
+    return lambda _s: states.count > seen
+
+
+@dataclass
+class Drive:
+    """One vehicle's script played over Zenoh (the loop of a real-time run)."""
+
+    cfg: Config
+    sc: Scenario
+    client: Client
+    vid: str
+    states: StateWaiter
+    truth: TruthSamples
+    fc_port: int
+    procs: list[tuple[str, subprocess.Popen[str], Path]]
+    """(name, process, log) that must keep running."""
+    logs: str
+    progress: Callable[[float, dict[str, Any]], None] | None = None
+    ready: Callable[[], None] | None = None
+    """Called once the vehicle is ready, before the first step (a fleet's start line)."""
+    runner: ScriptRunner = field(init=False)
+    metrics: Metrics = field(init=False)
+    t_sim: float = 0.0
+    loop_stats: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.runner = ScriptRunner(self.sc)
+        self.metrics = Metrics(self.cfg, self.sc)
+
+    def run(self) -> None:
+        """Play the script to its end; RuntimeError names what broke."""
+        states, runner, metrics, sc = self.states, self.runner, self.metrics, self.sc
+        first = states.wait(lambda s: links_ready(s), READY_TIMEOUT)
+        if first is None:
+            raise RuntimeError(f"{self.vid}: the daemon's links did not come up within "
+                               f"{READY_TIMEOUT:g} s; see {self.logs}")
+        if self.ready is not None:
+            self.ready()
+            first = states.latest or first
+        metrics.ready_at = float(first["t"])
+        t_start = float(first["t"])
+        seen = states.count
+        pilot: MavlinkPilot | None = None
+        try:
+            while not runner.finished:
+                for name, proc, log in self.procs:
+                    if proc.poll() is not None:
+                        raise RuntimeError(f"{self.vid}: the {name} exited with "
+                                           f"{proc.returncode}; see {log}")
+                s = states.wait(_newer_than(states, seen), 1.0)
+                if s is None:
+                    continue
+                seen = states.count
+                self.t_sim = t_sim = float(s["t"])
+                if t_sim - t_start > sc.time_limit:
+                    runner.failed = (f"time limit {sc.time_limit:g} s reached at step "
+                                     f"{runner.index}")
+                    break
+                tr = self.truth.take()
+                if tr is not None:
+                    metrics.on_sample(t_sim, s, tr)
+                if self.progress is not None:
+                    self.progress(t_sim, s)
+                if pilot is not None and pilot.finished:
+                    p = pilot.pilot
+                    pilot.stop()
+                    runner.on_reply(t_sim, {"ok": True} if p.phase == "done" else
+                                    {"ok": False, "error": {"code": "pilot",
+                                                            "message": p.failure or pilot.error}})
+                    pilot = None
+                step = runner.poll(t_sim, s)
+                if step is not None and step.pilot is not None:
+                    # the RC pilot: a ground station on the fake FC's UDP port, system id 255
+                    sysid = int(self.cfg.fakes.fc_params.get("SYSID_MYGCS", 255))
+                    pilot = MavlinkPilot(step.pilot, self.fc_port, angle_max_of(self.cfg),
+                                         sysid=sysid)
+                    metrics.pilot = pilot.pilot
+                    pilot.start()
+                elif step is not None:
+                    reply = self.client.command(step.verb, step.args, vehicle=self.vid,
+                                                timeout=COMMAND_TIMEOUT)
+                    runner.on_reply(float(states.latest["t"]) if states.latest else t_sim,
+                                    reply)
+            if states.latest is not None:
+                self.loop_stats = states.latest.get("loop", {})
+        finally:
+            if pilot is not None:
+                pilot.stop()
+
+
+def run_realtime(cfg: Config, sc: Scenario, out: Path,
+                 progress: Callable[[float, dict[str, Any]], None] | None = None,
+                 free_ports: bool = False,
+                 announce: Callable[[str], None] | None = None) -> SimResult:
+    """Run ``sc`` in real time against the fakes; the flight log lands in ``out/log.mcap``."""
+    wall0 = time.monotonic()
+    out.mkdir(parents=True, exist_ok=True)
+    fc_port, servo_port, z_port = choose_ports(cfg, free_ports)
+    truth_port = free_port()
+    if announce is not None:
+        announce(f"rqd sim: zenoh tcp/127.0.0.1:{z_port} (rqd cmd status --connect "
+                 f"tcp/127.0.0.1:{z_port}), fc udpout://127.0.0.1:{fc_port}, servo "
+                 f"socketcand 127.0.0.1:{servo_port}")
+    run_cfg = write_run_config(cfg, out, fc_port, servo_port, z_port)
+    fakes = daemon = None
+    client: Client | None = None
+    drive: Drive | None = None
+    events: list[dict[str, Any]] = []
+    failure = ""
+    try:
+        fakes = spawn(["fakes", "--config", str(run_cfg), "--scenario", sc.name,
+                        "--truth", f"tcp/127.0.0.1:{truth_port}"],
+                       out / "fakes.log")
+        line = first_line(fakes, 20.0)
+        if not line.startswith("{"):
+            raise RuntimeError(f"rqd fakes did not start: {line!r}; see {out / 'fakes.log'}")
+        daemon = spawn(["run", "--config", str(run_cfg), "--log", str(out / "log.mcap")],
+                        out / "daemon.log")
+        z = cfg.zenoh.model_copy(update={"listen": (f"tcp/127.0.0.1:{z_port}",),
+                                         "connect": ()})
+        client = Client(z, connect=(f"tcp/127.0.0.1:{z_port}", f"tcp/127.0.0.1:{truth_port}"))
+        states = StateWaiter()
+        client.on_state(states)
+        client.on_event(events.append)
+        truth = TruthSamples()
+        sub = client.session.declare_subscriber(truth_key(z.vehicle_id), truth)
+        drive = Drive(cfg, sc, client, z.vehicle_id, states, truth, fc_port,
+                      [("daemon", daemon, out / "daemon.log"),
+                       ("fakes", fakes, out / "fakes.log")],
+                      f"{out / 'daemon.log'} and {out / 'fakes.log'}", progress)
+        drive.run()
+        sub.undeclare()
+    except RuntimeError as e:
+        failure = str(e)
+    finally:
+        if client is not None:
+            client.close()
+        rc_daemon = stop(daemon)
+        rc_fakes = stop(fakes)
+    return finish(drive, cfg, sc, failure, rc_daemon, rc_fakes, events, out,
+                  time.monotonic() - wall0)
+
+
+def with_trail(failure: str, runner: ScriptRunner, events: list[dict[str, Any]],
+               most: int = 4) -> str:
+    """``failure`` followed by the vehicle's mode changes and failsafes since the failed step
+    was sent (its last ``most``): a timed-out wait then says what the vehicle did instead."""
+    if not failure or not runner.records or runner.records[-1].sent_at is None:
+        return failure
+    t0 = runner.records[-1].sent_at
+    said = [f"{e['kind']}: {e.get('message', '')}" for e in events
+            if e.get("kind") in ("mode", "failsafe") and float(e.get("t", t0)) >= t0]
+    return f"{failure}; since it was sent: {' | '.join(said[-most:])}" if said else failure
+
+
+def plant_stalls(log: Path) -> tuple[int, float]:
+    """(how many times, the longest [s]) the host starved the fakes' plant so that it fell
+    behind real time and skipped ahead, from the summary ``rqd fakes`` writes to its log as it
+    stops; (0, 0.0) when it wrote none. While the plant stands still the daemon's reference runs
+    on, so tracking figures of such a run measure the host as much as the vehicle."""
+    try:
+        text = log.read_text(errors="replace")
+    except OSError:
+        return 0, 0.0
+    m = _STALL_SUMMARY.search(text)
+    return (int(m.group(1)), float(m.group(2))) if m else (0, 0.0)
+
+
+_STALL_SUMMARY = re.compile(r"rqd fakes: (\d+) stalls, the longest ([0-9.]+) s")
+
+
+def finish(drive: Drive | None, cfg: Config, sc: Scenario, failure: str,
+           rc_daemon: int | None, rc_fakes: int | None, events: list[dict[str, Any]],
+           out: Path, wall: float) -> SimResult:
+    """The result of one vehicle's real-time run."""
+    runner = drive.runner if drive is not None else ScriptRunner(sc)
+    metrics = drive.metrics if drive is not None else Metrics(cfg, sc)
+    if not failure and rc_daemon not in (0, None):
+        failure = f"the daemon did not stop cleanly (exit {rc_daemon}); see {out / 'daemon.log'}"
+    failure = failure or with_trail(runner.failed, runner, events)
+    figures = metrics.figures(runner, events)
+    figures["daemon_exit"] = rc_daemon
+    figures["fakes_exit"] = rc_fakes
+    figures["daemon_loop"] = drive.loop_stats if drive is not None else {}
+    figures["plant_stalls"], figures["plant_longest_stall_s"] = plant_stalls(out / "fakes.log")
+    crit = metrics.judge(figures)
+    passed = not failure and all(c["pass"] for c in crit)
+    return SimResult(sc.name, passed, drive.t_sim if drive is not None else 0.0, wall,
+                     figures, crit, runner.summary(), failure, events, metrics.trace,
+                     metrics.modes, dict(sc.paper), list(sc.world.boxes))
