@@ -17,17 +17,15 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from rqd.config import Config
-from rqd.core.requests import RequestError, parse_request
 from rqd.drivers.fake.fc import FakeFC
-from rqd.drivers.fake.mocap import MocapSensor
 from rqd.drivers.fake.plant import Plant
 from rqd.drivers.fake.servo import FakeRmdx
 from rqd.drivers.fake.world import World
-from rqd.pipeline.tick import Tick, TickResult, state_message
-from rqd.runtime.clock import LoopTiming
-from rqd.sim.inproc import InProcessFc, InProcessServo, apply, snapshot
+from rqd.pipeline.tick import TickResult
+from rqd.runtime.shell import ScriptedRequest, Shell
 from rqd.sim.rig import place
 from rqd.sim.scenario import Start
+from rqd.sim.virtual import VirtualRig, uses_mocap
 
 Frame = tuple[int, bytes]
 
@@ -151,75 +149,62 @@ class FaultSim:
         self.plant = Plant(cfg.vehicle, rate=cfg.fakes.plant_rate, world=world or World(),
                            seed=cfg.fakes.seed)
         place(self.plant, start or Start(posture="flat"))
-        self.fake_fc = FakeFC(cfg, self.plant, now=0.0)
-        self.motor = FakeRmdx(cfg.links.servo.motor_id, cfg.vehicle.wheel, self.plant)
         self.servo_faults = ServoFaults(seed=seed)
         self.fc_faults = FcFaults()
-        self.wire = FaultyServo(self.motor, self.servo_faults)
-        self.fcw = FaultyFc(self.fake_fc, self.fc_faults)
-        self.fc = InProcessFc(cfg, self.fcw)
-        self.servo = InProcessServo(cfg, self.wire)
-        self.tick = Tick(cfg)
-        # stamped and received on the harness clock, which a frozen plant falls behind (as
-        # the real mocap's steady clock and the daemon's receipt times do in real time)
-        self.mocap = (MocapSensor(cfg.fakes.sensors, seed=cfg.fakes.seed,
-                                  stamp_clock=lambda: self.t)
-                      if self.tick.fusion.enabled else None)
+        # mocap stamped and received on the harness clock, which a frozen plant falls behind
+        # (as the real mocap's steady clock and the daemon's receipt times do in real time)
+        self.rig = VirtualRig(
+            cfg, self.plant, mocap=uses_mocap(cfg),
+            fc_device=lambda fc: FaultyFc(fc, self.fc_faults),
+            servo_device=lambda dev: FaultyServo(dev, self.servo_faults),
+            fc_filter=lambda msgs: self.fcw.filter(msgs), mocap_clock=lambda: self.t)
+        self.fake_fc, self.motor = self.rig.fake_fc, self.rig.fake_servo
+        self.fc, self.servo = self.rig.fc, self.rig.servo
+        self.fcw: FaultyFc = self.fc.fc  # type: ignore[assignment]
+        self.wire: FaultyServo = self.servo.device
+        self.mocap = self.rig.mocap
         """The motion capture (when the config's pose comes from it); ``mocap.faults``."""
-        self._arrived: list[Any] = []
+        self.events: list[dict[str, Any]] = []
+        self.states: list[dict[str, Any]] = []
+        self.truth: list[tuple[float, float, float, float]] = []
+        """(t, x, y, theta) of the plant at every state sample."""
+        self.shell = Shell(cfg, self.rig.io, on_event=[self.events.append],
+                           on_state=[self._on_state], log_events=False)
+        self.tick = self.shell.tick
         self.h = 1.0 / cfg.fakes.plant_rate
-        self.state_dt = 1.0 / cfg.zenoh.state_rate
-        self.timing = LoopTiming(1.0 / cfg.loop.rolling_rate, cfg.loop.stall_threshold)
         self.t = 0.0
         self.n = 0
         self._next_ctrl = 0.0
-        self._next_state = 0.0
-        self.state: dict[str, Any] | None = None
-        self.states: list[dict[str, Any]] = []
-        self.events: list[dict[str, Any]] = []
         self.plant_events: list[dict[str, Any]] = []
         self.results: list[TickResult] = []
         self.keep_results = False
-        self.errors: list[str] = []
-        self._pending: list[Any] = []
+        self._pending: list[ScriptedRequest] = []
         self._replies: dict[int, dict[str, Any]] = {}
-        self.truth: list[tuple[float, float, float, float]] = []
-        """(t, x, y, theta) of the plant at every state sample."""
+        self._asked = 0
         self.hooks: list[Callable[[FaultSim], None]] = []
         """Called every plant step (after the tick, before the plant steps)."""
         self.frozen_until = -math.inf
         """Until this time [s] plant, fake FC, servo and mocap stand still and say nothing
         while the tick runs on (a stalled fakes process; its plant freezes with it)."""
 
+    @property
+    def state(self) -> dict[str, Any] | None:
+        """The newest state message."""
+        return self.shell.last_state
+
+    def _on_state(self, t: float, msg: dict[str, Any], snap: Any, res: Any) -> None:
+        self.states.append(msg)
+        p = self.plant.position()
+        self.truth.append((t, float(p[0]), float(p[1]), self.plant.theta()))
+
     # -- stepping --------------------------------------------------------------------------
     def _control(self) -> None:
         t = self.t
-        self.timing.record(self._next_ctrl, t)
-        self.fc.heartbeat(t)
-        snap = snapshot(t, self.fc, self.servo)
-        envs = [env for env, _ in self._pending]
-        self._pending = []
-        res = self.tick.step(t, snap, envs, self._arrived)
-        self._arrived = []
-        for sample in res.forward:
-            self.fc.vision(sample, t)
-        if self.keep_results:
+        self.shell.timing.record(self._next_ctrl, t)
+        requests, self._pending = self._pending, []
+        res = self.shell.step(t, requests, self.rig.take_mocap())
+        if self.keep_results and res is not None:
             self.results.append(res)
-        for r in res.output.replies:
-            self._replies[r.request_id] = r.reply.to_json()
-        heading = res.estimate.heading if res.estimate is not None else 0.0
-        apply(res.actuation, heading, t, self.fc, self.servo)
-        self.events.extend(ev.to_json() for ev in res.output.events)
-        if t + 1e-9 >= self._next_state:
-            self._next_state += self.state_dt
-            rep = self.timing.report()
-            self.state = state_message(t, snap, res, self.tick.energy,
-                                       {"period_s": self.tick.period(),
-                                        "late_p99_s": rep.late_p99_s, "missed": rep.missed},
-                                       self.cfg.vehicle)
-            self.states.append(self.state)
-            p = self.plant.position()
-            self.truth.append((t, float(p[0]), float(p[1]), self.plant.theta()))
         self._next_ctrl += self.tick.period()
 
     def step(self) -> None:
@@ -229,18 +214,9 @@ class FaultSim:
             self._control()
         for hook in self.hooks:
             hook(self)
-        if t < self.frozen_until:  # the fakes' process stalled: nothing moves or reports
-            self.n += 1
-            self.t = self.n * self.h
-            return
-        self.fc.on_tick(self.fcw.filter(self.fake_fc.tick(t)), t)
-        self.servo.tick(t)
-        if self.mocap is not None:
-            behind = t - self.plant.t
-            self._arrived.extend((at + behind, m) for at, m in self.mocap.poll(self.plant))
-        self.plant.step(self.h)
-        for ce in self.plant.drain_events():
-            self.plant_events.append({"kind": str(ce.kind), "t": ce.t, "detail": ce.detail})
+        if t >= self.frozen_until:  # else the fakes' process stalled: nothing moves or reports
+            self.rig.advance(t, self.h)
+            self.plant_events.extend(self.rig.take_events())
         self.n += 1
         self.t = self.n * self.h
 
@@ -279,17 +255,15 @@ class FaultSim:
     def command(self, verb: str, args: dict[str, Any] | None = None,
                 timeout: float = 5.0) -> dict[str, Any]:
         """Submit a request as a Zenoh command would be; run until its reply."""
-        try:
-            req = parse_request(verb, args or {}, speed_max=self.cfg.controllers.mpc.speed_max)
-        except RequestError as e:
-            return e.reply().to_json()
-        env = self.tick.envelope(req)
-        self._pending = [*self._pending, (env, verb)]
+        self._asked += 1
+        key = self._asked
+        self._pending = [*self._pending, ScriptedRequest(
+            verb, args or {}, lambda body: self._replies.__setitem__(key, body))]
         end = self.t + timeout
         while self.t < end:
             self.step()
-            if env.id in self._replies:
-                return self._replies.pop(env.id)
+            if key in self._replies:
+                return self._replies.pop(key)
         raise AssertionError(f"no reply to {verb} within {timeout} s: {_brief(self.state)}")
 
     # -- common sequences --------------------------------------------------------------------
@@ -435,13 +409,7 @@ class LiveRig:
         self.daemon.timing.record = record  # type: ignore[method-assign]
         self.published: list[dict[str, Any]] = []
         """Every event the daemon published (to check that all arrived)."""
-        publish = self.daemon._event
-
-        def event(ev: dict[str, Any]) -> None:
-            self.published.append(ev)
-            publish(ev)
-
-        self.daemon._event = event  # type: ignore[method-assign]
+        self.daemon.shell.on_event.append(self.published.append)
         self.loop = asyncio.new_event_loop()
         self._error: list[BaseException] = []
 

@@ -70,6 +70,9 @@ class StandInIO:
     def take_errors(self) -> list[str]:
         return []
 
+    def external_pose(self, sample: Any, now: float) -> None:
+        return None
+
 
 def _cfg(sim_config: Config, port: int, tmp: Path) -> Config:
     return sim_config.model_copy(update={
@@ -167,6 +170,6 @@ async def test_tick_failure_makes_safe(sim_config: Config, tmp_path: Path) -> No
 
 
 def test_safe_actuation_is_safe() -> None:
-    from rqd.runtime.daemon import SAFE
+    from rqd.runtime.shell import SAFE
     assert SAFE.wheel == "hold" and SAFE.rotors == (0.0, 0.0, 0.0, 0.0)
     assert SAFE.setpoint is None and not SAFE.flight_actions and SAFE.disarm is None

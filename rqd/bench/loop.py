@@ -98,6 +98,9 @@ class _StandInIO:
     def take_errors(self) -> list[str]:
         return []
 
+    def external_pose(self, sample: Any, now: float) -> None:
+        return None
+
 
 async def _helper(*args: str) -> asyncio.subprocess.Process:
     """``python -m rqd.bench.loop ARGS`` with its stdout piped."""
@@ -138,7 +141,7 @@ async def _daemon_vs_bare(hz: int, seconds: float, flood: bool) -> dict[str, Any
         procs.append(await _helper("bare", str(hz), str(seconds)))
         bare_proc = procs[-1]
         await _line(bare_proc, START_TIMEOUT)  # "go"
-        d.timing = LoopTiming(1.0 / hz, STALL)
+        d.shell.timing = LoopTiming(1.0 / hz, STALL)
         stats0 = dict(d.api.stats.__dict__) if d.api is not None else {}
         bare = json.loads(await _line(bare_proc, seconds + START_TIMEOUT))
         rep = d.timing.report()

@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal, Protocol
 
+from rqd.controllers.estimator import MocapSample
 from rqd.core.machine import FlightAction, FlightSetpoint
 
 Vec3 = tuple[float, float, float]
@@ -121,3 +122,44 @@ class Actuation:
     setpoint: FlightSetpoint | None = None
     disarm: str | None = None
     saturated: tuple[str, ...] = field(default_factory=tuple)
+
+
+class VehicleIO(Protocol):
+    """The vehicle as the shell's step sees it, whatever moves the data: the real drivers
+    (:class:`rqd.runtime.hardware.DriverIO`), the in-process adapters of virtual-time runs
+    (:class:`rqd.sim.inproc.InProcessIO`) or a test's stand-in. Every method is quick and
+    never blocks: the drivers' transports run elsewhere and only hand data over."""
+
+    def ready(self) -> bool:
+        """The links are up (what READY=1 waits for)."""
+        ...
+
+    def snapshot(self, now: float) -> Snapshot:
+        """What the drivers know at ``now`` [s]."""
+        ...
+
+    def apply(self, act: Actuation, heading: float, now: float) -> None:
+        """Send one tick's actuation; ``heading`` [rad, ENU] for flight setpoints."""
+        ...
+
+    def external_pose(self, sample: MocapSample, now: float) -> None:
+        """Forward a validated motion-capture pose to the flight controller's EKF."""
+        ...
+
+    def take_errors(self) -> list[str]:
+        """Driver errors since the last call (become events)."""
+        ...
+
+
+class Incoming(Protocol):
+    """One request from a command source (the Zenoh API, a scenario's script, a test),
+    waiting for the core's answer: a verb, its arguments (a JSON object), and where the
+    reply goes (called once)."""
+
+    @property
+    def verb(self) -> str: ...
+
+    @property
+    def payload(self) -> Any: ...
+
+    def reply(self, body: dict[str, Any]) -> None: ...

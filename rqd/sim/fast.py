@@ -16,20 +16,15 @@ from pathlib import Path
 from typing import Any
 
 from rqd.config import Config
-from rqd.core.requests import RequestError, parse_request
-from rqd.drivers.fake.fc import FakeFC
-from rqd.drivers.fake.mocap import MocapSensor
 from rqd.drivers.fake.plant import Plant
-from rqd.drivers.fake.servo import FakeRmdx
-from rqd.pipeline.pose_source import MocapArrival
-from rqd.pipeline.tick import Tick, state_message
-from rqd.runtime.clock import LoopTiming
-from rqd.runtime.recorder import Recorder, pose_message
-from rqd.sim.inproc import InProcessFc, InProcessPilot, InProcessServo, apply, snapshot
+from rqd.runtime.recorder import Recorder
+from rqd.runtime.shell import ScriptedRequest, Shell
+from rqd.sim.inproc import InProcessPilot
 from rqd.sim.metrics import Metrics
 from rqd.sim.pilot import Pilot, angle_max_of
 from rqd.sim.rig import place, truth_sample
 from rqd.sim.scenario import Scenario, ScriptRunner
+from rqd.sim.virtual import VirtualRig, uses_mocap
 
 
 @dataclass
@@ -79,8 +74,9 @@ def build_plant(cfg: Config, sc: Scenario) -> Plant:
 
 class FastVehicle:
     """One vehicle of a fast run, advanced one plant step at a time (:meth:`advance`): its
-    plant, fake FC and servo, tick, script runner and metrics. :func:`run_fast` runs one;
-    :mod:`rqd.sim.fleet` steps several together in one virtual time."""
+    fakes (:class:`~rqd.sim.virtual.VirtualRig`), the shell step, the script runner and the
+    metrics. :func:`run_fast` runs one; :mod:`rqd.sim.fleet` steps several together in one
+    virtual time."""
 
     def __init__(self, cfg: Config, sc: Scenario, out: Path | None = None,
                  progress: Callable[[float, dict[str, Any]], None] | None = None,
@@ -88,38 +84,39 @@ class FastVehicle:
         self.wall0 = time.perf_counter()
         self.cfg, self.sc, self.progress = cfg, sc, progress
         self.plant = plant if plant is not None else build_plant(cfg, sc)
-        self.fake_fc = FakeFC(cfg, self.plant, now=0.0)
-        self.fake_servo = FakeRmdx(cfg.links.servo.motor_id, cfg.vehicle.wheel, self.plant)
-        self.fc = InProcessFc(cfg, self.fake_fc)
-        self.servo = InProcessServo(cfg, self.fake_servo)
-        self.tick = Tick(cfg)
-        self.mocap = (MocapSensor(cfg.fakes.sensors, seed=cfg.fakes.seed)
-                      if self.tick.fusion.enabled else None)
-        """Motion capture of the plant, when the pose comes from it (estimator.pose_source)."""
-        self.arrived: list[MocapArrival] = []
+        rec: Recorder | None = None
+        if out is not None and cfg.logging.enabled:
+            rec = Recorder(out / "log.mcap", cfg.logging.chunk_seconds,
+                           rotate_seconds=cfg.logging.rotate_seconds)
+            rec.start()
+        self.events: list[dict[str, Any]] = []
+        self.rig = VirtualRig(cfg, self.plant, mocap=uses_mocap(cfg))
+        self.shell = Shell(cfg, self.rig.io, recorder=rec, on_event=[self.events.append],
+                           on_state=[self._on_state], log_events=False)
+        self.fake_fc, self.fc = self.rig.fake_fc, self.rig.fc
+        self.tick = self.shell.tick
         self.runner = ScriptRunner(sc)
         self.metrics = Metrics(cfg, sc)
-        self.rec: Recorder | None = None
-        if out is not None and cfg.logging.enabled:
-            self.rec = Recorder(out / "log.mcap", cfg.logging.chunk_seconds,
-                                rotate_seconds=cfg.logging.rotate_seconds)
-            self.rec.start()
         self.h = 1.0 / cfg.fakes.plant_rate
-        self.state_dt = 1.0 / cfg.zenoh.state_rate
-        self.timing = LoopTiming(1.0 / cfg.loop.rolling_rate, cfg.loop.stall_threshold)
         self.t = 0.0
         self.next_ctrl = 0.0
-        self.next_state = 0.0
-        self.last_state: dict[str, Any] | None = None
-        self.events: list[dict[str, Any]] = []
         self.contacts: list[dict[str, Any]] = []
         """Every event of the plant (collisions name the box or vehicle touched)."""
-        self.pending: dict[int, Any] = {}
         self.n = 0
         self.ready_at: float | None = None
         self.plant_events: list[dict[str, Any]] = []
         self.pilot: InProcessPilot | None = None
         self.running = True
+
+    @property
+    def rec(self) -> Recorder | None:
+        """The flight log (when the run writes one)."""
+        return self.shell.recorder
+
+    @property
+    def last_state(self) -> dict[str, Any] | None:
+        """The newest state message."""
+        return self.shell.last_state
 
     def advance(self) -> bool:
         """One plant step; False (and nothing done) once the run is over."""
@@ -132,84 +129,48 @@ class FastVehicle:
         self._step()
         return True
 
+    def _requests(self, t: float) -> list[ScriptedRequest]:
+        """The script's next step, as a request (or the scripted RC pilot, started here)."""
+        if self.ready_at is None and links_ready(self.last_state):
+            self.ready_at = t
+            self.metrics.ready_at = t
+        step = self.runner.poll(t, self.last_state) if self.ready_at is not None else None
+        if step is None:
+            return []
+        if step.pilot is not None:
+            self.pilot = InProcessPilot(Pilot(step.pilot, angle_max_of(self.cfg)), self.fc)
+            self.metrics.pilot = self.pilot.pilot
+            if self.rec:
+                self.rec.write("/request", t, {"verb": "pilot",
+                                               "args": step.pilot.model_dump(mode="json")})
+            return []
+        return [ScriptedRequest(step.verb, step.args,
+                                lambda body: self.runner.on_reply(self.t, body))]
+
+    def _on_state(self, t: float, msg: dict[str, Any], snap: Any, res: Any) -> None:
+        truth = truth_sample(self.plant, self.plant_events)
+        truth.setdefault("yaw", self.plant.yaw())
+        self.metrics.on_sample(t, msg, truth)
+        self.plant_events = []
+        if self.progress is not None:
+            self.progress(t, msg)
+
     def _step(self) -> None:
-        cfg, t, rec, runner, tick = self.cfg, self.t, self.rec, self.runner, self.tick
-        fc, servo, plant = self.fc, self.servo, self.plant
+        t = self.t
         if t + 1e-9 >= self.next_ctrl:
-            self.timing.record(self.next_ctrl, t)
-            fc.heartbeat(t)
-            snap = snapshot(t, fc, servo)
-            envs = []
-            if self.ready_at is None and links_ready(self.last_state):
-                self.ready_at = t
-                self.metrics.ready_at = t
-            step = runner.poll(t, self.last_state) if self.ready_at is not None else None
-            if step is not None and step.pilot is not None:
-                self.pilot = InProcessPilot(Pilot(step.pilot, angle_max_of(cfg)), fc)
-                self.metrics.pilot = self.pilot.pilot
-                if rec:
-                    rec.write("/request", t, {"verb": "pilot",
-                                              "args": step.pilot.model_dump(mode="json")})
-            elif step is not None:
-                try:
-                    req = parse_request(step.verb, step.args,
-                                        speed_max=cfg.controllers.mpc.speed_max)
-                    env = tick.envelope(req)
-                    envs.append(env)
-                    self.pending[env.id] = step
-                    if rec:
-                        rec.write("/request", t, {"verb": step.verb, "args": step.args})
-                except RequestError as e:
-                    runner.on_reply(t, e.reply().to_json())
-            res = tick.step(t, snap, envs, self.arrived)
-            self.arrived = []
-            for sample in res.forward:
-                fc.vision(sample, t)
-            for r in res.output.replies:
-                if r.request_id in self.pending:
-                    self.pending.pop(r.request_id)
-                    runner.on_reply(t, r.reply.to_json())
-                    if rec:
-                        rec.write("/request", t, {"verb": r.verb, "reply": r.reply.to_json()})
-            heading = res.estimate.heading if res.estimate is not None else 0.0
-            apply(res.actuation, heading, t, fc, servo)
-            for ev in res.output.events:
-                self.events.append(ev.to_json())
-                if rec:
-                    rec.write("/event", t, ev.to_json())
-            if t + 1e-9 >= self.next_state:
-                self.next_state += self.state_dt
-                rep = self.timing.report()
-                self.last_state = state_message(t, snap, res, tick.energy,
-                                                {"period_s": tick.period(),
-                                                 "late_p99_s": rep.late_p99_s,
-                                                 "missed": rep.missed}, cfg.vehicle)
-                truth = truth_sample(plant, self.plant_events)
-                truth.setdefault("yaw", plant.yaw())
-                self.metrics.on_sample(t, self.last_state, truth)
-                self.plant_events = []
-                if rec:
-                    rec.write("/state", t, self.last_state)
-                    rec.write("/pose", t, pose_message(t, plant.position(), plant.attitude()))
-                    rec.write("/controller", t, res.dispatch.controller)
-                if self.progress is not None:
-                    self.progress(t, self.last_state)
-            self.next_ctrl += tick.period()
+            self.shell.timing.record(self.next_ctrl, t)
+            self.shell.step(t, self._requests(t), self.rig.take_mocap())
+            self.next_ctrl += self.tick.period()
         if self.pilot is not None:
             self.pilot.tick(t)
             if self.pilot.pilot.finished:
                 p = self.pilot.pilot
-                runner.on_reply(t, {"ok": True} if p.phase == "done" else
-                                {"ok": False, "error": {"code": "pilot",
-                                                        "message": p.failure}})
+                self.runner.on_reply(t, {"ok": True} if p.phase == "done" else
+                                     {"ok": False, "error": {"code": "pilot",
+                                                             "message": p.failure}})
                 self.pilot = None
-        fc.on_tick(self.fake_fc.tick(t), t)
-        servo.tick(t)
-        if self.mocap is not None:
-            self.arrived.extend(self.mocap.poll(plant))
-        plant.step(self.h)
-        for ce in plant.drain_events():
-            contact = {"kind": str(ce.kind), "t": ce.t, "detail": ce.detail}
+        self.rig.advance(t, self.h)
+        for contact in self.rig.take_events():
             self.plant_events.append(contact)
             self.contacts.append(contact)
         self.n += 1
@@ -217,9 +178,9 @@ class FastVehicle:
 
     def close(self) -> None:
         """Close the flight log."""
-        if self.rec:
-            self.rec.close()
-            self.rec = None
+        if self.shell.recorder:
+            self.shell.recorder.close()
+            self.shell.recorder = None
 
     def result(self) -> SimResult:
         """What the run produced (call once it is over)."""

@@ -330,3 +330,36 @@ def apply(act: Actuation, heading: float, now: float, fc: InProcessFc,
     if act.rotors is not None:
         fc.rotors(act.rotors, now)
     servo.apply(act.wheel, act.wheel_torque, now)
+
+
+class InProcessIO:
+    """The vehicle I/O port (:class:`rqd.pipeline.ports.VehicleIO`) over the in-process
+    adapters: what the shell step drives in virtual-time runs."""
+
+    def __init__(self, fc: InProcessFc, servo: InProcessServo) -> None:
+        self.fc = fc
+        self.servo = servo
+        self._ready = False
+
+    def ready(self) -> bool:
+        """Both links were up at the last snapshot."""
+        return self._ready
+
+    def snapshot(self, now: float) -> Snapshot:
+        """rqd's companion heartbeat when due, then what both adapters know."""
+        self.fc.heartbeat(now)
+        snap = snapshot(now, self.fc, self.servo)
+        self._ready = snap.fc.ok and snap.servo.ok
+        return snap
+
+    def apply(self, act: Actuation, heading: float, now: float) -> None:
+        """Send one tick's actuation."""
+        apply(act, heading, now, self.fc, self.servo)
+
+    def external_pose(self, sample: MocapSample, now: float) -> None:
+        """VISION_POSITION_ESTIMATE to the fake FC."""
+        self.fc.vision(sample, now)
+
+    def take_errors(self) -> list[str]:
+        """The in-process transports raise nothing to report."""
+        return []

@@ -292,15 +292,47 @@ class StepRecord:
     error: str = ""
 
 
+MOVES: dict[str, tuple[str, float]] = {
+    "roll": ("xy", 0.02), "goto": ("xy", 0.02), "takeoff": ("z", 0.1), "transition": ("theta", 0.3)}
+"""What an accepted step of each verb must move before its wait ends: (what, at least)
+[m or rad]. A step whose effect never showed (a wait met by a state from before it) fails."""
+
+
+def _where(state: dict[str, Any], what: str) -> float | tuple[float, float] | None:
+    pos = state.get("position")
+    if what == "theta":
+        th = state.get("theta")
+        return float(th) if th is not None else None
+    if not pos:
+        return None
+    return float(pos[2]) if what == "z" else (float(pos[0]), float(pos[1]))
+
+
+def _moved(a: float | tuple[float, float], b: float | tuple[float, float]) -> float:
+    if isinstance(a, tuple) and isinstance(b, tuple):
+        return math.hypot(b[0] - a[0], b[1] - a[1])
+    assert isinstance(a, float) and isinstance(b, float)
+    return abs(b - a)
+
+
 @dataclass
 class ScriptRunner:
-    """Plays a scenario's steps against state messages; pure (time comes in)."""
+    """Plays a scenario's steps against state messages; pure (time comes in).
+
+    A step's wait counts only states that carry its effect: the reply names its request id
+    (``request_id``) and the state the newest one applied (``applied``); a state from
+    before the reply cannot end the wait. A step of a verb in :data:`MOVES` that moved
+    nothing fails the run.
+    """
 
     scenario: Scenario
     records: list[StepRecord] = field(default_factory=list)
     index: int = 0
     _waiting_reply: bool = False
     _reply_at: float | None = None
+    _need: int = 0
+    _from: float | tuple[float, float] | None = None
+    _moved: float = 0.0
     failed: str = ""
 
     @property
@@ -314,22 +346,47 @@ class ScriptRunner:
         """Done or failed."""
         return self.done or bool(self.failed)
 
+    def _fail(self, why: str) -> None:
+        self.failed = f"step {self.index} ({self.scenario.steps[self.index - 1].verb}): {why}"
+        self.records[-1].error = self.failed
+
+    def _track(self, step: Step, state: dict[str, Any]) -> None:
+        """Follow how far the step's effect has moved the vehicle."""
+        move = MOVES.get(step.verb)
+        if move is None or step.expect != "ok":
+            return
+        here = _where(state, move[0])
+        if here is None:
+            return
+        if self._from is None:
+            self._from = here
+        else:
+            self._moved = max(self._moved, _moved(self._from, here))
+
     def poll(self, t: float, state: dict[str, Any] | None) -> Step | None:
         """The step to send now, if any; call :meth:`on_reply` with its reply."""
         if self.finished or self._waiting_reply:
             return None
         if self._reply_at is not None:
             step = self.scenario.steps[self.index - 1]
-            if not (t - self._reply_at >= step.wait.seconds and self._reached(step.wait, state)):
+            fresh = state is not None and int(state.get("applied", self._need)) >= self._need
+            if fresh and state is not None:
+                self._track(step, state)
+            if not (fresh and t - self._reply_at >= step.wait.seconds
+                    and self._reached(step.wait, state)):
                 if t - self._reply_at > step.wait.timeout:
                     want = ", ".join(f"{k}={v}" for k, v in (("mode", step.wait.mode),
                                                              ("substate", step.wait.substate))
                                      if v is not None)
                     have = (f"{state.get('mode')}/{state.get('substate')}" if state
                             else "no state")
-                    self.failed = (f"step {self.index} ({step.verb}): waited "
-                                   f"{step.wait.timeout:g} s for {want or 'time'}; have {have}")
-                    self.records[-1].error = self.failed
+                    self._fail(f"waited {step.wait.timeout:g} s for {want or 'time'}; have {have}")
+                return None
+            move = MOVES.get(step.verb)
+            if move is not None and step.expect == "ok" and self._moved < move[1]:
+                unit = "rad" if move[0] == "theta" else "m"
+                self._fail(f"accepted, but the vehicle moved {self._moved:.3f} {unit} "
+                           f"({move[0]}; at least {move[1]:g} {unit} expected)")
                 return None
             self.records[-1].reached_at = t
             self._reply_at = None
@@ -350,10 +407,11 @@ class ScriptRunner:
         ok = reply.get("ok") is True
         if ok != (step.expect == "ok"):
             msg = reply.get("error", {}).get("message", "") if not ok else "accepted"
-            self.failed = f"step {self.index} ({step.verb}): expected {step.expect}, got {msg}"
-            rec.error = self.failed
+            self._fail(f"expected {step.expect}, got {msg}")
             return
         self._reply_at = t
+        self._need = int(reply.get("request_id", 0))
+        self._from, self._moved = None, 0.0
 
     @staticmethod
     def _reached(w: Wait, state: dict[str, Any] | None) -> bool:
