@@ -90,6 +90,14 @@ def test_realtime_smoke_with_remote_cli(sim_config: Config, tmp_path: Path) -> N
     assert abs(fast.figures["transition_overshoot_deg"]
                - rt.figures["transition_overshoot_deg"]) < 1.0
 
+    # one shell: what the daemon logs and publishes, the fast run logs and publishes too
+    rt_log, fast_log = (list(read_log(tmp_path / d / "log.mcap")) for d in ("rt", "fast"))
+    assert {m.topic for m in rt_log} == {m.topic for m in fast_log}
+    rt_fields, fast_fields = ({k for m in log if m.topic == "/state" for k in m.data}
+                              for log in (rt_log, fast_log))
+    # the daemon alone has an API (its counters); everything else is the same state
+    assert rt_fields - {"api"} == fast_fields, (rt_fields ^ fast_fields)
+
 
 @pytest.mark.slow
 def test_realtime_hybrid_mission_over_the_real_protocols(sim_config: Config,

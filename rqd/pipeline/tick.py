@@ -195,62 +195,86 @@ class Tick:
 
 def state_message(t: float, snap: Snapshot, res: TickResult | None, energy: Energy,
                   loop: dict[str, Any], vehicle: Vehicle | None = None) -> dict[str, Any]:
-    """The contract's state JSON (../shared/spec/interfaces.md) plus rqd's extra fields."""
-    est = res.estimate if res is not None else None
-    out = res.output if res is not None else None
-    act = res.actuation if res is not None else None
-    pos = list(snap.pose.position) if snap.pose is not None else None
-    vel = list(snap.pose.velocity) if snap.pose is not None else None
-    rotors = act.rotors if act is not None and act.rotors is not None else None
-    if est is not None and res is not None and res.fused.ekf_in_charge:
-        pos = [est.x, est.y, pos[2] if pos is not None else est.z]
-    dshot = None
-    if rotors is not None and vehicle is not None:
-        d3 = rotor_command(vehicle, rotors).dshot3d  # what the ESCs are sent (3D band value)
-        dshot = [int(x) for x in d3]
-    msg: dict[str, Any] = {
-        "t": t,
-        "mode": str(out.mode) if out is not None else "disarmed",
-        "substate": str(out.substate) if out is not None else "",
-        "position": pos,
-        "velocity": vel,
-        "attitude": [est.roll, est.pitch, est.yaw] if est is not None else None,
-        "heading": est.heading if est is not None else None,
-        "theta": est.theta if est is not None else None,
-        "wheel": {"omega": snap.wheel.omega if snap.wheel else None,
-                  "torque": snap.wheel.torque if snap.wheel else None,
-                  "command": act.wheel if act is not None else "off",
-                  "torque_cmd": act.wheel_torque if act is not None else 0.0},
-        "rotors": [{"thrust": rotors[i] if rotors is not None else None,
-                    "dshot": dshot[i] if dshot is not None else None,
-                    "rpm": snap.esc_rpm[i] if snap.esc_rpm is not None else None}
-                   for i in range(4)],
-        "battery": ({"voltage": snap.battery.voltage, "current": _num(snap.battery.current),
-                     "consumed_mah": _num(snap.battery.consumed_mah),
-                     "remaining": _num(snap.battery.remaining)} if snap.battery else None),
-        "energy": energy.as_json(),
-        "health": {name: {"ok": h.ok, "state": h.state, "age_s": _num(h.age_s)}
-                   for name, h in (("fc", snap.fc), ("servo", snap.servo),
-                                   ("rotors", snap.rotors))},
-        "pose_source": ("estimator" if res is not None and res.fused.ekf_in_charge
-                        else "fc"),
-        "armed": snap.armed,
-        "fc_mode": snap.fc_mode,
-        "failsafes": list(out.failsafes) if out is not None else [],
-        "loop": loop,
-    }
-    h = res.fused.health if res is not None else None
-    if h is not None:
-        ages = h.ages
-        msg["health"]["estimator"] = {
-            "ok": h.ok, "state": h.verdict, "age_s": _num(ages.get("mocap", math.inf)),
-            "reasons": list(h.reasons), "position_std": _num(h.position_std),
-            "yaw_std": _num(h.yaw_std), "latency": _num(h.latency)}
+    """The contract's state JSON (../shared/spec/interfaces.md) plus rqd's extra fields,
+    one helper per field group; the shell adds its own (``applied``, ``process``, ``api``)."""
+    msg: dict[str, Any] = {"t": t, **_mode_fields(res), **_motion_fields(snap, res),
+                           "wheel": _wheel_fields(snap, res),
+                           "rotors": _rotor_fields(snap, res, vehicle),
+                           "battery": _battery_fields(snap), "energy": energy.as_json(),
+                           "health": _health_fields(snap, res),
+                           "pose_source": ("estimator" if res is not None
+                                           and res.fused.ekf_in_charge else "fc"),
+                           "armed": snap.armed, "fc_mode": snap.fc_mode, "loop": loop}
     if res is not None:
         msg["reference"] = res.dispatch.reference
         msg["controller"] = res.dispatch.controller
         msg["saturated"] = list(res.actuation.saturated)
     return msg
+
+
+def _mode_fields(res: TickResult | None) -> dict[str, Any]:
+    out = res.output if res is not None else None
+    if out is None:
+        return {"mode": "disarmed", "substate": "", "failsafes": []}
+    return {"mode": str(out.mode), "substate": str(out.substate),
+            "failsafes": list(out.failsafes)}
+
+
+def _motion_fields(snap: Snapshot, res: TickResult | None) -> dict[str, Any]:
+    """Position and velocity (the estimator's when it is in charge), attitude, heading,
+    theta."""
+    est = res.estimate if res is not None else None
+    pos = list(snap.pose.position) if snap.pose is not None else None
+    vel = list(snap.pose.velocity) if snap.pose is not None else None
+    if est is not None and res is not None and res.fused.ekf_in_charge:
+        pos = [est.x, est.y, pos[2] if pos is not None else est.z]
+    return {"position": pos, "velocity": vel,
+            "attitude": [est.roll, est.pitch, est.yaw] if est is not None else None,
+            "heading": est.heading if est is not None else None,
+            "theta": est.theta if est is not None else None}
+
+
+def _wheel_fields(snap: Snapshot, res: TickResult | None) -> dict[str, Any]:
+    act = res.actuation if res is not None else None
+    return {"omega": snap.wheel.omega if snap.wheel else None,
+            "torque": snap.wheel.torque if snap.wheel else None,
+            "command": act.wheel if act is not None else "off",
+            "torque_cmd": act.wheel_torque if act is not None else 0.0}
+
+
+def _rotor_fields(snap: Snapshot, res: TickResult | None,
+                  vehicle: Vehicle | None) -> list[dict[str, Any]]:
+    """Each rotor's commanded thrust, the DShot value the ESCs are sent, the ESC's rpm."""
+    act = res.actuation if res is not None else None
+    rotors = act.rotors if act is not None and act.rotors is not None else None
+    dshot = None
+    if rotors is not None and vehicle is not None:
+        dshot = [int(x) for x in rotor_command(vehicle, rotors).dshot3d]
+    return [{"thrust": rotors[i] if rotors is not None else None,
+             "dshot": dshot[i] if dshot is not None else None,
+             "rpm": snap.esc_rpm[i] if snap.esc_rpm is not None else None} for i in range(4)]
+
+
+def _battery_fields(snap: Snapshot) -> dict[str, Any] | None:
+    b = snap.battery
+    if b is None:
+        return None
+    return {"voltage": b.voltage, "current": _num(b.current),
+            "consumed_mah": _num(b.consumed_mah), "remaining": _num(b.remaining)}
+
+
+def _health_fields(snap: Snapshot, res: TickResult | None) -> dict[str, Any]:
+    """Each link's state and age; the estimator's verdict when it runs."""
+    health: dict[str, Any] = {name: {"ok": h.ok, "state": h.state, "age_s": _num(h.age_s)}
+                              for name, h in (("fc", snap.fc), ("servo", snap.servo),
+                                              ("rotors", snap.rotors))}
+    h = res.fused.health if res is not None else None
+    if h is not None:
+        health["estimator"] = {
+            "ok": h.ok, "state": h.verdict, "age_s": _num(h.ages.get("mocap", math.inf)),
+            "reasons": list(h.reasons), "position_std": _num(h.position_std),
+            "yaw_std": _num(h.yaw_std), "latency": _num(h.latency)}
+    return health
 
 
 def _num(x: float) -> float | None:
