@@ -24,6 +24,7 @@ def _push_during_stand_up(cfg: Config, push: float) -> tuple[FaultSim, float]:
         th = sim.plant.theta()
         if not done and 1.2 < th < 1.5:
             sim.plant._thd += push  # the plant's rim-mode theta rate [rad/s]
+            sim.plant._cache_n = -1  # its sensed state changes now, not at the next step
             done.append(sim.t)
 
     sim.hooks.append(hook)
@@ -32,8 +33,17 @@ def _push_during_stand_up(cfg: Config, push: float) -> tuple[FaultSim, float]:
     return sim, t0
 
 
-def test_push_past_upright_during_transition_aborts_back_flat(sim_config: Config) -> None:
+def test_a_push_the_transition_can_absorb_is_absorbed(sim_config: Config) -> None:
+    """3 rad/s toward upright: the computed-torque controller brakes with full reverse thrust
+    on rotors 1 and 4 and the stand-up completes."""
     sim, t0 = _push_during_stand_up(sim_config, 3.0)
+    assert not sim.failsafe_events("transition_aborted", t0)
+    s = sim.state
+    assert s is not None and s["mode"] == "rolling" and abs(s["theta"] - math.pi / 2) < 0.05
+
+
+def test_push_past_upright_during_transition_aborts_back_flat(sim_config: Config) -> None:
+    sim, t0 = _push_during_stand_up(sim_config, 4.0)
     assert sim.failsafe_events("transition_aborted", t0) == ["triggered", "cleared"]
     s = sim.state
     assert s is not None and s["mode"] == "landed" and abs(s["theta"]) < 0.2
