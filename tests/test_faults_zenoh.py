@@ -134,8 +134,9 @@ def test_soak_rolling_circles_with_frame_loss(sim_config: Config, tmp_path: Path
                 continue
             # a failsafe is right when this shared host froze the process (the plant thread
             # and the loop both count it); anything else fails the soak
-            why = ([(e["t"], e["message"][:100]) for e in rig.events[ev0:]
-                    if e["kind"] == "failsafe"], s["loop"], rig.hw.stalls())
+            why = (f"{s['mode']}/{s['substate']}",
+                   [(e["t"], e["kind"], e["message"][:100]) for e in rig.events[ev0:]],
+                   s["loop"], rig.hw.stalls())
             # each failsafe needs a host stall of its own since the last one was handled
             now_stalls = s["loop"]["stalls"] + rig.hw.stalls()
             assert now_stalls > seen_stalls, why
