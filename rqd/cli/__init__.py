@@ -25,6 +25,7 @@ COMMANDS: dict[str, str] = {
     "fakes": "rqd.cli.fakes",
     "router": "rqd.cli.router",
     "fleet": "rqd.cli.fleet",
+    "pki": "rqd.cli.pki",
 }
 
 

@@ -27,7 +27,7 @@ def register(sub: Any) -> None:
 def check(args: argparse.Namespace) -> int:
     """Validate and report."""
     try:
-        load_config(args.file)
+        cfg = load_config(args.file)
     except ConfigError as e:
         if args.json:
             print(json.dumps({"ok": False, "file": args.file,
@@ -37,10 +37,14 @@ def check(args: argparse.Namespace) -> int:
             for p in e:
                 print(f"{args.file}: {p}")
         return 1
+    warnings = cfg.zenoh.plaintext_warnings()
     if args.json:
-        print(json.dumps({"ok": True, "file": args.file, "problems": []}))
+        print(json.dumps({"ok": True, "file": args.file, "problems": [],
+                          "warnings": warnings}))
     else:
-        print(f"{args.file}: ok")
+        for w in warnings:
+            print(f"{args.file}: warning: {w}")
+        print(f"{args.file}: ok" + (f" ({len(warnings)} warning(s))" if warnings else ""))
     return 0
 
 

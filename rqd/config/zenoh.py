@@ -56,14 +56,34 @@ class UserPassword(Model):
 
 
 class Tls(Model):
-    """Zenoh TLS files."""
+    """Zenoh TLS files (``transport/link/tls`` of Zenoh's config): PEM files, the private keys
+    secret files (mode 0600). Make them with ``rqd pki`` (README, "Authentication and access
+    control"); rqd checks them before Zenoh opens them (rqd.pki.check_tls)."""
 
-    root_ca_certificate: Path
-    listen_certificate: Path | None = None
-    listen_private_key: Path | None = None
-    connect_certificate: Path | None = None
-    connect_private_key: Path | None = None
-    enable_mtls: bool = False
+    root_ca_certificate: Path = Field(..., description="The fleet CA (rqd pki init's ca.pem)")
+    listen_certificate: Path | None = Field(None, description="Our certificate on a listener")
+    listen_private_key: Path | None = Field(None, description="Its key (mode 0600)")
+    connect_certificate: Path | None = Field(None, description="Our certificate when connecting "
+                                                               "(mTLS)")
+    connect_private_key: Path | None = Field(None, description="Its key (mode 0600)")
+    enable_mtls: bool = Field(False, description="Mutual authentication: a listener admits only "
+                                                 "peers with a certificate from the CA")
+    verify_name_on_connect: bool = Field(True, description="Check that the listener's certificate "
+                                                           "names the host we connect to")
+    close_link_on_expiration: bool = Field(True, description="Close a link when the peer's "
+                                                             "certificate expires")
+    expiry_warning_days: float = Field(30.0, gt=0, le=3650,
+                                       description="A certificate this close to its expiry is a "
+                                                   "health warning and an event [days]")
+
+    @model_validator(mode="after")
+    def _pairs(self) -> Tls:
+        for side in ("listen", "connect"):
+            c, k = getattr(self, f"{side}_certificate"), getattr(self, f"{side}_private_key")
+            if (c is None) != (k is None):
+                raise ValueError(f"{side}_certificate and {side}_private_key go together "
+                                 f"(one is missing)")
+        return self
 
 
 def _check_vids(v: tuple[str, ...]) -> tuple[str, ...]:
@@ -165,6 +185,9 @@ class Zenoh(Model):
     usrpwd: UserPassword | None = None
     tls: Tls | None = None
     access: Access | None = Field(None, description="Who may command / observe which vehicle")
+    allow_plaintext: bool = Field(
+        False, description="Allow a plain (unencrypted) tcp/udp listener on a non-loopback "
+                           "address; off, such a listener is refused (use tls/...)")
     multicast_scouting: Literal[False] = Field(
         False, description="Always false: rqd never uses multicast")
     lease_ms: int = Field(10000, ge=500, le=600000,
@@ -194,4 +217,64 @@ class Zenoh(Model):
     def _reachable(self) -> Zenoh:
         if self.mode == "client" and not self.connect:
             raise ValueError("mode 'client' needs at least one connect endpoint")
+        plain = [e for e in self.listen if is_plaintext(e) and not is_loopback(e)]
+        if plain and not self.allow_plaintext:
+            raise ValueError(
+                f"listen {', '.join(plain)}: a plain {plain[0].split('/')[0]} listener on a "
+                "non-loopback address carries commands and state unencrypted; listen on "
+                "tls/... (README, Authentication and access control) or set "
+                "zenoh.allow_plaintext = true to accept that")
+        tls_eps = [e for e in (*self.listen, *self.connect) if e.split("/", 1)[0] in _SECURE]
+        if tls_eps and self.tls is None:
+            raise ValueError(f"{tls_eps[0]}: a tls/quic endpoint needs [zenoh.tls] "
+                             "(root_ca_certificate, and the node's certificate)")
+        if self.tls is not None:
+            t = self.tls
+            if any(e.split("/", 1)[0] in _SECURE for e in self.listen) and t.listen_certificate is None:
+                raise ValueError("a tls/quic listener needs zenoh.tls.listen_certificate and "
+                                 "listen_private_key")
+            if (t.enable_mtls and t.connect_certificate is None
+                    and any(e.split("/", 1)[0] in _SECURE for e in self.connect)):
+                raise ValueError("zenoh.tls.enable_mtls: connecting to a tls/quic endpoint with "
+                                 "mutual TLS needs connect_certificate and connect_private_key "
+                                 "(`rqd pki issue DIR NAME --role operator`)")
         return self
+
+    def plaintext_warnings(self) -> list[str]:
+        """What ``rqd config check`` warns about: plain listeners allowed by
+        ``allow_plaintext`` and plain connections to other hosts."""
+        out = [f"zenoh.listen: {e} is a plain (unencrypted) listener on a non-loopback address "
+               "(zenoh.allow_plaintext = true): anyone on that network can read and alter "
+               "commands and state" for e in self.listen
+               if is_plaintext(e) and not is_loopback(e)]
+        out += [f"zenoh.connect: {e} is a plain (unencrypted) connection to another host: "
+                "use tls/..." for e in self.connect if is_plaintext(e) and not is_loopback(e)]
+        return out
+
+
+_SECURE = ("tls", "quic")
+_PLAIN = ("tcp", "udp", "ws")
+
+
+def _host(endpoint: str) -> str:
+    addr = endpoint.split("/", 1)[1].split("#", 1)[0].split("?", 1)[0]
+    if addr.startswith("["):
+        return addr[1:addr.find("]")] if "]" in addr else addr
+    return addr.rsplit(":", 1)[0] if ":" in addr else addr
+
+
+def is_plaintext(endpoint: str) -> bool:
+    """An endpoint whose bytes cross the network unencrypted (tcp, udp, ws)."""
+    return endpoint.split("/", 1)[0] in _PLAIN
+
+
+def is_loopback(endpoint: str) -> bool:
+    """An endpoint on this machine only (127.0.0.0/8, ::1, localhost)."""
+    import ipaddress
+    host = _host(endpoint)
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False

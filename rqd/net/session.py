@@ -193,15 +193,20 @@ def config_dict(z: Zenoh, *, mode: str | None = None, connect: tuple[str, ...] |
             out["transport/auth/usrpwd/dictionary_file"] = str(u.dictionary_file)
     if z.tls is not None:
         t = z.tls
-        out["transport/link/tls/root_ca_certificate"] = str(t.root_ca_certificate)
+        if secrets:  # rqd's own check first: another CA, expired, a key that is not its own
+            from rqd.pki import check_tls
+            check_tls(t)
+        out["transport/link/tls/root_ca_certificate"] = str(t.root_ca_certificate.expanduser())
         for name in ("listen_certificate", "listen_private_key", "connect_certificate",
                      "connect_private_key"):
             v = getattr(t, name)
             if v is not None:
                 if secrets and name.endswith("_private_key"):
                     check_secret_file(v, f"zenoh.tls.{name}")
-                out[f"transport/link/tls/{name}"] = str(v)
+                out[f"transport/link/tls/{name}"] = str(v.expanduser())
         out["transport/link/tls/enable_mtls"] = t.enable_mtls
+        out["transport/link/tls/verify_name_on_connect"] = t.verify_name_on_connect
+        out["transport/link/tls/close_link_on_expiration"] = t.close_link_on_expiration
     if z.access is not None and z.access.enabled:
         out["access_control"] = access_control(z.access)
     return out
