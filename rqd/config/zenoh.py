@@ -66,8 +66,9 @@ class Tls(Model):
     connect_certificate: Path | None = Field(None, description="Our certificate when connecting "
                                                                "(mTLS)")
     connect_private_key: Path | None = Field(None, description="Its key (mode 0600)")
-    enable_mtls: bool = Field(False, description="Mutual authentication: a listener admits only "
-                                                 "peers with a certificate from the CA")
+    enable_mtls: bool = Field(True, description="Mutual authentication (the default): a listener "
+                                                "admits only peers with a certificate from the "
+                                                "CA, and we present ours when connecting")
     verify_name_on_connect: bool = Field(True, description="Check that the listener's certificate "
                                                            "names the host we connect to")
     close_link_on_expiration: bool = Field(True, description="Close a link when the peer's "
@@ -235,9 +236,11 @@ class Zenoh(Model):
                                  "listen_private_key")
             if (t.enable_mtls and t.connect_certificate is None
                     and any(e.split("/", 1)[0] in _SECURE for e in self.connect)):
-                raise ValueError("zenoh.tls.enable_mtls: connecting to a tls/quic endpoint with "
-                                 "mutual TLS needs connect_certificate and connect_private_key "
-                                 "(`rqd pki issue DIR NAME --role operator`)")
+                raise ValueError("zenoh.tls: connecting to a tls/quic endpoint with mutual TLS "
+                                 "(enable_mtls, the default: vehicles and fleet routers admit "
+                                 "only holders of a fleet certificate) needs "
+                                 "connect_certificate and connect_private_key; make them with "
+                                 "`rqd pki issue DIR NAME --role operator`")
         return self
 
     def plaintext_warnings(self) -> list[str]:
