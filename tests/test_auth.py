@@ -45,14 +45,15 @@ def _client_z(port: int, user: str | None, pw_file: Path | None) -> Zenoh:
 
 def _jetson_zenoh(tmp: Path, port: int) -> Zenoh:
     """jetson.toml's zenoh section as shipped, but its dictionary a temporary file and its
-    endpoint on loopback (scouting is always off)."""
+    endpoint plain TCP on loopback (scouting is always off): usrpwd and access control on
+    their own; the same over mutual TLS is tests/test_tls.py."""
     z = load_config(bundled_config_dir() / "jetson.toml").zenoh
     assert z.usrpwd is not None and z.access is not None and z.access.enabled
     assert z.usrpwd.password is None  # no secret in the shipped config
     dic = _secret(tmp / "zenoh-users.txt",
                   f"operator:{OPERATOR_PW}\nobserver:{OBSERVER_PW}\n")
     return z.model_copy(update={
-        "listen": (f"tcp/127.0.0.1:{port}",),
+        "listen": (f"tcp/127.0.0.1:{port}",), "tls": None,
         "usrpwd": z.usrpwd.model_copy(update={"dictionary_file": dic})})
 
 
@@ -219,8 +220,21 @@ def test_every_secret_of_a_config_is_checked_up_front(tmp_path: Path) -> None:
     d = load_config(bundled_config_dir() / "jetson.toml").model_dump(mode="json")
     dic = _secret(tmp_path / "users.txt", "operator:x\n")
     d["zenoh"]["usrpwd"]["dictionary_file"] = str(dic)
+    from pki_support import make_pki
+
     from rqd.config import parse_config
+    from rqd.pki import mavlink_key
+    pki = make_pki(tmp_path / "pki")
+    cert, key = pki.node("rq1", "vehicle")
+    d["zenoh"]["tls"].update(root_ca_certificate=str(pki.ca), listen_certificate=str(cert),
+                             listen_private_key=str(key), connect_certificate=str(cert),
+                             connect_private_key=str(key))
+    d["links"]["fc"]["signing"]["key_file"] = str(mavlink_key(tmp_path))
     check_config_secrets(parse_config(d))
+    key.chmod(0o640)
+    with pytest.raises(SecretFileError, match=r"listen_private_key: secret file .*rq1-key\.pem"):
+        check_config_secrets(parse_config(d))
+    key.chmod(0o600)
     d["links"]["fc"]["signing"] = {"key_file": str(tmp_path / "mav.key")}
     with pytest.raises(SecretFileError, match=r"signing\.key_file: secret file .*mav\.key"):
         check_config_secrets(parse_config(d))
