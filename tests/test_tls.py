@@ -12,6 +12,7 @@ import asyncio
 import contextlib
 import datetime as dt
 import json
+import logging
 import os
 import re
 import socket
@@ -24,12 +25,14 @@ from typing import Any
 import pydantic
 import pytest
 from pki_support import FleetPki, make_pki
+from test_daemon import StandInIO
 from zenoh_util import free_port
 
 from rqd.api import ZenohApi
 from rqd.client import Client
-from rqd.config import bundled_config_dir, load_config
+from rqd.config import Config, bundled_config_dir, load_config
 from rqd.config.zenoh import Tls, UserPassword, Zenoh
+from rqd.daemon import Daemon
 from rqd.pki import PkiError, issue
 
 OPERATOR_PW = "op-tls-Pa55-long-enough"
@@ -283,3 +286,29 @@ def test_the_operator_config_matches_the_jetson_over_tls() -> None:
     host = op.connect[0].split("/")[1].rsplit(":", 1)[0]
     assert host in (jet.vehicle_id, f"{jet.vehicle_id}.local")  # names in the vehicle's cert
     assert json.dumps(jet.model_dump(mode="json")).count("allow_plaintext\": true") == 0
+
+
+async def test_expiring_and_expired_certificates_are_health_and_events(
+        sim_config: Config, tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    pki = make_pki(tmp_path)
+    tls = pki.listener("rq1")  # valid two days: inside the 30-day warning
+    z = Zenoh(mode="peer", listen=(f"tls/127.0.0.1:{free_port()}",), tls=tls)
+    cfg = sim_config.model_copy(update={"zenoh": z, "logging": sim_config.logging.model_copy(
+        update={"enabled": False})})
+    now = [dt.datetime.now(dt.UTC)]
+    d = Daemon(cfg, StandInIO(), wall=lambda: now[0])
+    await d.start()
+    try:
+        caplog.set_level(logging.INFO, logger="rqd")
+        d.step(0.0)
+        assert d.last_state is not None
+        h = d.last_state["health"]["certificates"]
+        assert h["ok"] is False and h["state"] == "expiring", h
+        assert 0 < h["expires_in_s"] < 2 * 86400
+        assert "zenoh.tls.listen_certificate" in caplog.text and "expires in" in caplog.text
+        now[0] += dt.timedelta(days=2, minutes=1)
+        d.step(1.0)
+        assert d.last_state["health"]["certificates"]["state"] == "expired"
+        assert "has expired" in caplog.text
+    finally:
+        await d.stop()

@@ -13,10 +13,12 @@ itself, so a hung loop trips it; a tick that raises stops the vehicle safely and
 from __future__ import annotations
 
 import asyncio
+import datetime as dt
 import json
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -26,6 +28,7 @@ from rqd.controllers.estimator import parse_mocap
 from rqd.core.machine import Link
 from rqd.core.requests import VERBS
 from rqd.net.api import ZenohApi
+from rqd.pki import CertificateWatch, tls_certificates
 from rqd.pipeline.ports import Snapshot, VehicleIO
 from rqd.pipeline.pose_source import MocapArrival
 from rqd.pipeline.tick import Tick, TickResult
@@ -67,10 +70,14 @@ class Daemon:
     supervisor: Supervisor = field(default_factory=Supervisor)
     ready_at: float | None = field(init=False, default=None)
     t0: float = field(init=False, default=0.0)
+    wall: Callable[[], dt.datetime] = field(default=lambda: dt.datetime.now(dt.UTC))
+    """The wall clock (UTC) certificates expire on; injected for tests."""
+    certificates: CertificateWatch | None = field(init=False, default=None)
 
     def __post_init__(self) -> None:
         self.shell = Shell(self.cfg, self.io, on_event=[self._publish_event],
-                           on_state=[self._publish_state], state_extras=self._api_figures)
+                           on_state=[self._publish_state], state_extras=self._api_figures,
+                           health_extras=self._certificate_health)
 
     @property
     def tick(self) -> Tick:
@@ -111,6 +118,9 @@ class Daemon:
         if self.api_enabled:
             self.api = ZenohApi(self.cfg.zenoh, VERBS, self.clock.now)
             await self.api.start()
+            if self.cfg.zenoh.tls is not None:  # the session opened: the files were good
+                self.certificates = CertificateWatch(tls_certificates(self.cfg.zenoh.tls),
+                                                     self.cfg.zenoh.tls.expiry_warning_days)
 
     async def stop(self) -> None:
         """Stop safely: vehicle first, then API and log."""
@@ -186,6 +196,16 @@ class Daemon:
                        res: TickResult) -> None:
         if self.api is not None:
             self.api.publish_state(msg)
+
+    def _certificate_health(self, t: float) -> dict[str, dict[str, Any]]:
+        """health.certificates (expired / expiring TLS certificates) and an event on each
+        change."""
+        if self.certificates is None:
+            return {}
+        health, events = self.certificates.update(self.wall(), t)
+        for ev in events:
+            self.shell.event(ev)
+        return {"certificates": health}
 
     def _api_figures(self) -> dict[str, Any]:
         if self.api is None:

@@ -87,7 +87,8 @@ class Shell:
     Hooks: ``on_event`` gets every event (the Zenoh API publishes it, a simulation keeps
     it); ``on_state`` every state message with the snapshot and tick result it was built
     from (the API publishes it, a simulation measures it); ``state_extras`` adds fields to
-    the state (the daemon's API figures).
+    the state (the daemon's API figures), ``health_extras`` items to its ``health`` (the
+    daemon's certificates).
     """
 
     cfg: Config
@@ -96,6 +97,8 @@ class Shell:
     on_event: list[EventHook] = field(default_factory=list)
     on_state: list[StateHook] = field(default_factory=list)
     state_extras: Callable[[], dict[str, Any]] | None = None
+    health_extras: Callable[[float], dict[str, dict[str, Any]]] | None = None
+    """More items for the state's ``health`` at time t (the daemon's TLS certificates)."""
     log_events: bool = True
     """Events also go to the process log (the daemon's journal); virtual-time runs keep
     theirs in their report instead."""
@@ -220,6 +223,8 @@ class Shell:
         msg["process"] = self.process.sample(t)
         if self.state_extras is not None:
             msg.update(self.state_extras())
+        if self.health_extras is not None:
+            msg["health"].update(self.health_extras(t))
         self.last_state = msg
         for hook in self.on_state:
             hook(t, msg, snap, res)
