@@ -571,3 +571,45 @@ class SigningHop:
         if tr is not None:
             tr.close()
 
+
+
+# ---- putting the key on the flight controller ------------------------------------------------
+
+SETUP_SOURCE = (255, 190)
+"""(system, component) SETUP_SIGNING is sent from: a ground station's ids."""
+
+
+def setup_signing_on_fc(connect: str, key: bytes, *, baud: int = 115200, timeout: float = 15.0,
+                        wall: Callable[[], float] = time.time) -> tuple[int, int]:
+    """Put ``key`` on the flight controller at ``connect`` with SETUP_SIGNING, then wait until
+    its heartbeats come signed with that key. Returns the FC's (system, component).
+
+    ``connect`` is a pymavlink address: the FC's USB port (``/dev/ttyACM0``), or
+    ``tcp:HOST:PORT`` / ``udpin:HOST:PORT`` (SITL). ArduPilot stores the key and its timestamp,
+    and from then on signs on every port and refuses unsigned or badly signed messages on all
+    but its first (USB) one. Raises TimeoutError (with what was seen) or OSError."""
+    from pymavlink import mavutil
+
+    signing = Signing(key, wall=wall)
+    conn = mavutil.mavlink_connection(connect, baud=baud, source_system=SETUP_SOURCE[0],
+                                      source_component=SETUP_SOURCE[1], autoreconnect=False)
+    try:
+        hb = conn.wait_heartbeat(timeout=timeout)
+        if hb is None:
+            raise TimeoutError(f"{connect}: no heartbeat from a flight controller within "
+                               f"{timeout:g} s")
+        target = (hb.get_srcSystem(), hb.get_srcComponent())
+        conn.mav.setup_signing_send(target[0], target[1], list(key), timestamp_at(wall()))
+        deadline = time.monotonic() + timeout
+        seen = 0
+        while time.monotonic() < deadline:
+            m = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
+            if m is None or (m.get_srcSystem(), m.get_srcComponent()) != target:
+                continue
+            seen += 1
+            if signing.verify(bytes(m.get_msgbuf())):
+                return target
+        raise TimeoutError(f"{connect}: SETUP_SIGNING sent to system {target[0]}, but none of "
+                           f"its {seen} heartbeats since came signed with the key")
+    finally:
+        conn.close()

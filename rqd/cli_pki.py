@@ -4,6 +4,7 @@
     rqd pki issue DIR NAME --role vehicle|operator|router [--san HOST]... [--days N] [--out D]
     rqd pki show FILE [--json]                       subject, role, expiry, issuer, fingerprint
     rqd pki mavlink-key DIR                          DIR/mavlink-signing.key (0600)
+    rqd pki mavlink-setup KEY_FILE --connect /dev/ttyACM0   the key onto the FC (SETUP_SIGNING)
 
 Exit 0 on success, 1 when the operation failed (the reason on stderr), 2 on bad usage.
 """
@@ -45,6 +46,14 @@ def register(sub: Any) -> None:
     m = ps.add_parser("mavlink-key", help="a new MAVLink 2 signing key in DIR (mode 0600)")
     m.add_argument("dir", metavar="DIR")
     m.set_defaults(func=mavlink)
+    u = ps.add_parser("mavlink-setup", help="put a signing key on the flight controller "
+                                            "(SETUP_SIGNING over its USB port)")
+    u.add_argument("key_file", metavar="KEY_FILE", help="the key rqd pki mavlink-key made")
+    u.add_argument("--connect", required=True, metavar="ADDRESS",
+                   help="the FC's USB port, e.g. /dev/ttyACM0 (or tcp:127.0.0.1:5760 for SITL)")
+    u.add_argument("--baud", type=int, default=115200)
+    u.add_argument("--timeout", type=float, default=15.0, help="[s]")
+    u.set_defaults(func=mavlink_setup)
     p.set_defaults(func=lambda a: (p.print_help(sys.stderr), 2)[1])
 
 
@@ -128,4 +137,19 @@ def mavlink(args: argparse.Namespace) -> int:
     print('key_file = "/etc/rqd/mavlink-signing.key"   # install -o rqd -g rqd -m 600 it there')
     print("# then put the same key on the flight controller once: drivers/ardupilot/INSTALL.md,"
           " 'MAVLink signing'")
+    return 0
+
+
+def mavlink_setup(args: argparse.Namespace) -> int:
+    """Send SETUP_SIGNING and confirm the FC signs with the key."""
+    from rqd.drivers.mavlink_signing import load_key, setup_signing_on_fc
+    from rqd.secret_files import SecretFileError
+    try:
+        key = load_key(args.key_file)
+        sysid, compid = setup_signing_on_fc(args.connect, key, baud=args.baud,
+                                            timeout=args.timeout)
+    except (SecretFileError, TimeoutError, OSError) as e:
+        return _fail(e)
+    print(f"flight controller {sysid}/{compid} at {args.connect} signs with {args.key_file} now;"
+          " it refuses unsigned and wrongly signed messages on every port but USB")
     return 0
