@@ -22,7 +22,7 @@ class FleetPki:
         return self.folder / CA_CERT
 
     def node(self, name: str, role: Role = "operator", *, sans: tuple[str, ...] = ("127.0.0.1",
-             "localhost"), days: int = 2, now: dt.datetime | None = None) -> tuple[Path, Path]:
+             "localhost"), days: int = 90, now: dt.datetime | None = None) -> tuple[Path, Path]:
         """(certificate, key) for ``name``, made on first use."""
         cert, key = self.folder / f"{name}.pem", self.folder / f"{name}-key.pem"
         if not cert.exists():
@@ -44,5 +44,5 @@ class FleetPki:
 
 def make_pki(folder: Path, name: str = "rqd test CA") -> FleetPki:
     """A new CA in ``folder``."""
-    init_ca(folder, name=name, days=3)
+    init_ca(folder, name=name, days=365)
     return FleetPki(folder)

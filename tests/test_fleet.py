@@ -1,4 +1,5 @@
-"""Fleets: vehicles and operators through one `rqd router`, with usrpwd and access control.
+"""Fleets: vehicles and operators through one `rqd router`, over mutual TLS (certificates made
+at test time by rqd.pki), with usrpwd and access control.
 
 (a) on loopback: three stand-in vehicles (the daemon with test_daemon's StandInIO, each its own
 Zenoh client session) and two operators through a router subprocess: `rqd fleet` lists them,
@@ -28,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from pki_support import FleetPki, make_pki
 from test_daemon import StandInIO
 from zenoh_util import ROOT, free_port, read_json_line, start_router, start_vehicle, stop_process
 
@@ -50,6 +52,7 @@ this fast."""
 ROUTER_TOML = """include = ["router.toml"]
 [zenoh]
 lease_ms = 2000
+{tls}
 [zenoh.usrpwd]
 user = "router"
 password = "r-pw"
@@ -76,10 +79,39 @@ command = ["rq2", "rq3"]
 """
 
 
+_PKI: list[FleetPki] = []
+
+
+@pytest.fixture(scope="module", autouse=True)
+def fleet_pki(tmp_path_factory: pytest.TempPathFactory) -> FleetPki:
+    """The fleet's CA and the router's certificate (for loopback and the namespaces' router
+    addresses); every node's certificate is made on first use."""
+    pki = make_pki(tmp_path_factory.mktemp("fleet-pki"))
+    pki.node("router", "router", sans=("127.0.0.1", "localhost",
+                                       *(f"10.254.{n}.1" for n in range(1, 6))))
+    _PKI[:] = [pki]
+    return pki
+
+
+def _tls(name: str, role: Any = "operator") -> Tls:
+    pki = _PKI[0]
+    if name == "router":
+        return pki.listener("router", "router")
+    return pki.connector(name, role)
+
+
+def _tls_toml(name: str, role: Any = "operator") -> str:
+    t = _tls(name, role)
+    files = {k: v for k, v in t.model_dump().items() if isinstance(v, Path)}
+    return "[zenoh.tls]\n" + "".join(f'{k} = "{v}"\n' for k, v in files.items()) + \
+        "enable_mtls = true\n"
+
+
 def _operator_toml(path: Path, user: str, endpoint: str) -> Path:
     path.write_text(f'include = ["sim.toml"]\n[zenoh]\nlisten = []\nconnect = ["{endpoint}"]\n'
                     f'lease_ms = {LEASE_MS}\n'
-                    f'[zenoh.usrpwd]\nuser = "{user}"\npassword = "{USERS[user]}"\n')
+                    f'[zenoh.usrpwd]\nuser = "{user}"\npassword = "{USERS[user]}"\n'
+                    + _tls_toml(user))
     return path
 
 
@@ -88,20 +120,21 @@ def _router_config(tmp: Path) -> Path:
     dic.write_text("".join(f"{u}:{p}\n" for u, p in USERS.items()))
     dic.chmod(0o600)  # a secret: rqd refuses one that group or others can read
     cfg = tmp / "fleet-router.toml"
-    cfg.write_text(ROUTER_TOML.format(dictionary=dic))
+    cfg.write_text(ROUTER_TOML.format(dictionary=dic, tls=_tls_toml("router", "router")))
     return cfg
 
 
 def _vehicle_cfg(sim: Config, vid: str, endpoint: str) -> Config:
     z = Zenoh(mode="client", vehicle_id=vid, connect=(endpoint,),
-              usrpwd=UserPassword(user=vid, password=USERS[vid]))
+              usrpwd=UserPassword(user=vid, password=USERS[vid]), tls=_tls(vid, "vehicle"))
     return sim.model_copy(update={"zenoh": z, "logging": sim.logging.model_copy(
         update={"enabled": False})})
 
 
 def _op(user: str, endpoint: str) -> Client:
     z = Zenoh(mode="peer", connect=(endpoint,), usrpwd=UserPassword(user=user,
-                                                                     password=USERS[user]))
+                                                                     password=USERS[user]),
+              tls=_tls(user))
     return Client(z, connect=(endpoint,))
 
 
@@ -204,13 +237,14 @@ async def _until(pred: Any, timeout: float, what: str) -> None:
 
 async def test_fleet_through_router(sim_config: Config, tmp_path: Path,
                                     capsys: pytest.CaptureFixture[str]) -> None:
-    router, banner = await asyncio.to_thread(start_router, _router_config(tmp_path))
+    router, banner = await asyncio.to_thread(start_router, _router_config(tmp_path),
+                                             "tls/127.0.0.1:0")
     clients: list[Client] = []
     daemons: dict[str, tuple[Daemon, StandInIO, asyncio.Task[str]]] = {}
     try:
-        assert banner["access_control"] is True and banner["auth"] == ["usrpwd"]
+        assert banner["access_control"] is True and banner["auth"] == ["usrpwd", "tls"]
         ep = str(banner["listen"][0])  # type: ignore[index]
-        assert ep.startswith("tcp/127.0.0.1:") and not ep.endswith(":0")
+        assert ep.startswith("tls/127.0.0.1:") and not ep.endswith(":0")
         for vid in ("rq1", "rq2", "rq3"):
             io = StandInIO()
             d = Daemon(_vehicle_cfg(sim_config, vid, ep), io)
@@ -230,7 +264,8 @@ async def test_fleet_through_router(sim_config: Config, tmp_path: Path,
         assert rc == 0 and [r["vehicle"] for r in rows] == ["rq1", "rq2", "rq3"]
         for r in rows:
             assert r["mode"] == "disarmed" and r["battery_v"] == pytest.approx(16.4)
-            assert r["links"] == {"fc": True, "servo": True, "rotors": True}
+            # (over TLS the vehicles report their certificates among their health items)
+            assert r["links"] == {"fc": True, "servo": True, "rotors": True, "certificates": True}
 
         # alice observes rq2 (and never sees rq1's spoof under rq2's key)
         rq2_states = StateWaiter()
@@ -238,7 +273,7 @@ async def test_fleet_through_router(sim_config: Config, tmp_path: Path,
         alice.on_state(rq2_states, vehicle="rq2")
         alice.on_state(seen_rq2.append, vehicle="rq2")
         spoofer = await asyncio.to_thread(
-            open_session, Zenoh(mode="client", connect=(ep,),
+            open_session, Zenoh(mode="client", connect=(ep,), tls=_tls("rq1", "vehicle"),
                                 usrpwd=UserPassword(user="rq1", password=USERS["rq1"])))
         try:
             # rq1 may publish under its own key (control) but not under rq2's
@@ -322,7 +357,7 @@ async def test_fleet_through_router(sim_config: Config, tmp_path: Path,
 
         # figure: the same round trip without the vehicle loop (a bare queryable as rq3)
         bare = await asyncio.to_thread(
-            open_session, Zenoh(mode="client", connect=(ep,),
+            open_session, Zenoh(mode="client", connect=(ep,), tls=_tls("rq3", "vehicle"),
                                 usrpwd=UserPassword(user="rq3", password=USERS["rq3"])))
         try:
             q = bare.declare_queryable("rqd/rq3/cmd/status",
@@ -406,7 +441,7 @@ def netns() -> Iterator[dict[str, str]]:
             _check(_ip("-n", names[side], "addr", "add", f"10.254.{n}.2/24", "dev", b))
             _check(_ip("-n", names["router"], "link", "set", a, "up"))
             _check(_ip("-n", names[side], "link", "set", b, "up"))
-            names[f"{side}:router"] = f"tcp/10.254.{n}.1:7448"
+            names[f"{side}:router"] = f"tls/10.254.{n}.1:7448"
             names[f"{side}:if"] = b
         yield names
     finally:
@@ -439,7 +474,7 @@ def test_fleet_across_network_namespaces(netns: dict[str, str], tmp_path: Path) 
     ping = subprocess.run([*_exec(netns["operator"]), "ping", "-c1", "-W1", "10.254.2.2"],
                           capture_output=True, timeout=10)
     assert ping.returncode != 0
-    router, banner = start_router(_router_config(tmp_path), listen="tcp/0.0.0.0:7448",
+    router, banner = start_router(_router_config(tmp_path), listen="tls/0.0.0.0:7448",
                                   prefix=_exec(netns["router"]))
     vehicles: dict[str, subprocess.Popen[str]] = {}
     rcs: dict[str, int] = {}
@@ -452,6 +487,7 @@ def test_fleet_across_network_namespaces(netns: dict[str, str], tmp_path: Path) 
                 f'include = ["vehicle-client.toml"]\n[zenoh]\nvehicle_id = "{vid}"\n'
                 f'connect = ["{netns[vid + ":router"]}"]\nlease_ms = {LEASE_MS}\n'
                 f'[zenoh.usrpwd]\nuser = "{vid}"\npassword = "{USERS[vid]}"\n'
+                + _tls_toml(vid, "vehicle") +
                 '[logging]\nenabled = false\n'
                 '[failsafe]\noperator_required = true\noperator_timeout = 0.5\n')
             vehicles[vid] = start_vehicle(cfg, prefix=_exec(netns[vid]), wait=False)
@@ -554,42 +590,18 @@ def test_router_reports_bad_endpoints(tmp_path: Path) -> None:
 
 # -- TLS: identities by certificate common name --------------------------------------------
 
-def _certs(folder: Path, names: tuple[str, ...]) -> None:
-    """A throw-away CA and one key pair per name (CN=name, SAN localhost) in ``folder``."""
-    def ssl(*args: str) -> None:
-        r = subprocess.run(["openssl", *args], capture_output=True, text=True, timeout=20,
-                           cwd=folder)
-        assert r.returncode == 0, r.stderr
-
-    ec = ("-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes")
-    ssl("req", "-x509", *ec, "-keyout", "ca-key.pem", "-out", "ca.pem", "-days", "1",
-        "-subj", "/CN=rqd-test-ca")
-    for n in names:
-        (folder / f"{n}.ext").write_text("subjectAltName=DNS:localhost\nbasicConstraints=CA:FALSE"
-                                         "\nextendedKeyUsage=serverAuth,clientAuth\n")
-        ssl("req", *ec, "-keyout", f"{n}-key.pem", "-out", f"{n}.csr", "-subj", f"/CN={n}")
-        ssl("x509", "-req", "-in", f"{n}.csr", "-CA", "ca.pem", "-CAkey", "ca-key.pem",
-            "-CAcreateserial", "-out", f"{n}.pem", "-days", "1", "-extfile", f"{n}.ext")
-
-
 def test_tls_identities_by_common_name(tmp_path: Path) -> None:
-    if shutil.which("openssl") is None:
-        pytest.skip("openssl is needed to make the test certificates")
-    _certs(tmp_path, ("router.rqd", "rq1.rqd", "lab.rqd", "mallory.rqd"))
+    pki = make_pki(tmp_path)  # a throw-away CA; each node CN=name, names localhost
     ep = f"tls/localhost:{free_port()}"
     acc = Access.model_validate({
         "vehicles": [{"name": "rq1", "vehicle_id": "rq1", "cert_common_names": ["rq1.rqd"]}],
         "operators": [{"name": "lab", "cert_common_names": ["lab.rqd"], "command": ["rq1"]}]})
 
     def tls(name: str) -> Tls:
-        return Tls(root_ca_certificate=tmp_path / "ca.pem", enable_mtls=True,
-                   connect_certificate=tmp_path / f"{name}.pem",
-                   connect_private_key=tmp_path / f"{name}-key.pem")
+        return pki.connector(name)
 
-    router = open_session(Zenoh(mode="router", listen=(ep,), access=acc, tls=Tls(
-        root_ca_certificate=tmp_path / "ca.pem", enable_mtls=True,
-        listen_certificate=tmp_path / "router.rqd.pem",
-        listen_private_key=tmp_path / "router.rqd-key.pem")))
+    router = open_session(Zenoh(mode="router", listen=(ep,), access=acc,
+                                tls=pki.listener("router.rqd", "router")))
     try:
         vehicle = open_session(Zenoh(mode="client", connect=(ep,), tls=tls("rq1.rqd")))
         try:

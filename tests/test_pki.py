@@ -79,7 +79,7 @@ def test_nothing_is_ever_overwritten_and_bad_input_is_named(tmp_path: Path) -> N
 
 def test_check_tls_refuses_with_the_reason(tmp_path: Path) -> None:
     fleet, other = make_pki(tmp_path / "f"), make_pki(tmp_path / "o", name="other CA")
-    mine, mine_key = fleet.node("rq1", "vehicle")
+    mine, mine_key = fleet.node("rq1", "vehicle", days=2)
     theirs, theirs_key = other.node("rq1", "vehicle")
     with pytest.raises(PkiError, match=r"listen_certificate: .* is issued by CN=other CA,O=rqd, "
                                        r"not by the fleet CA of zenoh.tls.root_ca_certificate"):
@@ -90,10 +90,11 @@ def test_check_tls_refuses_with_the_reason(tmp_path: Path) -> None:
                       listen_private_key=theirs_key))
     with pytest.raises(PkiError, match="is not a CA certificate"):
         check_tls(Tls(root_ca_certificate=mine))
-    later = dt.datetime.now(dt.UTC) + dt.timedelta(days=5)
+    later = dt.datetime.now(dt.UTC) + dt.timedelta(days=400)
     with pytest.raises(PkiError, match=r"connect_certificate: .* expired on"):
         check_tls(Tls(root_ca_certificate=fleet.ca, connect_certificate=mine,
-                      connect_private_key=mine_key), now=later - dt.timedelta(days=2.5))
+                      connect_private_key=mine_key), now=dt.datetime.now(dt.UTC)
+                  + dt.timedelta(days=2.5))
     with pytest.raises(PkiError, match="root_ca_certificate: .* expired on"):
         check_tls(Tls(root_ca_certificate=fleet.ca), now=later)
     future = issue(fleet.folder, "tomorrow", "operator",
@@ -127,7 +128,7 @@ def test_expiry_is_a_health_item_and_an_event(tmp_path: Path) -> None:
     by = {e["setting"]: e for e in ev}
     assert h["state"] == "expired" and by["zenoh.tls.listen_certificate"]["level"] == "error"
     assert "has expired" in by["zenoh.tls.listen_certificate"]["message"]
-    assert by["zenoh.tls.root_ca_certificate"]["state"] == "expiring"  # the CA: a day left
+    assert "zenoh.tls.root_ca_certificate" not in by  # the CA: a year left
 
 
 def test_mavlink_key_is_a_signing_key(tmp_path: Path) -> None:

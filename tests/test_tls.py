@@ -291,7 +291,8 @@ def test_the_operator_config_matches_the_jetson_over_tls() -> None:
 async def test_expiring_and_expired_certificates_are_health_and_events(
         sim_config: Config, tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     pki = make_pki(tmp_path)
-    tls = pki.listener("rq1")  # valid two days: inside the 30-day warning
+    pki.node("rq1", "vehicle", days=2)  # valid two days: inside the 30-day warning
+    tls = pki.listener("rq1")
     z = Zenoh(mode="peer", listen=(f"tls/127.0.0.1:{free_port()}",), tls=tls)
     cfg = sim_config.model_copy(update={"zenoh": z, "logging": sim_config.logging.model_copy(
         update={"enabled": False})})
