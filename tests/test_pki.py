@@ -95,7 +95,7 @@ def test_check_tls_refuses_with_the_reason(tmp_path: Path) -> None:
         check_tls(Tls(root_ca_certificate=fleet.ca, connect_certificate=mine,
                       connect_private_key=mine_key), now=dt.datetime.now(dt.UTC)
                   + dt.timedelta(days=2.5))
-    with pytest.raises(PkiError, match="root_ca_certificate: .* expired on"):
+    with pytest.raises(PkiError, match=r"root_ca_certificate: .* expired on"):
         check_tls(Tls(root_ca_certificate=fleet.ca), now=later)
     future = issue(fleet.folder, "tomorrow", "operator",
                    now=dt.datetime.now(dt.UTC) + dt.timedelta(days=1))
