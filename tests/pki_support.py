@@ -1,4 +1,4 @@
-"""Test certificates made at test time with rqd's own PKI (rqd.pki: EC P-256, fast)."""
+"""Test certificates made at test time with rqd's own PKI (rqd.net.pki: EC P-256, fast)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from rqd.config.zenoh import Tls
-from rqd.pki import CA_CERT, Role, init_ca, issue
+from rqd.net.pki import CA_CERT, Role, init_ca, issue
 
 
 @dataclass

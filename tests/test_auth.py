@@ -223,7 +223,7 @@ def test_every_secret_of_a_config_is_checked_up_front(tmp_path: Path) -> None:
     from pki_support import make_pki
 
     from rqd.config import parse_config
-    from rqd.pki import mavlink_key
+    from rqd.net.pki import mavlink_key
     pki = make_pki(tmp_path / "pki")
     cert, key = pki.node("rq1", "vehicle")
     d["zenoh"]["tls"].update(root_ca_certificate=str(pki.ca), listen_certificate=str(cert),

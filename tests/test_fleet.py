@@ -1,5 +1,5 @@
 """Fleets: vehicles and operators through one `rqd router`, over mutual TLS (certificates made
-at test time by rqd.pki), with usrpwd and access control.
+at test time by rqd.net.pki), with usrpwd and access control.
 
 (a) on loopback: three stand-in vehicles (the daemon with test_daemon's StandInIO, each its own
 Zenoh client session) and two operators through a router subprocess: `rqd fleet` lists them,

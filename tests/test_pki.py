@@ -1,4 +1,4 @@
-"""rqd pki (rqd.pki, rqd pki CLI): a fleet CA, node certificates with their role, names and
+"""rqd pki (rqd.net.pki, rqd pki CLI): a fleet CA, node certificates with their role, names and
 file modes, rqd's own check of a node's TLS files, expiry as a health item, the MAVLink
 signing key; and the config rules around them (no plain listener off loopback unless allowed,
 and then `rqd config check` warns)."""
@@ -20,7 +20,7 @@ from rqd.cli import main as rqd_main
 from rqd.config import bundled_config_dir, load_config
 from rqd.config.zenoh import Tls, Zenoh
 from rqd.drivers.mavlink_signing import load_key
-from rqd.pki import (
+from rqd.net.pki import (
     CertificateWatch,
     PkiError,
     check_tls,

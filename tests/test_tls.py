@@ -1,5 +1,5 @@
 """Mutual TLS as the vehicle's default (issue 17): configs/jetson.toml's Zenoh section, with
-certificates made at test time by rqd.pki, admits an operator holding a certificate from the
+certificates made at test time by rqd.net.pki, admits an operator holding a certificate from the
 fleet CA and its password; an operator without a certificate, with one from another CA or with
 an expired one is refused by rqd's own check with the reason, and, when that check is bypassed,
 by Zenoh's handshake (no state, no reply, no command reaches the daemon). A TCP relay between an
@@ -28,12 +28,12 @@ from pki_support import FleetPki, make_pki
 from test_daemon import StandInIO
 from zenoh_util import free_port
 
-from rqd.api import ZenohApi
-from rqd.client import Client
 from rqd.config import Config, bundled_config_dir, load_config
 from rqd.config.zenoh import Tls, UserPassword, Zenoh
-from rqd.daemon import Daemon
-from rqd.pki import PkiError, issue
+from rqd.net.api import ZenohApi
+from rqd.net.client import Client
+from rqd.net.pki import PkiError, issue
+from rqd.runtime.daemon import Daemon
 
 OPERATOR_PW = "op-tls-Pa55-long-enough"
 OBSERVER_PW = "obs-tls-Pa55-long"
@@ -149,7 +149,7 @@ async def test_only_fleet_certificates_get_in_and_the_rest_are_refused_with_a_re
         assert len(seen) == 1
         # the same peers with rqd's check bypassed (a hand-made client): Zenoh's handshake
         # on the vehicle refuses them
-        monkeypatch.setattr("rqd.pki.check_tls", lambda tls, now=None: [])
+        monkeypatch.setattr("rqd.net.pki.check_tls", lambda tls, now=None: [])
         no_cert = Tls(root_ca_certificate=pki.ca, enable_mtls=False)
         for who, tls in (("no_certificate", no_cert), ("other_ca", foreign), ("expired", expired),
                          ("other_fleet", other.connector("operator"))):

@@ -58,7 +58,7 @@ class UserPassword(Model):
 class Tls(Model):
     """Zenoh TLS files (``transport/link/tls`` of Zenoh's config): PEM files, the private keys
     secret files (mode 0600). Make them with ``rqd pki`` (README, "Authentication and access
-    control"); rqd checks them before Zenoh opens them (rqd.pki.check_tls)."""
+    control"); rqd checks them before Zenoh opens them (rqd.net.pki.check_tls)."""
 
     root_ca_certificate: Path = Field(..., description="The fleet CA (rqd pki init's ca.pem)")
     listen_certificate: Path | None = Field(None, description="Our certificate on a listener")

@@ -194,7 +194,7 @@ def config_dict(z: Zenoh, *, mode: str | None = None, connect: tuple[str, ...] |
     if z.tls is not None:
         t = z.tls
         if secrets:  # rqd's own check first: another CA, expired, a key that is not its own
-            from rqd.pki import check_tls
+            from rqd.net.pki import check_tls
             check_tls(t)
         out["transport/link/tls/root_ca_certificate"] = str(t.root_ca_certificate.expanduser())
         for name in ("listen_certificate", "listen_private_key", "connect_certificate",

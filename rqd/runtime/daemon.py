@@ -28,7 +28,7 @@ from rqd.controllers.estimator import parse_mocap
 from rqd.core.machine import Link
 from rqd.core.requests import VERBS
 from rqd.net.api import ZenohApi
-from rqd.pki import CertificateWatch, tls_certificates
+from rqd.net.pki import CertificateWatch, tls_certificates
 from rqd.pipeline.ports import Snapshot, VehicleIO
 from rqd.pipeline.pose_source import MocapArrival
 from rqd.pipeline.tick import Tick, TickResult

@@ -1,4 +1,4 @@
-"""``rqd pki``: the fleet's certificates and the MAVLink signing key (rqd.pki).
+"""``rqd pki``: the fleet's certificates and the MAVLink signing key (rqd.net.pki).
 
     rqd pki init DIR                                 a fleet CA: DIR/ca.pem, DIR/ca-key.pem (0600)
     rqd pki issue DIR NAME --role vehicle|operator|router [--san HOST]... [--days N] [--out D]
@@ -64,7 +64,7 @@ def _fail(e: Exception) -> int:
 
 def init(args: argparse.Namespace) -> int:
     """Make the CA."""
-    from rqd.pki import CA_CERT, CA_KEY, PkiError, init_ca
+    from rqd.net.pki import CA_CERT, CA_KEY, PkiError, init_ca
     try:
         info = init_ca(Path(args.dir), name=args.name, days=args.days)
     except PkiError as e:
@@ -79,8 +79,8 @@ def init(args: argparse.Namespace) -> int:
 
 def issue(args: argparse.Namespace) -> int:
     """Issue one node's key and certificate, print the config to paste."""
-    from rqd.pki import PkiError, config_snippet
-    from rqd.pki import issue as do_issue
+    from rqd.net.pki import PkiError, config_snippet
+    from rqd.net.pki import issue as do_issue
     try:
         out = do_issue(Path(args.dir), args.name, args.role, sans=args.san, days=args.days,
                        out=Path(args.out) if args.out else None)
@@ -95,7 +95,7 @@ def issue(args: argparse.Namespace) -> int:
 
 def show(args: argparse.Namespace) -> int:
     """Print what a certificate is."""
-    from rqd.pki import PkiError, _issued_by, _load_cert, load_info
+    from rqd.net.pki import PkiError, _issued_by, _load_cert, load_info
     try:
         info = load_info(Path(args.file))
         issued: bool | None = None
@@ -127,7 +127,7 @@ def show(args: argparse.Namespace) -> int:
 
 def mavlink(args: argparse.Namespace) -> int:
     """Make a signing key."""
-    from rqd.pki import PkiError, mavlink_key
+    from rqd.net.pki import PkiError, mavlink_key
     try:
         path = mavlink_key(Path(args.dir))
     except PkiError as e:
@@ -143,7 +143,7 @@ def mavlink(args: argparse.Namespace) -> int:
 def mavlink_setup(args: argparse.Namespace) -> int:
     """Send SETUP_SIGNING and confirm the FC signs with the key."""
     from rqd.drivers.mavlink_signing import load_key, setup_signing_on_fc
-    from rqd.secret_files import SecretFileError
+    from rqd.runtime.secrets import SecretFileError
     try:
         key = load_key(args.key_file)
         sysid, compid = setup_signing_on_fc(args.connect, key, baud=args.baud,

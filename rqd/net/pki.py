@@ -33,7 +33,7 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from rqd.secret_files import SecretFileError, read_secret
+from rqd.runtime.secrets import SecretFileError, read_secret
 
 if TYPE_CHECKING:
     from rqd.config.zenoh import Tls
@@ -58,7 +58,7 @@ _CLOCK_SKEW = dt.timedelta(minutes=5)
 
 class PkiError(SecretFileError):
     """A PKI operation or check that failed; the message says which file and why (a
-    :class:`~rqd.secret_files.SecretFileError`, so everything that refuses a bad secret file
+    :class:`~rqd.runtime.secrets.SecretFileError`, so everything that refuses a bad secret file
     before starting refuses a bad certificate the same way)."""
 
 
