@@ -95,13 +95,10 @@ def issue(args: argparse.Namespace) -> int:
 
 def show(args: argparse.Namespace) -> int:
     """Print what a certificate is."""
-    from rqd.net.pki import PkiError, _issued_by, _load_cert, load_info
+    from rqd.net.pki import PkiError, issued_by, load_info
     try:
         info = load_info(Path(args.file))
-        issued: bool | None = None
-        if args.ca is not None:
-            issued = _issued_by(_load_cert(Path(args.file), "certificate"),
-                                _load_cert(Path(args.ca), "CA certificate"))
+        issued = None if args.ca is None else issued_by(Path(args.file), Path(args.ca))
     except PkiError as e:
         return _fail(e)
     now = dt.datetime.now(dt.UTC)

@@ -39,7 +39,7 @@ if TYPE_CHECKING:
     from rqd.config.zenoh import Tls
 
 __all__ = ["CA_CERT", "CA_KEY", "ROLES", "CertInfo", "CertificateWatch", "Issued", "PkiError",
-           "check_tls", "config_snippet", "init_ca", "issue", "load_info", "mavlink_key",
+           "check_tls", "config_snippet", "init_ca", "issue", "issued_by", "load_info", "mavlink_key",
            "tls_certificates"]
 
 Role = Literal["vehicle", "operator", "router"]
@@ -310,6 +310,11 @@ def _issued_by(cert: x509.Certificate, ca: x509.Certificate) -> bool:
     except (ValueError, TypeError, InvalidSignature):
         return False
     return True
+
+
+def issued_by(cert: Path, ca: Path) -> bool:
+    """Whether the CA certificate ``ca`` signed the certificate ``cert``."""
+    return _issued_by(_load_cert(Path(cert), "certificate"), _load_cert(Path(ca), "CA certificate"))
 
 
 def check_tls(tls: Tls, now: dt.datetime | None = None) -> list[CertInfo]:
