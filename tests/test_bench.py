@@ -63,6 +63,8 @@ def test_zenoh_section() -> None:
     res = zenoh.run(quick=True)
     for k in ("state_latency_us", "command_rtt_us"):
         _figures(res[k], "median", "p99")
+        _figures(res["mtls"][k], "median", "p99")  # the same over mutual TLS
+    assert "command_rtt (mtls)" in zenoh.render(res)
 
 
 def test_plant_section() -> None:

@@ -1,5 +1,7 @@
 """Zenoh latency on loopback: state publish -> subscriber receive at 100 Hz, and command
-round trip through the daemon's API (query -> loop -> reply), median and p99.
+round trip through the daemon's API (query -> loop -> reply), median and p99; over plain TCP
+and, side by side, over mutual TLS (jetson.toml's default; certificates made by rqd.net.pki
+in a temporary folder).
 
 ``python -m rqd.bench.zenoh`` prints the table; :func:`run` returns the figures.
 """
@@ -8,12 +10,14 @@ from __future__ import annotations
 
 import asyncio
 import json
+import tempfile
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 from rqd.bench.stats import summarize, table
-from rqd.config.zenoh import Zenoh
+from rqd.config.zenoh import Tls, Zenoh
 from rqd.net.api import ZenohApi
 from rqd.net.client import Client
 from rqd.runtime.procs import free_port
@@ -21,13 +25,29 @@ from rqd.runtime.procs import free_port
 STALL = 0.02
 
 
-async def _measure(n_state: int, n_cmd: int) -> dict[str, Any]:
+def _mtls(folder: Path) -> tuple[Tls, Tls]:
+    """(vehicle, operator) TLS sections from a fresh CA in ``folder``."""
+    from rqd.net.pki import init_ca, issue
+    init_ca(folder, days=1)
+    v = issue(folder, "bench", "vehicle", sans=("127.0.0.1",), days=1)
+    o = issue(folder, "operator", "operator", days=1)
+    ca = folder / "ca.pem"
+    return (Tls(root_ca_certificate=ca, listen_certificate=v.certificate,
+                listen_private_key=v.private_key),
+            Tls(root_ca_certificate=ca, connect_certificate=o.certificate,
+                connect_private_key=o.private_key))
+
+
+async def _measure(n_state: int, n_cmd: int, tls: tuple[Tls, Tls] | None = None
+                   ) -> dict[str, Any]:
     port = free_port()
-    z = Zenoh(mode="peer", vehicle_id="bench", listen=(f"tcp/127.0.0.1:{port}",),
-              command_rate_limit=100000.0)
+    ep = f"{'tls' if tls else 'tcp'}/127.0.0.1:{port}"
+    z = Zenoh(mode="peer", vehicle_id="bench", listen=(ep,), command_rate_limit=100000.0,
+              tls=tls[0] if tls else None)
     api = ZenohApi(z, ("status",), time.monotonic, max_pending=1000)
     await api.start()
-    client = await asyncio.to_thread(Client, z, (f"tcp/127.0.0.1:{port}",))
+    zc = Zenoh(mode="peer", vehicle_id="bench", connect=(ep,), tls=tls[1] if tls else None)
+    client = await asyncio.to_thread(Client, zc, (ep,))
     lat: list[float] = []
     got = threading.Event()
 
@@ -74,17 +94,25 @@ async def _measure(n_state: int, n_cmd: int) -> dict[str, Any]:
 
 
 def run(quick: bool = False) -> dict[str, Any]:
-    """Latency figures in microseconds."""
-    return asyncio.run(_measure(200 if quick else 1000, 100 if quick else 500))
+    """Latency figures in microseconds (plain TCP at the top level, mutual TLS under
+    ``mtls``)."""
+    n_state, n_cmd = (200, 100) if quick else (1000, 500)
+    res = asyncio.run(_measure(n_state, n_cmd))
+    with tempfile.TemporaryDirectory(prefix="rqd-bench-pki-") as d:
+        res["mtls"] = asyncio.run(_measure(n_state, n_cmd, _mtls(Path(d) / "pki")))
+    return res
 
 
 def render(res: dict[str, Any]) -> str:
     """The figures as a table."""
     rows = [["what", "n", "median us", "p99 us", "stalls"]]
-    for k in ("state_latency_us", "command_rtt_us"):
-        s = res[k]
-        rows.append([k.removesuffix("_us"), str(s["n"]), f"{s['median']:.0f}", f"{s['p99']:.0f}",
-                     str(s["stalls"])])
+    for link, r in (("tcp", res), ("mtls", res.get("mtls"))):
+        if r is None:
+            continue
+        for k in ("state_latency_us", "command_rtt_us"):
+            s = r[k]
+            rows.append([f"{k.removesuffix('_us')} ({link})", str(s["n"]), f"{s['median']:.0f}",
+                         f"{s['p99']:.0f}", str(s["stalls"])])
     return "Zenoh on loopback\n" + table(rows)
 
 
