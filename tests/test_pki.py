@@ -203,3 +203,32 @@ def test_the_jetson_default_is_mtls_and_signing() -> None:
     assert z.usrpwd is not None and z.access is not None and z.access.enabled
     assert cfg.links.fc.signing is not None
     assert str(cfg.links.fc.signing.key_file) == "/etc/rqd/mavlink-signing.key"
+
+
+def test_config_check_files_checks_what_rqd_run_would(tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    pki, other = make_pki(tmp_path / "f"), make_pki(tmp_path / "o", name="other CA")
+    cert, key = pki.node("rq1", "vehicle", days=10)  # inside the 30-day warning
+    dic = tmp_path / "users.txt"
+    dic.write_text("operator:pw\n")
+    dic.chmod(0o600)
+    signing_key = mavlink_key(tmp_path)
+
+    def cfg(cert: Path, key: Path) -> Path:
+        f = tmp_path / "v.toml"
+        f.write_text(f'include = ["jetson.toml"]\n[links.fc]\nsigning = {{key_file = '
+                     f'"{signing_key}"}}\n'
+                     f'[zenoh.usrpwd]\ndictionary_file = "{dic}"\n[zenoh.tls]\n'
+                     f'root_ca_certificate = "{pki.ca}"\nlisten_certificate = "{cert}"\n'
+                     f'listen_private_key = "{key}"\nconnect_certificate = "{cert}"\n'
+                     f'connect_private_key = "{key}"\n')
+        return f
+
+    assert rqd_main(["config", "check", "--files", str(cfg(cert, key))]) == 0
+    out = capsys.readouterr().out
+    assert "warning: zenoh.tls.listen_certificate" in out and "expires in 10.0 days" in out
+    theirs, theirs_key = other.node("rq1", "vehicle")
+    assert rqd_main(["config", "check", "--files", str(cfg(theirs, theirs_key))]) == 1
+    assert "is issued by CN=other CA,O=rqd, not by the fleet CA" in capsys.readouterr().out
+    # without --files the same config is only the schema: good
+    assert rqd_main(["config", "check", str(cfg(theirs, theirs_key))]) == 0
