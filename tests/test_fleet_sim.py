@@ -273,7 +273,7 @@ def test_realtime_fleet_of_two(tmp_path: Path) -> None:
     members = plan(2, sc, lambda sc_i, i: scenario_config(None, sc_i.config_overrides, 1 + i)[0])
     said: list[str] = []
     res = run_fleet_realtime(sc, members, tmp_path, announce=said.append)
-    assert said and "through the router tcp/127.0.0.1:" in said[0]
+    assert said and "through the router tls/127.0.0.1:" in said[0]  # mutual TLS
     for m, r in zip(members, res.results, strict=True):
         f = r.figures
         # both came up over the real protocols and took commands through the router: armed
@@ -294,13 +294,14 @@ def test_realtime_fleet_of_two(tmp_path: Path) -> None:
         assert (tmp_path / m.vid / "log.mcap").stat().st_size > 0
         cfg = (tmp_path / m.vid / "run-config.toml").read_text()
         assert 'mode = "client"' in cfg and f'vehicle_id = "{m.vid}"' in cfg
+        assert "[zenoh.tls]" in cfg and f"{m.vid}-key.pem" in cfg
     # no process of the run is left (router, fakes, daemons, their MAVSDK servers), and
     # every port it used is free again
     ports = []
     for m in members:
         text = (tmp_path / m.vid / "run-config.toml").read_text()
         ports += [int(text.split(f"{k} = ")[1].split()[0]) for k in ("fc_port", "servo_port")]
-    router = int(said[0].split("tcp/127.0.0.1:")[1].split()[0])
+    router = int(said[0].split("tls/127.0.0.1:")[1].split()[0])
     assert _leftovers([str(tmp_path), *(f"127.0.0.1:{p}" for p in (*ports, router))]) == []
     assert port_free(ports[0], socket.SOCK_DGRAM)
     assert _nobody_listens(ports[1]) and _nobody_listens(router)

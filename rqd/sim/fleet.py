@@ -28,11 +28,11 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from rqd.config import Config, bundled_config_dir
+from rqd.config import Config
 from rqd.drivers.fake.plant import Plant
 from rqd.drivers.fake.world import Box, Collider, World, body_axis, wheel_box, wheel_gap
 from rqd.sim.fast import FastVehicle, SimResult
@@ -324,6 +324,41 @@ class _FleetTruth(TruthSamples):
                 self.prox.contact(self.vid, str(ev.get("detail", "")))
 
 
+def fleet_pki(out: Path, members: list[Member], router_ep: str
+              ) -> tuple[Path, list[Member], Config]:
+    """Mutual TLS for a real-time fleet, as on a LAN: a fresh CA in ``out/pki``, the router's
+    config (``out/fleet-router.toml``), the members with their vehicle certificates, and the
+    sim's own operator-side config (also ``out/operator.toml``, for ``rqd fleet watch``)."""
+    from rqd.net.pki import init_ca, issue
+
+    pki = out / "pki"
+    init_ca(pki, name="rqd sim fleet CA", days=7)
+
+    def tls(name: str, role: Any) -> dict[str, Any]:
+        # a week's certificates, warned about a day before they expire
+        n = issue(pki, name, role, sans=("127.0.0.1", "localhost"), days=7)
+        side = "listen" if role == "router" else "connect"
+        return {"root_ca_certificate": str(pki / "ca.pem"), f"{side}_certificate":
+                str(n.certificate), f"{side}_private_key": str(n.private_key),
+                "expiry_warning_days": 1}
+
+    def section(t: dict[str, Any]) -> str:
+        return "[zenoh.tls]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in t.items())
+
+    def with_tls(cfg: Config, t: dict[str, Any]) -> Config:
+        z = cfg.zenoh.model_validate({**cfg.zenoh.model_dump(), "tls": t})
+        return cfg.model_copy(update={"zenoh": z})
+
+    router = out / "fleet-router.toml"
+    router.write_text('include = ["router.toml"]\n' + section(tls("router", "router")))
+    vehicles = [replace(m, cfg=with_tls(m.cfg, tls(m.vid, "vehicle"))) for m in members]
+    op = tls("sim-operator", "operator")
+    (out / "operator.toml").write_text(
+        f'include = ["sim.toml"]\n[zenoh]\nlisten = []\nconnect = ["{router_ep}"]\n'
+        + section(op))
+    return router, vehicles, with_tls(members[0].cfg, op)
+
+
 def run_fleet_realtime(lead: Scenario, members: list[Member], out: Path,
                        progress: Progress | None = None,
                        announce: Callable[[str], None] | None = None) -> FleetResult:
@@ -335,7 +370,8 @@ def run_fleet_realtime(lead: Scenario, members: list[Member], out: Path,
     out.mkdir(parents=True, exist_ok=True)
     g = members[0].cfg.vehicle.geometry
     prox = Proximity([m.vid for m in members], g.wheel_radius, g.width_rolling / 2)
-    router_ep = f"tcp/127.0.0.1:{free_port()}"
+    router_ep = f"tls/127.0.0.1:{free_port()}"
+    router_cfg, members, operator = fleet_pki(out, members, router_ep)  # mTLS, as on a LAN
     router: subprocess.Popen[str] | None = None
     fakes: dict[str, subprocess.Popen[str]] = {}
     daemons: dict[str, subprocess.Popen[str]] = {}
@@ -349,15 +385,15 @@ def run_fleet_realtime(lead: Scenario, members: list[Member], out: Path,
     rcs: dict[str, tuple[int | None, int | None]] = {}
     router_rc: int | None = None
     try:
-        router = spawn(["router", "--config", str(bundled_config_dir() / "router.toml"),
-                         "--listen", router_ep], out / "router.log")
+        router = spawn(["router", "--config", str(router_cfg), "--listen", router_ep],
+                       out / "router.log")
         line = first_line(router, ROUTER_TIMEOUT)
         if not line.startswith("{"):
             raise RuntimeError(f"rqd router did not start: {line!r}; see {out / 'router.log'}")
         if announce is not None:
             announce(f"rqd sim: {len(members)} vehicles ({', '.join(m.vid for m in members)})"
-                     f" through the router {router_ep} (rqd fleet watch --connect "
-                     f"{router_ep})")
+                     f" through the router {router_ep} over mutual TLS (rqd fleet watch "
+                     f"--config {out / 'operator.toml'})")
         for m in members:
             vout = out / m.vid
             vout.mkdir(parents=True, exist_ok=True)
@@ -376,7 +412,7 @@ def run_fleet_realtime(lead: Scenario, members: list[Member], out: Path,
             vout = out / m.vid
             daemons[m.vid] = spawn(["run", "--config", str(vout / "run-config.toml"),
                                      "--log", str(vout / "log.mcap")], vout / "daemon.log")
-        client = Client(members[0].cfg.zenoh, connect=(router_ep,))
+        client = Client(operator.zenoh, connect=(router_ep,))
         barrier = threading.Barrier(len(members))
         for m in members:
             vout = out / m.vid
