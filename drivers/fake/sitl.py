@@ -54,6 +54,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rqd.config import Config
 from rqd.config.vehicle import Vehicle
 from rqd.controllers import mixer
 from rqd.controllers.frames import qconj, quat_enu_flu_to_ned_frd, rotate
@@ -163,7 +164,7 @@ def motor_map(vehicle: Vehicle, params: Mapping[str, float]) -> tuple[MotorOutpu
     funcs = {ch: int(params.get(f"SERVO{ch + 1}_FUNCTION", MOTOR_FUNCTION_1 + ch if ch < 4
                                 else 0)) for ch in range(16)}
     pos = mixer.rotor_positions(vehicle)
-    out = []
+    out: list[MotorOutput] = []
     for k, (angle, spin) in enumerate(motors, start=1):
         chans = [ch for ch, f in funcs.items() if f == MOTOR_FUNCTION_1 + k - 1]
         if not chans:
@@ -241,11 +242,13 @@ def resolve_binary(configured: Path | None, env: Mapping[str, str] | None = None
 
 
 _PR_SET_PDEATHSIG = 1
+_prctl = ctypes.CDLL(None, use_errno=True).prctl
+"""Looked up here, in the parent: the child only calls it (between fork and exec nothing
+that may take a lock another thread held at the fork)."""
 
 
 def _die_with_parent() -> None:  # runs in the child between fork and exec
-    libc = ctypes.CDLL(None, use_errno=True)
-    libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    _prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
 
 
 @dataclass(frozen=True)
@@ -346,7 +349,7 @@ class SitlProcess:
             self.proc = subprocess.Popen(
                 self.command(), cwd=self.workdir, stdin=subprocess.DEVNULL, stdout=log,
                 stderr=subprocess.STDOUT, start_new_session=True,
-                preexec_fn=_die_with_parent)  # noqa: PLW1509 - only prctl, async-signal-safe
+                preexec_fn=_die_with_parent)
         finally:
             log.close()
         atexit.register(self.close)
@@ -605,23 +608,48 @@ class SitlFc:
     reversal_delay: float = 0.0
     start_timeout: float = 30.0
     keep_dir: Path | None = None
+    base_port: int = 0
+    """SITL's MAVLink TCP port (SERIAL0; SERIAL1 is 2 above it); 0: a free one."""
     process: SitlProcess = field(init=False)
     bridge: JsonBridge = field(init=False)
     params: dict[str, float] = field(init=False)
 
     def __post_init__(self) -> None:
-        self.params = load_parms(self.parm_files)
-        setup = BridgeSetup.from_params(self.plant.vehicle, self.params,
-                                        deadband=self.deadband,
-                                        reversal_delay=self.reversal_delay)
-        self.bridge = JsonBridge(self.plant, setup)
+        try:
+            self.params = load_parms(self.parm_files)
+        except (OSError, ValueError) as e:
+            raise SitlError(f"SITL parameter files: {e}") from None
+        try:
+            setup = BridgeSetup.from_params(self.plant.vehicle, self.params,
+                                            deadband=self.deadband,
+                                            reversal_delay=self.reversal_delay)
+        except ValueError as e:
+            names = ", ".join(str(p) for p in self.parm_files)
+            raise SitlError(f"SITL parameters ({names}): {e}") from None
         scripts = [s for s in (ROTOR_SCRIPT, HAL_SCRIPT) if s.exists()]
-        ports = SitlPorts(base=free_base_port(), sim_in=free_port(socket.SOCK_DGRAM),
+        base = self.base_port or free_base_port()
+        taken = [base + o for o in (0, 2, 3) if not _port_free(base + o, socket.SOCK_STREAM)]
+        if taken:
+            raise SitlError(f"SITL's MAVLink TCP ports {base}, {base + 2}, {base + 3}: "
+                            f"{', '.join(map(str, taken))} taken on 127.0.0.1 (fakes.fc_port "
+                            "is SITL's SERIAL0 port with fakes.fc = \"sitl\"; 0 picks one)")
+        self.bridge = JsonBridge(self.plant, setup)
+        ports = SitlPorts(base=base, sim_in=free_port(socket.SOCK_DGRAM),
                           sim_out=self.bridge.port, rc_in=free_port(socket.SOCK_DGRAM),
                           irlock=free_port(socket.SOCK_DGRAM))
         self.process = SitlProcess(self.binary, self.parm_files, ports, self.home,
                                    speedup=self.speedup, frame_rate=self.frame_rate,
                                    scripts=scripts, keep_dir=self.keep_dir)
+
+    @classmethod
+    def from_config(cls, cfg: Config, plant: Plant) -> SitlFc:
+        """From ``[fakes]`` and ``[fakes.sitl]``; SitlError names what is missing."""
+        f, s = cfg.fakes, cfg.fakes.sitl
+        return cls(plant, resolve_binary(s.binary), (f.home_lat, f.home_lon, f.home_alt, 0.0),
+                   speedup=s.speedup, frame_rate=s.frame_rate,
+                   parm_files=vehicle_parm_files(s.parameters), deadband=s.esc_deadband,
+                   reversal_delay=s.esc_reversal_delay, start_timeout=s.start_timeout,
+                   keep_dir=s.workdir, base_port=f.fc_port)
 
     @property
     def lock(self) -> threading.RLock:
@@ -666,6 +694,13 @@ class SitlFc:
         """Stop SITL and the bridge (idempotent)."""
         self.process.close()
         self.bridge.stop()
+
+
+def plant_rate(cfg: Config) -> float:
+    """The plant's rate under SITL: the smallest multiple of ``fakes.sitl.frame_rate`` at or
+    above ``fakes.plant_rate`` (and 1000 Hz), so that every frame is whole plant steps [Hz]."""
+    fr = cfg.fakes.sitl.frame_rate
+    return float(fr * math.ceil(max(cfg.fakes.plant_rate, 1000.0) / fr - 1e-9))
 
 
 def ready_text(fc: SitlFc) -> dict[str, object]:

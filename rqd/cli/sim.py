@@ -46,6 +46,10 @@ def register(sub: Any) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.add_argument("--free-ports", action="store_true",
                    help="realtime: pick free loopback ports instead of the config's")
+    p.add_argument("--fc", choices=("fake", "sitl"), default=None,
+                   help="realtime: the fakes' flight controller, rqd's fake ArduCopter or "
+                        "ArduCopter SITL ($RQD_SITL or fakes.sitl.binary) flying the plant "
+                        "(default: the config's fakes.fc)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="set a scenario variable, e.g. exp6's duration=2880 (the paper's 48 "
                         "min); with 'all', only scenarios that have the variable take it")
@@ -73,7 +77,11 @@ def scenario_config(path: str | None, overrides: dict[str, Any],
 
 
 def _config(args: argparse.Namespace, overrides: dict[str, Any]) -> Any:
-    return scenario_config(args.config, overrides, args.seed)
+    cfg, path = scenario_config(args.config, overrides, args.seed)
+    if getattr(args, "fc", None) is not None:
+        from rqd.cli.fakes import with_fc
+        cfg = with_fc(cfg, args.fc)
+    return cfg, path
 
 
 class _Progress:
@@ -123,6 +131,10 @@ def run(args: argparse.Namespace) -> int:
         return 2
     names = list_scenarios() if args.scenario == "all" else [args.scenario]
     mode = "fast" if args.fast else "realtime"
+    if args.fc == "sitl" and mode == "fast":
+        print("rqd sim: --fc sitl runs in real time (SITL is a process of its own): drop "
+              "--fast", file=sys.stderr)
+        return 2
     results = []
     for name in names:
         try:
@@ -204,6 +216,10 @@ def run_fleet(args: argparse.Namespace) -> int:
 
     if args.list or args.scenario == "all":
         print("rqd sim: --vehicles runs one scenario (not --list or 'all')", file=sys.stderr)
+        return 2
+    if args.fc == "sitl":
+        print("rqd sim: --vehicles runs on the fake flight controller (not --fc sitl)",
+              file=sys.stderr)
         return 2
     try:
         sets = parse_sets(args.set)

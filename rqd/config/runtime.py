@@ -126,9 +126,41 @@ class Sensors(Model):
     battery_latency: float = Field(0.0, ge=0, le=1, description="Battery monitor delay [s]")
 
 
+class Sitl(Model):
+    """ArduCopter SITL as the fakes' flight controller (``fakes.fc = "sitl"``), flying the
+    plant over SITL's JSON physics interface (rqd.drivers.fake.sitl)."""
+
+    binary: Path | None = Field(None, description="The ArduCopter SITL binary (None: the "
+                                                  "RQD_SITL environment variable)")
+    speedup: float = Field(1.0, gt=0, le=1000,
+                           description="SITL's --speedup: at most this many times real time "
+                                       "(lock-stepped; 1 when a daemon runs in real time) [-]")
+    frame_rate: int = Field(1200, ge=1000, le=10000,
+                            description="Physics frames per second of simulated time "
+                                        "(SIM_RATE_HZ); the plant steps at a multiple [Hz]")
+    parameters: tuple[Path, ...] = Field(
+        (), description="Parameter files given to SITL after the vehicle's and sitl.parm "
+                        "(later files win)")
+    esc_deadband: int = Field(0, ge=0, le=998,
+                              description="ESC model: DShot steps at the bottom of each 3D "
+                                          "band read as a stop [-]")
+    esc_reversal_delay: float = Field(0.0, ge=0, le=10,
+                                      description="ESC model: stop held before a 3D ESC "
+                                                  "spins the other way [s]")
+    start_timeout: float = Field(30.0, gt=0, le=300,
+                                 description="Deadline on SITL's first physics frame [s]")
+    workdir: Path | None = Field(None, description="SITL's working directory, kept (None: a "
+                                                   "fresh temporary one, removed)")
+
+
 class Fakes(Model):
     """Hardware-in-the-loop fakes and the plant behind them."""
 
+    fc: Literal["fake", "sitl"] = Field(
+        "fake", description="The flight controller of the fakes: rqd's fake ArduCopter, or "
+                            "ArduCopter SITL flying the plant ([fakes.sitl]); with sitl, "
+                            "fc_port is SITL's MAVLink TCP port")
+    sitl: Sitl = Sitl()
     plant_rate: float = Field(1000.0, ge=500, le=20000, description="Plant integration rate [Hz]")
     fc_port: int = Field(14555, ge=0, le=65535,
                          description="UDP port the fake FC binds (0 = pick a free one)")

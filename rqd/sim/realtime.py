@@ -50,7 +50,9 @@ def write_run_config(cfg: Config, out: Path, fc_port: int, servo_port: int,
     """A config for this run: the given config with fresh loopback ports and logs in ``out``;
     the daemon a Zenoh peer listening on ``zenoh_port``, or a client of ``router``."""
     data = cfg.model_dump(mode="json", exclude_none=True)
-    data["links"]["fc"]["url"] = f"udpout://127.0.0.1:{fc_port}"
+    # SITL serves MAVLink on TCP (fakes.fc_port is its SERIAL0), the fake FC on UDP
+    scheme = "tcpout" if cfg.fakes.fc == "sitl" else "udpout"
+    data["links"]["fc"]["url"] = f"{scheme}://127.0.0.1:{fc_port}"
     data["links"]["servo"].update(interface="socketcand", host="127.0.0.1", port=servo_port)
     data["fakes"].update(fc_port=fc_port, servo_port=servo_port)
     if router is None:
@@ -112,7 +114,8 @@ def choose_ports(cfg: Config, free: bool) -> tuple[int, int, int]:
     """(fc UDP, servo TCP, Zenoh TCP): the config's own, so that ``rqd cmd`` and ``rqd watch``
     find the run with their defaults, unless ``free`` or one is taken (then fresh ones)."""
     want = (cfg.fakes.fc_port, cfg.fakes.servo_port, _zenoh_port(cfg))
-    kinds = (socket.SOCK_DGRAM, socket.SOCK_STREAM, socket.SOCK_STREAM)
+    fc_kind = socket.SOCK_STREAM if cfg.fakes.fc == "sitl" else socket.SOCK_DGRAM
+    kinds = (fc_kind, socket.SOCK_STREAM, socket.SOCK_STREAM)
     out = []
     for port, kind in zip(want, kinds, strict=True):
         out.append(port if not free and port and port_free(port, kind) else free_port(kind))
@@ -222,7 +225,8 @@ def run_realtime(cfg: Config, sc: Scenario, out: Path,
     truth_port = free_port()
     if announce is not None:
         announce(f"rqd sim: zenoh tcp/127.0.0.1:{z_port} (rqd cmd status --connect "
-                 f"tcp/127.0.0.1:{z_port}), fc udpout://127.0.0.1:{fc_port}, servo "
+                 f"tcp/127.0.0.1:{z_port}), fc {'tcpout' if cfg.fakes.fc == 'sitl' else 'udpout'}"
+                 f"://127.0.0.1:{fc_port}, servo "
                  f"socketcand 127.0.0.1:{servo_port}")
     run_cfg = write_run_config(cfg, out, fc_port, servo_port, z_port)
     fakes = daemon = None

@@ -2,6 +2,11 @@
 controller on UDP (MAVLink 2) and the fake RMD-X servo behind a socketcand server (TCP), one
 plant stepped in real time by one thread, the servo's loops ticked under the same lock.
 
+With ``fakes.fc = "sitl"`` the flight controller is ArduCopter SITL flying the same plant
+over its JSON physics interface (:mod:`rqd.drivers.fake.sitl`), lock-stepped: SITL's frames
+step the plant instead of the real-time runner, and the ``fc`` endpoint is SITL's MAVLink TCP
+port.
+
 ``rqd fakes`` runs this for any client (MAVSDK, MAVProxy, python-can, ``rqd run``). For
 simulation reports it also publishes the plant's ground truth on the Zenoh key
 ``rqd/<vid>/sim/truth`` (never used by the daemon: only by the scenario runner's metrics).
@@ -26,6 +31,9 @@ from rqd.drivers.fake.fc_link import FcUdpServer, RealTimeRunner, build_fc
 from rqd.drivers.fake.mocap import MocapSensor, mocap_payload
 from rqd.drivers.fake.plant import Plant
 from rqd.drivers.fake.servo import FakeRmdx
+from rqd.drivers.fake.sitl import JsonBridge, SitlFc
+from rqd.drivers.fake.sitl import plant_rate as sitl_plant_rate
+from rqd.drivers.fake.sitl import ready_text as sitl_endpoints
 from rqd.drivers.fake.socketcand import DeviceHost, SocketcandServer
 from rqd.drivers.fake.world import World
 from rqd.sim.scenario import Start
@@ -69,8 +77,12 @@ class FakeHardware:
     truth_listen: str | None = None
     """Zenoh endpoint to publish the ground truth from (None: not published)."""
     plant: Plant = field(init=False)
-    runner: RealTimeRunner = field(init=False)
+    runner: RealTimeRunner | JsonBridge = field(init=False)
+    """What steps the plant: the fake FC's real-time runner, or SITL's physics bridge."""
     udp: FcUdpServer = field(init=False)
+    """The fake FC's MAVLink server (not with ``fakes.fc = "sitl"``)."""
+    sitl: SitlFc | None = field(init=False, default=None)
+    """ArduCopter SITL flying the plant (``fakes.fc = "sitl"``), else None."""
     can_server: SocketcandServer = field(init=False)
     servo: FakeRmdx = field(init=False)
     _session: Any = field(init=False, default=None)
@@ -82,13 +94,18 @@ class FakeHardware:
 
     def __post_init__(self) -> None:
         cfg = self.cfg
-        self.plant = Plant(cfg.vehicle, rate=cfg.fakes.plant_rate, world=self.world,
-                           seed=cfg.fakes.seed)
+        use_sitl = cfg.fakes.fc == "sitl"
+        rate = sitl_plant_rate(cfg) if use_sitl else cfg.fakes.plant_rate
+        self.plant = Plant(cfg.vehicle, rate=rate, world=self.world, seed=cfg.fakes.seed)
         place(self.plant, self.start)
-        self.fc = build_fc(cfg, self.plant)
-        self.udp = FcUdpServer(self.fc, port=cfg.fakes.fc_port)
         self.servo = FakeRmdx(cfg.links.servo.motor_id, cfg.vehicle.wheel, self.plant)
-        self.runner = RealTimeRunner(self.plant, self.fc, [self.udp])
+        if use_sitl:
+            self.sitl = SitlFc.from_config(cfg, self.plant)
+            self.runner = self.sitl.bridge
+        else:
+            self.fc = build_fc(cfg, self.plant)
+            self.udp = FcUdpServer(self.fc, port=cfg.fakes.fc_port)
+            self.runner = RealTimeRunner(self.plant, self.fc, [self.udp])
         host = DeviceHost(self.servo, clock=lambda: self.plant.t)
         host.lock = self.runner.lock  # one lock over the one plant
         self.can_server = SocketcandServer(host, port=cfg.fakes.servo_port,
@@ -105,16 +122,24 @@ class FakeHardware:
 
     def endpoints(self) -> dict[str, Any]:
         """Where clients connect (the first line of ``rqd fakes``)."""
-        return {"fc": self.udp.url,
-                "servo": {"interface": "socketcand", "host": "127.0.0.1",
+        if self.sitl is not None:
+            return {"fc": self.sitl.url, **self._devices(), **sitl_endpoints(self.sitl)}
+        return {"fc": self.udp.url, **self._devices()}
+
+    def _devices(self) -> dict[str, Any]:
+        return {"servo": {"interface": "socketcand", "host": "127.0.0.1",
                           "port": self.can_server.port, "channel": self.can_server.channel},
                 "truth": ({"key": truth_key(self.cfg.zenoh.vehicle_id),
                            "endpoint": self.truth_listen} if self.truth_listen else None)}
 
     def start_all(self) -> None:
-        """Start the servo server and the real-time plant thread."""
+        """Start the servo server and the real-time plant thread (with SITL: SITL and its
+        physics bridge, returning once they exchange frames; SitlError if not)."""
         self.can_server.start()
-        self.runner.start()
+        if self.sitl is not None:
+            self.sitl.start()
+        else:
+            self.runner.start()
         if self.truth_listen or self.mocap is not None:
             from rqd.net.session import open_session
             self._session = open_session(
@@ -164,8 +189,8 @@ class FakeHardware:
 
     @property
     def error(self) -> BaseException | None:
-        """A failure of the plant thread, if any."""
-        return self.runner.error
+        """A failure of the plant thread (or of SITL), if any."""
+        return self.sitl.error if self.sitl is not None else self.runner.error
 
     def stop_all(self) -> None:
         """Stop everything and release the ports."""
@@ -175,6 +200,10 @@ class FakeHardware:
                 th.join(2.0)
         if self._session is not None:
             self._session.close()
+        if self.sitl is not None:
+            self.sitl.close()
+            self.can_server.stop()
+            return
         self.runner.stop()
         self.can_server.stop()
         self.udp.close()
