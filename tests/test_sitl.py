@@ -1,0 +1,433 @@
+"""ArduCopter SITL as the fakes' flight controller: the JSON bridge, the parameter files, the
+motor order, and (marker ``sitl``, with ``$RQD_SITL``) SITL itself flying rqd's plant."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import math
+import os
+import signal
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rqd.config import Config, ConfigError, load_config, parse_config
+from rqd.config.vehicle import Vehicle
+from rqd.drivers.fake import sitl
+from rqd.drivers.fake.plant import Plant
+from rqd.drivers.fake.sitl import (
+    BridgeSetup,
+    JsonBridge,
+    SitlError,
+    SitlFc,
+    decode_servo_packet,
+    motor_map,
+    parse_parm,
+    physics_json,
+    resolve_binary,
+)
+
+ROOT = Path(__file__).resolve().parent.parent
+BF_X_REV = {"FRAME_CLASS": 1.0, "FRAME_TYPE": 18.0}
+
+
+def packet(pwm: list[int], count: int = 1, rate: int = 1200, n: int = 16) -> bytes:
+    return struct.pack(f"<HHI{n}H", sitl.MAGIC_16 if n == 16 else sitl.MAGIC_32, rate, count,
+                       *(pwm + [0] * (n - len(pwm))))
+
+
+def outputs(motor_pwm: int, armed: bool) -> list[int]:
+    """SERVO1..4 at ``motor_pwm``, SERVO16 the HAL script's arming state."""
+    return [motor_pwm] * 4 + [0] * 11 + [2000 if armed else 1000]
+
+
+def bridge(vehicle: Vehicle, params: dict[str, float] | None = None,
+           reversal_delay: float = 0.0) -> JsonBridge:
+    plant = Plant(vehicle, rate=1200.0)
+    setup = BridgeSetup.from_params(vehicle, {**BF_X_REV, "MOT_PWM_TYPE": 6.0,
+                                              **(params or {})},
+                                    reversal_delay=reversal_delay)
+    return JsonBridge(plant, setup)
+
+
+# -- parameter files and the motor order ---------------------------------------------------------
+def test_parm_files_parse_and_bad_lines_name_file_and_line() -> None:
+    p = parse_parm("# c\nFRAME_TYPE 18\nSIM_BATT_VOLTAGE,16.8  # 4S\n\n", "x.parm")
+    assert p == {"FRAME_TYPE": 18.0, "SIM_BATT_VOLTAGE": 16.8}
+    with pytest.raises(ValueError, match=r"x.parm:2: .*FOO.*not a number"):
+        parse_parm("A 1\nFOO bar\n", "x.parm")
+    with pytest.raises(ValueError, match=r"x.parm:1: expected NAME VALUE"):
+        parse_parm("A 1 2\n", "x.parm")
+
+
+def test_the_bundled_parameter_files_parse_and_fly_the_plants_motor_order(
+        vehicle: Vehicle) -> None:
+    files = sitl.vehicle_parm_files()
+    params = sitl.load_parms(files)
+    assert files[-1] == sitl.SITL_PARM and files[0].exists()
+    assert params["SIM_BATT_VOLTAGE"] == pytest.approx(4.2 * vehicle.battery.cells)
+    m = motor_map(vehicle, params)
+    assert sorted(x.rotor for x in m) == [0, 1, 2, 3]
+    # the rotor script's RQD_FNn name the output function of the paper's rotor n
+    if "RQD_FN1" in params:
+        for x in m:
+            assert params[f"RQD_FN{x.rotor + 1}"] == sitl.MOTOR_FUNCTION_1 + x.motor - 1
+
+
+def test_bf_x_rev_is_the_plants_layout(vehicle: Vehicle) -> None:
+    m = {x.motor: x.rotor for x in motor_map(vehicle, BF_X_REV)}
+    # Motor1 back right, Motor2 front right, Motor3 back left, Motor4 front left
+    assert m == {1: 2, 2: 1, 3: 3, 4: 0}
+
+
+def test_quad_x_spins_the_wrong_way_for_this_vehicle_and_says_so(vehicle: Vehicle) -> None:
+    with pytest.raises(ValueError, match=r"FRAME_TYPE = 1 \(X\) spins motor 1.*BF_X_REV"):
+        motor_map(vehicle, {"FRAME_TYPE": 1.0})
+    with pytest.raises(ValueError, match="FRAME_TYPE = 3"):
+        motor_map(vehicle, {"FRAME_TYPE": 3.0})
+    with pytest.raises(ValueError, match="FRAME_CLASS = 2"):
+        motor_map(vehicle, {"FRAME_CLASS": 2.0})
+    with pytest.raises(ValueError, match=r"motor 3 has no output.*Motor3"):
+        motor_map(vehicle, {**BF_X_REV, "SERVO3_FUNCTION": 0.0})
+
+
+def test_motor_map_follows_servo_functions(vehicle: Vehicle) -> None:
+    swapped = {**BF_X_REV, "SERVO1_FUNCTION": 34.0, "SERVO2_FUNCTION": 33.0}
+    m = {x.channel: x.rotor for x in motor_map(vehicle, swapped)}
+    assert m[0] == 1 and m[1] == 2
+
+
+# -- the wire format -----------------------------------------------------------------------------
+def test_servo_packets_decode_and_bad_ones_say_why() -> None:
+    fr = decode_servo_packet(packet([1100, 1200, 1300, 1400], count=7, rate=1000))
+    assert (fr.frame_rate, fr.frame_count, fr.pwm[:4]) == (1000, 7, (1100, 1200, 1300, 1400))
+    assert len(decode_servo_packet(packet([1500], n=32)).pwm) == 32
+    with pytest.raises(ValueError, match="magic"):
+        decode_servo_packet(struct.pack("<HHI16H", 1234, 1200, 0, *([0] * 16)))
+    with pytest.raises(ValueError, match="bytes"):
+        decode_servo_packet(b"\x1a\x48abc")
+    with pytest.raises(ValueError, match="frame rate 0"):
+        decode_servo_packet(packet([], rate=0))
+
+
+def test_physics_json_is_compact_and_complete() -> None:
+    line = physics_json(0.5, (0.0, 1.0, 2.0), (0.0, 0.0, -9.8), (1.0, 2.0, -3.0),
+                        (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0))
+    text = line.decode()
+    assert text.endswith("\n") and " " not in text
+    d = json.loads(text)
+    assert set(d) == {"timestamp", "imu", "position", "velocity", "quaternion"}
+    assert set(d["imu"]) == {"gyro", "accel_body"}
+    assert d["position"] == [1.0, 2.0, -3.0]
+
+
+# -- the bridge ----------------------------------------------------------------------------------
+def test_at_rest_the_imu_reads_gravity_up_and_the_frames_are_ned_frd(vehicle: Vehicle) -> None:
+    b = bridge(vehicle)
+    try:
+        b.plant.place_flat(1.0, 2.0, yaw=0.0)   # ENU: 1 m east, 2 m north, facing east
+        d = {}
+        for i in range(5):
+            d = json.loads(b.handle(packet(outputs(1000, False), count=i)) or b"{}")
+        assert d["timestamp"] == pytest.approx(5 / 1200)
+        assert d["imu"]["accel_body"] == pytest.approx([0.0, 0.0, -vehicle.gravity], abs=1e-9)
+        assert d["imu"]["gyro"] == pytest.approx([0.0, 0.0, 0.0])
+        assert d["position"] == pytest.approx([2.0, 1.0, 0.0])          # north, east, down
+        # facing east: heading 90 deg in NED, level
+        w, x, y, z = d["quaternion"]
+        assert (w, x, y, z) == pytest.approx((math.cos(math.pi / 4), 0.0, 0.0,
+                                              math.sin(math.pi / 4)), abs=1e-9)
+        assert b.frames == 5 and b.resent == 0
+    finally:
+        b.stop()
+
+
+def test_a_resent_frame_is_answered_without_a_step(vehicle: Vehicle) -> None:
+    b = bridge(vehicle)
+    try:
+        a = b.handle(packet(outputs(1000, False), count=1))
+        t = b.plant.t
+        assert b.handle(packet(outputs(1000, False), count=1)) == a
+        assert b.plant.t == t and b.resent == 1
+        assert b.handle(b"junk") is None and b.bad_packets == 1 and "bytes" in b.last_error
+    finally:
+        b.stop()
+
+
+def test_disarmed_nothing_spins_whatever_the_outputs_say(vehicle: Vehicle) -> None:
+    b = bridge(vehicle, {"SERVO_BLH_3DMASK": 15.0})
+    try:
+        for i, p in enumerate((1000, 1100, 1500, 1800, 2000)):
+            b.handle(packet(outputs(p, False), count=i))
+            assert not b.armed
+            assert np.all(b.plant.rotor_speeds() == 0.0)
+    finally:
+        b.stop()
+
+
+def test_armed_3d_outputs_stop_at_1500_and_spin_both_ways(vehicle: Vehicle) -> None:
+    b = bridge(vehicle, {"SERVO_BLH_3DMASK": 15.0})
+    try:
+        b.handle(packet(outputs(1500, True), count=1))
+        assert b.armed and np.all(b.plant.rotor_speeds() == 0.0)
+        n = 2
+        for _ in range(200):
+            b.handle(packet(outputs(1700, True), count=n))
+            n += 1
+        assert np.all(b.plant.rotor_speeds() > 100.0)
+        for _ in range(600):
+            b.handle(packet(outputs(1300, True), count=n))
+            n += 1
+        assert np.all(b.plant.rotor_speeds() < -100.0)
+    finally:
+        b.stop()
+
+
+def test_armed_normal_dshot_reads_1500_as_half_throttle(vehicle: Vehicle) -> None:
+    """The issue's disarmed climb, armed: without the 3D mask 1500 us is no stop."""
+    b = bridge(vehicle)
+    try:
+        for i in range(300):
+            b.handle(packet(outputs(1500, True), count=i))
+        assert np.all(b.plant.rotor_speeds() > 1000.0)
+    finally:
+        b.stop()
+
+
+def test_one_motor_output_drives_its_own_rotor(vehicle: Vehicle) -> None:
+    b = bridge(vehicle)
+    try:
+        pwm = outputs(1000, True)
+        pwm[0] = 1400          # SERVO1 = Motor1 = back right on BF_X_REV = the paper's rotor 3
+        for i in range(100):
+            b.handle(packet(pwm, count=i))
+        w = b.plant.rotor_speeds()
+        assert w[2] > 100.0 and w[0] == w[1] == w[3] == 0.0
+    finally:
+        b.stop()
+
+
+# -- config and errors ---------------------------------------------------------------------------
+def test_no_binary_names_both_places(tmp_path: Path) -> None:
+    with pytest.raises(SitlError, match=r"fakes\.sitl\.binary.*RQD_SITL"):
+        resolve_binary(None, env={})
+    with pytest.raises(SitlError, match=r"\$RQD_SITL = .*not an executable"):
+        resolve_binary(None, env={"RQD_SITL": str(tmp_path / "nope")})
+    exe = tmp_path / "arducopter"
+    exe.write_text("#!/bin/sh\n")
+    exe.chmod(0o755)
+    assert resolve_binary(exe, env={"RQD_SITL": "/elsewhere"}) == exe.resolve()
+
+
+def test_fakes_fc_config_refuses_bad_values(sim_config: Config) -> None:
+    data = sim_config.model_dump(mode="json")
+    data["fakes"]["fc"] = "px4"
+    with pytest.raises(ConfigError) as e:
+        parse_config(data)
+    assert any("fakes.fc" in str(p) for p in e.value.problems)
+    data["fakes"]["fc"] = "sitl"
+    data["fakes"]["sitl"]["spedup"] = 3
+    with pytest.raises(ConfigError) as e:
+        parse_config(data)
+    assert any("fakes.sitl.spedup" in str(p) for p in e.value.problems)
+    del data["fakes"]["sitl"]["spedup"]
+    cfg = parse_config(data)
+    assert cfg.fakes.fc == "sitl" and sitl.plant_rate(cfg) == 1200.0
+
+
+def test_bad_parameters_fail_before_anything_starts(vehicle: Vehicle, tmp_path: Path) -> None:
+    bad = tmp_path / "bad.parm"
+    bad.write_text("FRAME_TYPE 1\n")
+    plant = Plant(vehicle, rate=1200.0)
+    with pytest.raises(SitlError, match=r"bad.parm.*FRAME_TYPE = 1"):
+        SitlFc(plant, Path("/bin/true"), (0.0, 0.0, 0.0, 0.0),
+               parm_files=[*sitl.vehicle_parm_files(), bad])
+
+
+# -- with SITL ------------------------------------------------------------------------------------
+def sitl_binary() -> Path:
+    b = os.environ.get("RQD_SITL")
+    if not b:
+        pytest.skip("RQD_SITL is not set (path of an ArduCopter SITL binary, e.g. "
+                    "../shared/sitl/arducopter)")
+    if not (Path(b).is_file() and os.access(b, os.X_OK)):
+        pytest.skip(f"RQD_SITL = {b} is not an executable")
+    return Path(b)
+
+
+def wait_msgs(conn, deadline: float, want, what: str):  # type: ignore[no-untyped-def]
+    """Read MAVLink messages until ``want(msg)`` returns a value; fail naming ``what``."""
+    while time.monotonic() < deadline:
+        m = conn.recv_match(blocking=True, timeout=0.5)
+        if m is not None:
+            got = want(m)
+            if got:
+                return got
+    pytest.fail(f"SITL: {what} did not happen in time")
+
+
+@pytest.mark.sitl
+def test_sitl_lockstepped_at_rest_converges_and_a_disarmed_vehicle_stays_put_for_60s(
+        sim_config: Config, tmp_path: Path) -> None:
+    from pymavlink import mavutil
+
+    binary = sitl_binary()
+    plant = Plant(sim_config.vehicle, rate=1200.0)
+    plant.place_flat(0.0, 0.0, yaw=0.3)
+    p0, q0 = plant.position(), plant.attitude()
+    wall0 = time.monotonic()
+    fc = SitlFc(plant, binary, (47.397742, 8.545594, 488.0, 0.0), speedup=50.0,
+                frame_rate=1200)
+    conn = None
+    try:
+        fc.start()
+        conn = mavutil.mavlink_connection(f"tcp:127.0.0.1:{fc.process.ports.mavlink}",
+                                          source_system=245, source_component=191)
+        prearm = mavutil.mavlink.MAV_SYS_STATUS_PREARM_CHECK
+        texts: list[str] = []
+
+        def ready(m):  # type: ignore[no-untyped-def]
+            if m.get_type() == "STATUSTEXT":
+                texts.append(m.text)
+            return m.get_type() == "SYS_STATUS" and bool(
+                m.onboard_control_sensors_health & prearm)
+
+        # telemetry streams unasked (sitl.parm's MAV1_* rates); the pre-arm checks pass
+        wait_msgs(conn, time.monotonic() + 90, ready, f"pre-arm checks passing ({texts[-5:]})")
+
+        def ekf(m):  # type: ignore[no-untyped-def]
+            # attitude, horizontal and vertical velocity, absolute horizontal and vertical
+            # position: the EKF converged on the plant's data
+            return m.get_type() == "EKF_STATUS_REPORT" and (m.flags & 0x37) == 0x37
+        wait_msgs(conn, time.monotonic() + 90, ekf, "EKF3 converging")
+        t_ready = fc.bridge.sim_t
+        while fc.bridge.sim_t < t_ready + 60.0:
+            assert fc.error is None, fc.error
+            conn.recv_match(blocking=True, timeout=0.2)   # keep the socket drained
+        hb = wait_msgs(conn, time.monotonic() + 10,
+                       lambda m: m if m.get_type() == "HEARTBEAT" and m.type != 6 else None,
+                       "a heartbeat")
+        assert not hb.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        b = fc.bridge
+        # lock-stepped: one plant step per frame, frames = simulated time x frame rate
+        assert b.frames == pytest.approx(b.sim_t * 1200, abs=2)
+        assert plant.t == pytest.approx(b.sim_t, abs=1e-6)
+        assert b.bad_packets == 0
+        assert not b.armed and np.all(plant.rotor_speeds() == 0.0)
+        assert np.allclose(plant.position(), p0, atol=1e-9)
+        assert np.allclose(plant.attitude(), q0, atol=1e-9)
+        wall = time.monotonic() - wall0
+        print(f"\nSITL: {b.sim_t:.1f} s simulated in {wall:.1f} s wall "
+              f"({b.sim_t / wall:.1f}x real time), {b.frames} frames, {b.resent} resent")
+    finally:
+        if conn is not None:
+            conn.close()
+        fc.close()
+    assert not fc.process.running()
+
+
+@pytest.fixture
+def sitl_fakes(tmp_path: Path):  # type: ignore[no-untyped-def]
+    """``rqd fakes --fc sitl`` as a process; yields its endpoint line; killed afterwards."""
+    sitl_binary()
+    cfg = tmp_path / "sitl.toml"
+    cfg.write_text('include = ["sim.toml"]\n[fakes]\nfc = "sitl"\nfc_port = 0\n'
+                   'servo_port = 0\n[fakes.sitl]\nspeedup = 4.0\n'
+                   f'workdir = "{tmp_path / "sitl"}"\n'
+                   '[zenoh]\nlisten = []\nconnect = []\n')
+    load_config(cfg)
+    log = open(tmp_path / "fakes.log", "wb")  # noqa: SIM115
+    # a scenario that starts lying flat (the default start is upright: "Arm: Leaning")
+    proc = subprocess.Popen([sys.executable, "-m", "rqd", "fakes", "--config", str(cfg),
+                             "--scenario", "hybrid"],
+                            stdout=subprocess.PIPE, stderr=log, start_new_session=True)
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline().decode()
+        if not line.startswith("{"):
+            proc.wait(10)
+            pytest.fail(f"rqd fakes --fc sitl did not start: {line!r}; "
+                        f"{(tmp_path / 'fakes.log').read_text()[-2000:]}")
+        yield json.loads(line)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(5)
+        log.close()
+        if proc.stdout is not None:
+            proc.stdout.close()
+    assert proc.returncode == 0, (tmp_path / "fakes.log").read_text()[-2000:]
+
+
+@pytest.mark.sitl
+@pytest.mark.slow
+async def test_an_unmodified_mavsdk_client_flies_the_rqd_fakes_sitl_stack(
+        sitl_fakes: dict[str, object]) -> None:
+    """Arm, take off to 1 m, hold, land and disarm: MAVSDK as it comes, asking for nothing."""
+    from mavsdk.asyncio import Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+    url = str(sitl_fakes["fc"])
+    assert url.startswith("tcpout://127.0.0.1:")
+    wall0 = time.monotonic()
+    async with Mavsdk(Configuration.create_manual(245, 190, False)) as m:
+        await m.add_any_connection(url)
+        system = await m.first_autopilot(10.0)
+        assert system is not None
+        action, tel = ActionAsync(system), TelemetryAsync(system)
+
+        async def armable() -> None:
+            async for h in tel.subscribe_health():
+                if h.is_armable and h.is_global_position_ok and h.is_home_position_ok:
+                    return
+
+        await asyncio.wait_for(armable(), 60.0)
+        t_armable = time.monotonic() - wall0
+
+        async def altitude() -> float:
+            async for pv in tel.subscribe_position_velocity_ned():
+                return -float(pv.position.down_m)
+            return math.nan
+
+        assert abs(await asyncio.wait_for(altitude(), 5.0)) < 0.1
+        await action.set_takeoff_altitude(1.0)
+        await action.arm()
+        await action.takeoff()
+        t0 = time.monotonic()
+        alt = 0.0
+        while time.monotonic() - t0 < 20.0:
+            alt = await asyncio.wait_for(altitude(), 5.0)
+            if abs(alt - 1.0) < 0.1:
+                break
+        assert abs(alt - 1.0) < 0.1, f"climbed to {alt:.2f} m, not 1 m"
+        held = []
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 2.0:
+            held.append(await asyncio.wait_for(altitude(), 5.0))
+        assert len(held) > 10 and max(abs(a - 1.0) for a in held) < 0.15, held
+        assert await tel.in_air()
+        await action.land()
+
+        async def disarmed() -> None:
+            async for armed in tel.subscribe_armed():
+                if not armed:
+                    return
+
+        await asyncio.wait_for(disarmed(), 30.0)
+        assert abs(await asyncio.wait_for(altitude(), 5.0)) < 0.15
+    print(f"\nMAVSDK flight on SITL: armable after {t_armable:.1f} s, whole flight "
+          f"{time.monotonic() - wall0:.1f} s wall")
+
