@@ -431,3 +431,59 @@ async def test_an_unmodified_mavsdk_client_flies_the_rqd_fakes_sitl_stack(
     print(f"\nMAVSDK flight on SITL: armable after {t_armable:.1f} s, whole flight "
           f"{time.monotonic() - wall0:.1f} s wall")
 
+
+
+def test_rqd_fakes_without_a_sitl_binary_names_both_places(tmp_path: Path) -> None:
+    env = {k: v for k, v in os.environ.items() if k != "RQD_SITL"}
+    r = subprocess.run([sys.executable, "-m", "rqd", "fakes", "--fc", "sitl"], env=env,
+                       capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert r.returncode == 2
+    assert "fakes.sitl.binary" in r.stderr and "RQD_SITL" in r.stderr
+    assert r.stdout == ""
+
+
+def _gone(pid: int, within: float) -> bool:
+    deadline = time.monotonic() + within
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return True
+        with contextlib.suppress(ChildProcessError):
+            os.waitpid(pid, os.WNOHANG)
+        time.sleep(0.05)
+    return False
+
+
+@pytest.mark.sitl
+def test_sitl_dies_with_a_sigkilled_rqd_fakes(tmp_path: Path) -> None:
+    """No SITL left behind: a SIGKILL of ``rqd fakes`` takes SITL with it (PDEATHSIG)."""
+    sitl_binary()
+    cfg = tmp_path / "sitl.toml"
+    cfg.write_text('include = ["sim.toml"]\n[fakes]\nfc = "sitl"\nfc_port = 0\n'
+                   'servo_port = 0\n[zenoh]\nlisten = []\nconnect = []\n')
+    proc = subprocess.Popen([sys.executable, "-m", "rqd", "fakes", "--config", str(cfg)],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    pid = None
+    try:
+        assert proc.stdout is not None
+        line = json.loads(proc.stdout.readline())
+        pid = int(line["sitl"]["pid"])
+        os.kill(pid, 0)                       # it runs
+        proc.kill()
+        proc.wait(5)
+        assert _gone(pid, 5.0), "SITL outlived rqd fakes"
+        workdir = Path(line["sitl"]["workdir"])
+        assert workdir.exists()               # a SIGKILLed run cannot clean up ...
+        assert workdir in sitl.remove_stale_workdirs(workdir.parent)   # ... the next one does
+        assert not workdir.exists()
+    finally:
+        for p in (proc.pid, pid):
+            if p is not None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(p, signal.SIGKILL)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.wait(5)
+        if proc.stdout is not None:
+            proc.stdout.close()

@@ -251,6 +251,30 @@ def _die_with_parent() -> None:  # runs in the child between fork and exec
     _prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
 
 
+WORKDIR_PREFIX = "rqd-sitl-"
+OWNER_FILE = "rqd-owner.pid"
+
+
+def remove_stale_workdirs(root: Path | None = None) -> list[Path]:
+    """Remove temporary SITL directories whose owner process is gone (a SIGKILLed run cannot
+    remove its own); returns what it removed."""
+    root = Path(tempfile.gettempdir()) if root is None else root
+    gone = []
+    for d in root.glob(WORKDIR_PREFIX + "*"):
+        try:
+            pid = int((d / OWNER_FILE).read_text())
+        except (OSError, ValueError):
+            continue
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            shutil.rmtree(d, ignore_errors=True)
+            gone.append(d)
+        except PermissionError:
+            continue
+    return gone
+
+
 @dataclass(frozen=True)
 class SitlPorts:
     """Loopback ports of one SITL instance."""
@@ -332,8 +356,10 @@ class SitlProcess:
             self.workdir = Path(self.keep_dir)
             self.workdir.mkdir(parents=True, exist_ok=True)
         else:
-            self._tmp = tempfile.TemporaryDirectory(prefix="rqd-sitl-")
+            remove_stale_workdirs()
+            self._tmp = tempfile.TemporaryDirectory(prefix=WORKDIR_PREFIX)
             self.workdir = Path(self._tmp.name)
+            (self.workdir / OWNER_FILE).write_text(str(os.getpid()))
         scripts = self.workdir / "scripts"
         scripts.mkdir(exist_ok=True)
         for s in self.scripts:
@@ -705,7 +731,9 @@ def plant_rate(cfg: Config) -> float:
 
 def ready_text(fc: SitlFc) -> dict[str, object]:
     """The SITL part of ``rqd fakes``' endpoint line."""
-    return {"fc_spare": fc.spare_url, "sitl": {"workdir": str(fc.process.workdir),
+    proc = fc.process.proc
+    return {"fc_spare": fc.spare_url, "sitl": {"pid": proc.pid if proc is not None else None,
+                                               "workdir": str(fc.process.workdir),
                                                "speedup": fc.speedup,
                                                "frame_rate": fc.frame_rate}}
 
