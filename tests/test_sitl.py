@@ -273,6 +273,30 @@ def wait_msgs(conn, deadline: float, want, what: str):  # type: ignore[no-untype
     pytest.fail(f"SITL: {what} did not happen in time")
 
 
+def read_params(conn, deadline: float) -> dict[str, float]:  # type: ignore[no-untyped-def]
+    """Every parameter of the autopilot (PARAM_REQUEST_LIST, then reads of the gaps)."""
+    conn.mav.param_request_list_send(1, 1)
+    got: dict[int, tuple[str, float]] = {}
+    count = None
+    quiet_since = time.monotonic()
+    while time.monotonic() < deadline:
+        m = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.5)
+        if m is None:
+            if count is not None and time.monotonic() - quiet_since > 1.0:
+                for i in set(range(count)) - set(got):
+                    conn.mav.param_request_read_send(1, 1, b"", i)
+                quiet_since = time.monotonic()
+            continue
+        quiet_since = time.monotonic()
+        count = m.param_count
+        name = m.param_id if isinstance(m.param_id, str) else m.param_id.decode()
+        got[m.param_index] = (name.rstrip("\x00"), float(m.param_value))
+        if len(got) >= count:
+            break
+    assert count is not None and len(got) >= count, f"read {len(got)} of {count} parameters"
+    return dict(got.values())
+
+
 @pytest.mark.sitl
 def test_sitl_lockstepped_at_rest_converges_and_a_disarmed_vehicle_stays_put_for_60s(
         sim_config: Config, tmp_path: Path) -> None:
@@ -307,6 +331,16 @@ def test_sitl_lockstepped_at_rest_converges_and_a_disarmed_vehicle_stays_put_for
             # position: the EKF converged on the plant's data
             return m.get_type() == "EKF_STATUS_REPORT" and (m.flags & 0x37) == 0x37
         wait_msgs(conn, time.monotonic() + 90, ekf, "EKF3 converging")
+        # every parameter of the files given to SITL exists in this firmware and took its value
+        want = {k: v for k, v in sitl.load_parms(sitl.vehicle_parm_files()).items()
+                if not k.startswith(sitl.SITL_ABSENT_PREFIXES)}
+        assert fc.params_unknown == []
+        have = read_params(conn, time.monotonic() + 60)
+        missing = sorted(set(want) - set(have))
+        assert not missing, f"not parameters of this SITL: {missing}"
+        wrong = {k: (v, have[k]) for k, v in want.items()
+                 if not math.isclose(have[k], v, rel_tol=1e-6, abs_tol=1e-6)}
+        assert not wrong, f"values that did not take (file, SITL): {wrong}"
         t_ready = fc.bridge.sim_t
         while fc.bridge.sim_t < t_ready + 60.0:
             assert fc.error is None, fc.error

@@ -45,6 +45,7 @@ import signal
 import socket
 import struct
 import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -136,6 +137,58 @@ def vehicle_parm_files(extra: Sequence[Path] = ()) -> list[Path]:
     return [first, SITL_PARM, *extra]
 
 
+SITL_ABSENT_PREFIXES = ("SERVO_BLH_",)
+"""Vehicle parameters SITL's HAL does not have (it has no DShot): the ESC model reads them from
+the files instead."""
+
+
+def sync_params(port: int, want: Mapping[str, float], settle: float = 5.0,
+                timeout: float = 30.0) -> list[str]:
+    """Make SITL's parameters the files' values over MAVLink (TCP ``port`` on loopback).
+
+    SITL takes ``--defaults`` only for parameters that exist at boot; a script's own
+    parameters (the rotor script's ``RQD_*``) appear later with the script's defaults, so
+    they are set here once they appear (PARAM_SET; SITL keeps them in its eeprom). Waits up
+    to ``settle`` [s] after the last change for names still missing, ``timeout`` [s] in all;
+    returns the names SITL does not have (``SITL_ABSENT_PREFIXES`` are not asked for).
+    """
+    from pymavlink import mavutil
+
+    pending = {k: v for k, v in want.items() if not k.startswith(SITL_ABSENT_PREFIXES)}
+    # pymavlink reports connection retries on stdout, whose first line is rqd fakes' JSON
+    with contextlib.redirect_stdout(sys.stderr):
+        conn = mavutil.mavlink_connection(f"tcp:127.0.0.1:{port}", source_system=250,
+                                          source_component=190, retries=50)
+    try:
+        t0 = last_change = time.monotonic()
+        asked = 0.0
+        while pending:
+            now = time.monotonic()
+            if now - t0 > timeout or now - last_change > settle:
+                break
+            if now - asked > 0.5:
+                for name in pending:
+                    conn.mav.param_request_read_send(1, 1, name.encode(), -1)
+                asked = now
+            m = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.1)
+            if m is None:
+                continue
+            name = m.param_id if isinstance(m.param_id, str) else m.param_id.decode()
+            name = name.rstrip("\x00")
+            if name not in pending:
+                continue
+            last_change = time.monotonic()
+            v = pending[name]
+            if math.isclose(float(m.param_value), v, rel_tol=1e-6, abs_tol=1e-6):
+                del pending[name]
+            else:
+                conn.mav.param_set_send(1, 1, name.encode(), v,
+                                        mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
+        return sorted(pending)
+    finally:
+        conn.close()
+
+
 # -- motor order -------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class MotorOutput:
@@ -215,7 +268,7 @@ def free_port(kind: int = socket.SOCK_STREAM) -> int:
 
 def free_base_port(offsets: Sequence[int] = (0, 2, 3)) -> int:
     """A TCP port B with B + each offset free (SITL's ``tcp:N`` serial listens on B + N;
-    SERIAL0, SERIAL1 and its default SERIAL2 at 0, 2, 3)."""
+    SERIAL0, SERIAL1 and SERIAL2 at 0, 2, 3)."""
     for _ in range(200):
         b = free_port()
         if b + max(offsets) < 65536 and all(_port_free(b + o, socket.SOCK_STREAM)
@@ -300,6 +353,11 @@ class SitlPorts:
         """TCP port of a second MAVLink link (SERIAL1), e.g. a ground station."""
         return self.base + 2
 
+    @property
+    def params(self) -> int:
+        """TCP port of the rig's own MAVLink link (SERIAL2), for the parameters."""
+        return self.base + 3
+
 
 @dataclass
 class SitlProcess:
@@ -345,7 +403,7 @@ class SitlProcess:
                 "--home", f"{lat:.7f},{lon:.7f},{alt:.2f},{hdg:.1f}",
                 "--defaults", ",".join(str(Path(f).resolve()) for f in
                                        [*self.parm_files, self.workdir / "run.parm"]),
-                "--serial0", "tcp:0", "--serial1", "tcp:2", "-w"]
+                "--serial0", "tcp:0", "--serial1", "tcp:2", "--serial2", "tcp:3", "-w"]
 
     def start(self) -> None:
         """Lay out the working directory and start SITL (stdout/stderr to :attr:`log_path`).
@@ -639,6 +697,8 @@ class SitlFc:
     process: SitlProcess = field(init=False)
     bridge: JsonBridge = field(init=False)
     params: dict[str, float] = field(init=False)
+    params_unknown: list[str] = field(init=False, default_factory=list)
+    """Names of the parameter files that this SITL does not have (after :meth:`start`)."""
 
     def __post_init__(self) -> None:
         try:
@@ -714,6 +774,13 @@ class SitlFc:
                 raise SitlError(f"SITL did not start its JSON physics exchange within "
                                 f"{self.start_timeout:g} s ({err or 'no servo packet'}); "
                                 f"its output:\n{self.process.log_tail()}")
+        try:
+            self.params_unknown = sync_params(self.process.ports.params, self.params,
+                                              timeout=self.start_timeout)
+        except (OSError, ConnectionError) as e:
+            self.close()
+            raise SitlError(f"SITL's parameter link (TCP {self.process.ports.params}): "
+                            f"{e}") from None
         return self
 
     def close(self) -> None:
@@ -734,6 +801,7 @@ def ready_text(fc: SitlFc) -> dict[str, object]:
     proc = fc.process.proc
     return {"fc_spare": fc.spare_url, "sitl": {"pid": proc.pid if proc is not None else None,
                                                "workdir": str(fc.process.workdir),
+                                               "params_unknown": fc.params_unknown,
                                                "speedup": fc.speedup,
                                                "frame_rate": fc.frame_rate}}
 
