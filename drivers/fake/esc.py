@@ -120,6 +120,7 @@ class Esc:
         self.direction = 0
         """+1 / -1 the direction the ESC last drove, 0 before any."""
         self._stopped_at: float | None = None
+        self._speeds: dict[int, float] = {}   # speed_command per DShot value (a pure map)
 
     def step(self, t: float, value: int) -> float:
         """The signed speed command [rad/s] at time ``t`` [s] for DShot ``value``.
@@ -128,7 +129,10 @@ class Esc:
         direction (a stop commanded earlier counts)."""
         if not math.isfinite(t):
             raise ValueError(f"ESC time must be finite, got {t!r}")
-        w = speed_command(self.setup, value, reversible=self.reversible)
+        w = self._speeds.get(value)
+        if w is None:
+            w = self._speeds[value] = speed_command(self.setup, value,
+                                                    reversible=self.reversible)
         if w == 0.0:
             if self._stopped_at is None:
                 self._stopped_at = t

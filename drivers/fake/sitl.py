@@ -502,18 +502,20 @@ def decode_servo_packet(data: bytes) -> ServoFrame:
     return ServoFrame(rate, count, tuple(pwm))
 
 
-def _vec(v: Sequence[float]) -> str:
-    return "[" + ",".join(repr(float(x)) for x in v) + "]"
+_JSON_LINE = ('{"timestamp":%.9f,"imu":{"gyro":[%.9g,%.9g,%.9g],"accel_body":[%.9g,%.9g,%.9g]},'
+              '"position":[%.9g,%.9g,%.9g],"velocity":[%.9g,%.9g,%.9g],'
+              '"quaternion":[%.9g,%.9g,%.9g,%.9g]}\n')
 
 
 def physics_json(t: float, gyro_frd: Sequence[float], accel_frd: Sequence[float],
                  pos_ned: Sequence[float], vel_ned: Sequence[float],
                  quat_ned_frd: Sequence[float]) -> bytes:
-    """One compact JSON line as SITL's JSON parser reads it (no spaces anywhere)."""
-    return ('{"timestamp":' + repr(float(t)) + ',"imu":{"gyro":' + _vec(gyro_frd)
-            + ',"accel_body":' + _vec(accel_frd) + '},"position":' + _vec(pos_ned)
-            + ',"velocity":' + _vec(vel_ned) + ',"quaternion":' + _vec(quat_ned_frd)
-            + "}\n").encode()
+    """One compact JSON line as SITL's JSON parser reads it (no spaces anywhere; 9
+    significant digits: better than float32, which SITL parses most fields into)."""
+    vals = (t, *gyro_frd, *accel_frd, *pos_ned, *vel_ned, *quat_ned_frd)
+    if len(vals) != 17:
+        raise ValueError(f"physics_json: expected 3+3+3+3+4 components, got {len(vals) - 1}")
+    return (_JSON_LINE % vals).encode()
 
 
 @dataclass(frozen=True)
@@ -539,15 +541,16 @@ class BridgeSetup:
                    reversible_mask=int(params.get("SERVO_BLH_3DMASK", 0)))
 
 
-def pwm_speed(setup: BridgeSetup, esc: Esc, t: float, pwm: int, armed: bool) -> float:
-    """The speed command [rad/s] of one motor for output width ``pwm`` [us]."""
+def pwm_dshot(setup: BridgeSetup, reversible: bool, pwm: int, armed: bool) -> int:
+    """The DShot value an ESC reads for output width ``pwm`` [us] (0: stop).
+
+    DShot outputs (``MOT_PWM_TYPE`` 4..7) through ArduPilot's HAL mapping; a PWM ESC reads
+    1000..2000 us as throttle onto the same scale (no 3D, no disarmed zero)."""
     if setup.dshot:
-        return esc.step(t, dshot_value(pwm, reversible=esc.reversible, armed=armed))
-    # a PWM ESC: 1000..2000 us as throttle onto Eq. 2's range (no 3D, no disarm zero)
+        return dshot_value(pwm, reversible=reversible, armed=armed)
     if pwm <= 1000:
-        return esc.step(t, 0)
-    v = min(2 * (min(pwm, 2000) - 1000), 1999) + 47
-    return esc.step(t, v)
+        return 0
+    return min(2 * (min(pwm, 2000) - 1000), 1999) + 47
 
 
 class JsonBridge:
@@ -623,7 +626,7 @@ class JsonBridge:
         t = self.sim_t
         for m, esc in zip(self.setup.motors, self.escs, strict=True):
             p = pwm[m.channel] if m.channel < len(pwm) else 0
-            w[m.rotor] = pwm_speed(self.setup, esc, t, p, armed)
+            w[m.rotor] = esc.step(t, pwm_dshot(self.setup, esc.reversible, p, armed))
         self.plant.set_rotor_commands(np.array(w, dtype=np.float64))
 
     def _state(self, dt: float) -> bytes:
