@@ -298,7 +298,7 @@ def read_params(conn, deadline: float) -> dict[str, float]:  # type: ignore[no-u
 
 
 @pytest.mark.sitl
-def test_sitl_lockstepped_at_rest_converges_and_a_disarmed_vehicle_stays_put_for_60s(
+def test_sitl_lockstepped_at_rest_converges_and_the_disarmed_vehicle_stays_put_60s(
         sim_config: Config, tmp_path: Path) -> None:
     from pymavlink import mavutil
 
@@ -341,10 +341,15 @@ def test_sitl_lockstepped_at_rest_converges_and_a_disarmed_vehicle_stays_put_for
         wrong = {k: (v, have[k]) for k, v in want.items()
                  if not math.isclose(have[k], v, rel_tol=1e-6, abs_tol=1e-6)}
         assert not wrong, f"values that did not take (file, SITL): {wrong}"
-        t_ready = fc.bridge.sim_t
-        while fc.bridge.sim_t < t_ready + 60.0:
+        # the vehicle has not moved since boot, and stays so to 60 s of simulated time
+        moved = 0.0
+        while True:
             assert fc.error is None, fc.error
+            moved = max(moved, float(np.max(np.abs(plant.position() - p0))))
+            if fc.bridge.sim_t >= 60.0:
+                break
             conn.recv_match(blocking=True, timeout=0.2)   # keep the socket drained
+        assert moved == 0.0
         hb = wait_msgs(conn, time.monotonic() + 10,
                        lambda m: m if m.get_type() == "HEARTBEAT" and m.type != 6 else None,
                        "a heartbeat")

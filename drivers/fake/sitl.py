@@ -49,7 +49,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -143,14 +143,16 @@ the files instead."""
 
 
 def sync_params(port: int, want: Mapping[str, float], settle: float = 5.0,
-                timeout: float = 30.0) -> list[str]:
+                timeout: float = 30.0,
+                sim_clock: Callable[[], float] = time.monotonic) -> list[str]:
     """Make SITL's parameters the files' values over MAVLink (TCP ``port`` on loopback).
 
     SITL takes ``--defaults`` only for parameters that exist at boot; a script's own
     parameters (the rotor script's ``RQD_*``) appear later with the script's defaults, so
     they are set here once they appear (PARAM_SET; SITL keeps them in its eeprom). Waits up
-    to ``settle`` [s] after the last change for names still missing, ``timeout`` [s] in all;
-    returns the names SITL does not have (``SITL_ABSENT_PREFIXES`` are not asked for).
+    to ``settle`` [s] of ``sim_clock`` (SITL's simulated time) after the last answer for
+    names still missing, ``timeout`` [s] of wall time in all; returns the names SITL does not
+    have (``SITL_ABSENT_PREFIXES`` are not asked for).
     """
     from pymavlink import mavutil
 
@@ -160,11 +162,12 @@ def sync_params(port: int, want: Mapping[str, float], settle: float = 5.0,
         conn = mavutil.mavlink_connection(f"tcp:127.0.0.1:{port}", source_system=250,
                                           source_component=190, retries=50)
     try:
-        t0 = last_change = time.monotonic()
-        asked = 0.0
+        t0 = time.monotonic()
+        asked = t0 - 1.0
+        last_change = sim_clock()
         while pending:
             now = time.monotonic()
-            if now - t0 > timeout or now - last_change > settle:
+            if now - t0 > timeout or sim_clock() - last_change > settle:
                 break
             if now - asked > 0.5:
                 for name in pending:
@@ -177,7 +180,7 @@ def sync_params(port: int, want: Mapping[str, float], settle: float = 5.0,
             name = name.rstrip("\x00")
             if name not in pending:
                 continue
-            last_change = time.monotonic()
+            last_change = sim_clock()
             v = pending[name]
             if math.isclose(float(m.param_value), v, rel_tol=1e-6, abs_tol=1e-6):
                 del pending[name]
@@ -779,7 +782,8 @@ class SitlFc:
                                 f"its output:\n{self.process.log_tail()}")
         try:
             self.params_unknown = sync_params(self.process.ports.params, self.params,
-                                              timeout=self.start_timeout)
+                                              timeout=self.start_timeout,
+                                              sim_clock=lambda: self.bridge.sim_t)
         except (OSError, ConnectionError) as e:
             self.close()
             raise SitlError(f"SITL's parameter link (TCP {self.process.ports.params}): "

@@ -80,6 +80,9 @@ def run(args: argparse.Namespace) -> int:
               f"{cfg.fakes.fc_port}, servo tcp {cfg.fakes.servo_port}): {e}", file=sys.stderr)
         return 1
     print(json.dumps(hw.endpoints()), flush=True)
+    if hw.sitl is not None and hw.sitl.params_unknown:
+        print("rqd fakes: parameters of the parameter files that this SITL does not have: "
+              + ", ".join(hw.sitl.params_unknown), file=sys.stderr, flush=True)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
