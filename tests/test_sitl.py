@@ -149,6 +149,30 @@ def test_at_rest_the_imu_reads_gravity_up_and_the_frames_are_ned_frd(vehicle: Ve
         b.stop()
 
 
+def test_in_free_fall_the_imu_reads_no_force_and_rates_and_velocity_are_frd_ned(
+        vehicle: Vehicle) -> None:
+    """Signs of every channel: an airborne body, tilted, turning, moving, rotors off."""
+    b = bridge(vehicle)
+    try:
+        q = (math.cos(0.2), math.sin(0.2), 0.0, 0.0)        # rolled 0.4 rad about body x
+        b.plant.place_airborne((0.0, 0.0, 10.0), velocity=(1.0, 2.0, 3.0), attitude=q,
+                               body_rates=(0.1, 0.2, 0.3))
+        b._v_prev = (1.0, 2.0, 3.0)
+        d = json.loads(b.handle(packet(outputs(1000, False), count=1)) or b"{}")
+        # free fall: specific force is only the small linear drag
+        drag = vehicle.rotor.drag_coefficient * math.sqrt(14.0) / vehicle.mass
+        assert np.linalg.norm(d["imu"]["accel_body"]) < 1.5 * drag
+        assert d["imu"]["gyro"] == pytest.approx([0.1, -0.2, -0.3], abs=2e-3)
+        assert d["velocity"] == pytest.approx([2.0, 1.0, -3.0], abs=0.02)
+        assert d["position"][2] == pytest.approx(-10.0, abs=0.01)
+        # +x of FLU is +x of FRD: the same roll (right side down) in the NED quaternion
+        w, x, y, z = d["quaternion"]
+        roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+        assert roll == pytest.approx(0.4, abs=1e-3)   # and the 1/1200 s of its 0.1 rad/s
+    finally:
+        b.stop()
+
+
 def test_a_resent_frame_is_answered_without_a_step(vehicle: Vehicle) -> None:
     b = bridge(vehicle)
     try:

@@ -298,13 +298,15 @@ def resolve_binary(configured: Path | None, env: Mapping[str, str] | None = None
 
 
 _PR_SET_PDEATHSIG = 1
-_prctl = ctypes.CDLL(None, use_errno=True).prctl
-"""Looked up here, in the parent: the child only calls it (between fork and exec nothing
-that may take a lock another thread held at the fork)."""
+_prctl = getattr(ctypes.CDLL(None, use_errno=True), "prctl", None)
+"""Linux's prctl, looked up here in the parent: the child only calls it (between fork and exec
+nothing that may take a lock another thread held at the fork). None elsewhere: there SITL
+is still killed on close and at exit, not on a SIGKILL of this process."""
 
 
 def _die_with_parent() -> None:  # runs in the child between fork and exec
-    _prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+    if _prctl is not None:
+        _prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
 
 
 WORKDIR_PREFIX = "rqd-sitl-"
