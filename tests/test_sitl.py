@@ -550,3 +550,27 @@ def test_sitl_dies_with_a_sigkilled_rqd_fakes(tmp_path: Path) -> None:
             proc.wait(5)
         if proc.stdout is not None:
             proc.stdout.close()
+
+
+def test_rqd_sim_with_sitl_refuses_what_it_cannot_do(capsys: pytest.CaptureFixture[str],
+                                                     tmp_path: Path) -> None:
+    from rqd.cli import main
+
+    assert main(["sim", "--fc", "sitl", "--fast", "--quiet", "--out", str(tmp_path)]) == 2
+    assert "--fc sitl runs in real time" in capsys.readouterr().err
+    assert main(["sim", "--fc", "sitl", "--vehicles", "2", "--quiet",
+                 "--out", str(tmp_path)]) == 2
+    assert "not --fc sitl" in capsys.readouterr().err
+
+
+def test_the_run_config_of_a_sitl_sim_points_the_daemon_at_sitls_tcp_port(
+        sim_config: Config, tmp_path: Path) -> None:
+    from rqd.cli.fakes import with_fc
+    from rqd.sim.realtime import write_run_config
+
+    cfg = with_fc(sim_config, "sitl", 1.0)
+    run = load_config(write_run_config(cfg, tmp_path, 14600, 14601, 14602))
+    assert run.links.fc.url == "tcpout://127.0.0.1:14600"
+    assert run.fakes.fc == "sitl" and run.fakes.fc_port == 14600
+    assert load_config(write_run_config(sim_config, tmp_path, 14600, 14601, 14602)
+                       ).links.fc.url == "udpout://127.0.0.1:14600"
