@@ -73,6 +73,11 @@ def test_the_bundled_parameter_files_parse_and_fly_the_plants_motor_order(
     params = sitl.load_parms(files)
     assert files[-1] == sitl.SITL_PARM and files[0].exists()
     assert params["SIM_BATT_VOLTAGE"] == pytest.approx(4.2 * vehicle.battery.cells)
+    if sitl.needs_script_params(params):
+        # a scripted frame: the rotor outputs come from SITL once the script runs (the
+        # bridge spins nothing until then); the SITL tests fly it
+        assert BridgeSetup.from_params(vehicle, params).motors == ()
+        return
     m = motor_map(vehicle, params)
     assert sorted(x.rotor for x in m) == [0, 1, 2, 3]
     # the rotor script's RQD_FNn name the output function of the paper's rotor n
@@ -96,6 +101,43 @@ def test_quad_x_spins_the_wrong_way_for_this_vehicle_and_says_so(vehicle: Vehicl
         motor_map(vehicle, {"FRAME_CLASS": 2.0})
     with pytest.raises(ValueError, match=r"motor 3 has no output.*Motor3"):
         motor_map(vehicle, {**BF_X_REV, "SERVO3_FUNCTION": 0.0})
+
+
+def test_a_scripted_frame_takes_its_rotor_outputs_from_the_rotor_script(
+        vehicle: Vehicle) -> None:
+    """FRAME_CLASS 16 (6DoF scripting): rotor n is the output of function RQD_FNn."""
+    six = {"FRAME_CLASS": 16.0, "FRAME_TYPE": 0.0}
+    assert sitl.needs_script_params(six)
+    with pytest.raises(ValueError, match=r"FRAME_CLASS = 16 \(6DoF scripting\).*RQD_FN1"):
+        motor_map(vehicle, six)
+    fns = {"RQD_FN1": 35.0, "RQD_FN2": 33.0, "RQD_FN3": 36.0, "RQD_FN4": 34.0}
+    assert not sitl.needs_script_params({**six, **fns})
+    m = {x.channel: x.rotor for x in motor_map(vehicle, {**six, **fns})}
+    assert m == {2: 0, 0: 1, 3: 2, 1: 3}
+    with pytest.raises(ValueError, match=r"RQD_FN2 = 40: no motor output"):
+        motor_map(vehicle, {**six, **fns, "RQD_FN2": 40.0})
+    with pytest.raises(ValueError, match="one output for two rotors"):
+        motor_map(vehicle, {**six, **fns, "RQD_FN2": 35.0})
+
+
+def test_a_scripted_frame_spins_nothing_until_its_outputs_are_known(vehicle: Vehicle) -> None:
+    plant = Plant(vehicle, rate=1200.0)
+    setup = BridgeSetup.from_params(vehicle, {"FRAME_CLASS": 16.0, "MOT_PWM_TYPE": 6.0,
+                                              "SERVO_BLH_3DMASK": 15.0})
+    b = JsonBridge(plant, setup)
+    try:
+        assert setup.motors == ()
+        for i in range(50):
+            b.handle(packet(outputs(1800, True), count=i))
+        assert np.all(plant.rotor_speeds() == 0.0)
+        b.set_motors(motor_map(vehicle, {"FRAME_CLASS": 16.0, "RQD_FN1": 35.0,
+                                         "RQD_FN2": 33.0, "RQD_FN3": 36.0, "RQD_FN4": 34.0}))
+        for i in range(50, 200):
+            b.handle(packet(outputs(1800, True), count=i))
+        assert np.all(plant.rotor_speeds() > 100.0)
+        assert all(e.reversible for e in b.escs)
+    finally:
+        b.stop()
 
 
 def test_motor_map_follows_servo_functions(vehicle: Vehicle) -> None:
@@ -268,7 +310,7 @@ def test_fakes_fc_config_refuses_bad_values(sim_config: Config) -> None:
 
 def test_bad_parameters_fail_before_anything_starts(vehicle: Vehicle, tmp_path: Path) -> None:
     bad = tmp_path / "bad.parm"
-    bad.write_text("FRAME_TYPE 1\n")
+    bad.write_text("FRAME_CLASS 1\nFRAME_TYPE 1\n")
     plant = Plant(vehicle, rate=1200.0)
     with pytest.raises(SitlError, match=r"bad.parm.*FRAME_TYPE = 1"):
         SitlFc(plant, Path("/bin/true"), (0.0, 0.0, 0.0, 0.0),
@@ -441,7 +483,7 @@ async def test_an_unmodified_mavsdk_client_flies_the_rqd_fakes_sitl_stack(
     """Arm, take off to 1 m, hold, land and disarm: MAVSDK as it comes, asking for nothing."""
     from mavsdk.asyncio import Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync
-    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+    from mavsdk.asyncio.plugins.telemetry import LandedState, TelemetryAsync
 
     url = str(sitl_fakes["fc"])
     assert url.startswith("tcpout://127.0.0.1:")
@@ -490,7 +532,15 @@ async def test_an_unmodified_mavsdk_client_flies_the_rqd_fakes_sitl_stack(
                     return
 
         await asyncio.wait_for(disarmed(), 30.0)
-        assert abs(await asyncio.wait_for(altitude(), 5.0)) < 0.15
+
+        async def on_ground() -> None:
+            async for st_ in tel.subscribe_landed_state():
+                if st_ == LandedState.ON_GROUND:
+                    return
+
+        await asyncio.wait_for(on_ground(), 10.0)
+        # the EKF's height (baro and GPS, no truth here): back near the ground
+        assert abs(await asyncio.wait_for(altitude(), 5.0)) < 0.3
     print(f"\nMAVSDK flight on SITL: armable after {t_armable:.1f} s, whole flight "
           f"{time.monotonic() - wall0:.1f} s wall")
 

@@ -50,7 +50,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -93,6 +93,11 @@ QUAD_FRAMES: dict[int, tuple[str, tuple[tuple[float, int], ...]]] = {
     18: ("BF_X_REV", ((135.0, 1), (45.0, -1), (-135.0, -1), (-45.0, 1))),
 }
 FRAME_CLASS_QUAD = 1
+SCRIPTING_FRAME_CLASSES = {15: "Scripting Matrix", 16: "6DoF scripting"}
+"""Frames whose motors a Lua script defines (AP_MotorsMatrix_Scripting_Dynamic,
+AP_MotorsMatrix_6DoF_Scripting): the rotor script says which output drives which rotor."""
+ROTOR_FUNCTION_PARAMS = ("RQD_FN1", "RQD_FN2", "RQD_FN3", "RQD_FN4")
+"""The rotor script's output function of the paper's rotors 1..4 (drivers/ardupilot)."""
 
 
 class SitlError(RuntimeError):
@@ -142,21 +147,27 @@ SITL_ABSENT_PREFIXES = ("SERVO_BLH_",)
 the files instead."""
 
 
-def sync_params(port: int, want: Mapping[str, float], settle: float = 5.0,
-                timeout: float = 30.0,
-                sim_clock: Callable[[], float] = time.monotonic) -> list[str]:
-    """Make SITL's parameters the files' values over MAVLink (TCP ``port`` on loopback).
+def sync_params(port: int, want: Mapping[str, float], read: Iterable[str] = (),
+                settle: float = 5.0, timeout: float = 30.0,
+                sim_clock: Callable[[], float] = time.monotonic
+                ) -> tuple[list[str], dict[str, float]]:
+    """Make SITL's parameters the files' values over MAVLink (TCP ``port`` on loopback), and
+    read ``read`` as well.
 
     SITL takes ``--defaults`` only for parameters that exist at boot; a script's own
     parameters (the rotor script's ``RQD_*``) appear later with the script's defaults, so
     they are set here once they appear (PARAM_SET; SITL keeps them in its eeprom). Waits up
     to ``settle`` [s] of ``sim_clock`` (SITL's simulated time) after the last answer for
-    names still missing, ``timeout`` [s] of wall time in all; returns the names SITL does not
-    have (``SITL_ABSENT_PREFIXES`` are not asked for).
+    names still missing, ``timeout`` [s] of wall time in all. Returns the names SITL does not
+    have (``SITL_ABSENT_PREFIXES`` are not asked for) and the values SITL reported.
     """
     from pymavlink import mavutil
 
-    pending = {k: v for k, v in want.items() if not k.startswith(SITL_ABSENT_PREFIXES)}
+    pending: dict[str, float | None] = {
+        k: v for k, v in want.items() if not k.startswith(SITL_ABSENT_PREFIXES)}
+    for name in read:
+        pending.setdefault(name, None)
+    values: dict[str, float] = {}
     # pymavlink reports connection retries on stdout, whose first line is rqd fakes' JSON
     with contextlib.redirect_stdout(sys.stderr):
         conn = mavutil.mavlink_connection(f"tcp:127.0.0.1:{port}", source_system=250,
@@ -181,13 +192,14 @@ def sync_params(port: int, want: Mapping[str, float], settle: float = 5.0,
             if name not in pending:
                 continue
             last_change = sim_clock()
-            v = pending[name]
-            if math.isclose(float(m.param_value), v, rel_tol=1e-6, abs_tol=1e-6):
+            got, v = float(m.param_value), pending[name]
+            values[name] = got
+            if v is None or math.isclose(got, v, rel_tol=1e-6, abs_tol=1e-6):
                 del pending[name]
             else:
                 conn.mav.param_set_send(1, 1, name.encode(), v,
                                         mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
-        return sorted(pending)
+        return sorted(pending), values
     finally:
         conn.close()
 
@@ -210,15 +222,18 @@ def motor_map(vehicle: Vehicle, params: Mapping[str, float]) -> tuple[MotorOutpu
     has no output, or a motor's position or spin does not match a rotor of the plant.
     """
     fclass = int(params.get("FRAME_CLASS", FRAME_CLASS_QUAD))
+    funcs = {ch: int(params.get(f"SERVO{ch + 1}_FUNCTION", MOTOR_FUNCTION_1 + ch if ch < 4
+                                else 0)) for ch in range(16)}
+    if fclass in SCRIPTING_FRAME_CLASSES:
+        return _script_motor_map(fclass, params, funcs)
     if fclass != FRAME_CLASS_QUAD:
-        raise ValueError(f"FRAME_CLASS = {fclass}: the plant is a quadrotor (FRAME_CLASS = 1)")
+        raise ValueError(f"FRAME_CLASS = {fclass}: the plant is a quadrotor (FRAME_CLASS = 1, "
+                         f"or a scripted frame: {sorted(SCRIPTING_FRAME_CLASSES)})")
     ftype = int(params.get("FRAME_TYPE", 1))
     if ftype not in QUAD_FRAMES:
         known = ", ".join(f"{k} ({v[0]})" for k, v in sorted(QUAD_FRAMES.items()))
         raise ValueError(f"FRAME_TYPE = {ftype}: not a modelled QUAD layout (known: {known})")
     name, motors = QUAD_FRAMES[ftype]
-    funcs = {ch: int(params.get(f"SERVO{ch + 1}_FUNCTION", MOTOR_FUNCTION_1 + ch if ch < 4
-                                else 0)) for ch in range(16)}
     pos = mixer.rotor_positions(vehicle)
     out: list[MotorOutput] = []
     for k, (angle, spin) in enumerate(motors, start=1):
@@ -245,6 +260,35 @@ def motor_map(vehicle: Vehicle, params: Mapping[str, float]) -> tuple[MotorOutpu
     if rotors != [0, 1, 2, 3]:
         raise ValueError(f"FRAME_TYPE = {ftype}: motors reach rotors {rotors}, not all four")
     return tuple(out)
+
+
+def _script_motor_map(fclass: int, params: Mapping[str, float],
+                      funcs: Mapping[int, int]) -> tuple[MotorOutput, ...]:
+    """A scripted frame: the paper's rotor n is the output whose function is ``RQD_FNn``
+    (the rotor script builds its motor matrix the same way)."""
+    name = SCRIPTING_FRAME_CLASSES[fclass]
+    missing = [p for p in ROTOR_FUNCTION_PARAMS if p not in params]
+    if missing:
+        raise ValueError(f"FRAME_CLASS = {fclass} ({name}): the rotor script's "
+                         f"{', '.join(missing)} are not known (which output drives which "
+                         "rotor)")
+    out: list[MotorOutput] = []
+    for rotor, pname in enumerate(ROTOR_FUNCTION_PARAMS):
+        fn = int(params[pname])
+        chans = [ch for ch, f in funcs.items() if f == fn]
+        if not chans or not MOTOR_FUNCTION_1 <= fn < MOTOR_FUNCTION_1 + 12:
+            raise ValueError(f"{pname} = {fn}: no motor output (SERVOn_FUNCTION = {fn}, "
+                             f"Motor1..12 = {MOTOR_FUNCTION_1}..{MOTOR_FUNCTION_1 + 11})")
+        out.extend(MotorOutput(ch, fn - MOTOR_FUNCTION_1 + 1, rotor) for ch in chans)
+    if len({m.channel for m in out}) != len(out):
+        raise ValueError("RQD_FN1..4 name one output for two rotors")
+    return tuple(out)
+
+
+def needs_script_params(params: Mapping[str, float]) -> bool:
+    """A scripted frame whose rotor outputs (``RQD_FNn``) only SITL can tell."""
+    return (int(params.get("FRAME_CLASS", FRAME_CLASS_QUAD)) in SCRIPTING_FRAME_CLASSES
+            and any(p not in params for p in ROTOR_FUNCTION_PARAMS))
 
 
 # -- ports and the process ---------------------------------------------------------------------
@@ -539,7 +583,7 @@ class BridgeSetup:
                     deadband: int = 0, reversal_delay: float = 0.0) -> BridgeSetup:
         """From the vehicle config and the parameter files given to SITL."""
         pwm_type = int(params.get("MOT_PWM_TYPE", 0))
-        return cls(motors=motor_map(vehicle, params),
+        return cls(motors=() if needs_script_params(params) else motor_map(vehicle, params),
                    esc=EscSetup(vehicle.dshot, deadband=deadband,
                                 reversal_delay=reversal_delay),
                    dshot=pwm_type in MOT_PWM_TYPE_DSHOT,
@@ -597,6 +641,15 @@ class JsonBridge:
         self._v_prev = tuple(plant.full_state()[3:6])
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+
+    def set_motors(self, motors: tuple[MotorOutput, ...]) -> None:
+        """Which output drives which rotor (known late for a scripted frame: until then no
+        rotor turns)."""
+        with self.lock:
+            self.setup = replace(self.setup, motors=motors)
+            self.escs = [Esc(self.setup.esc,
+                             reversible=bool(self.setup.reversible_mask >> m.channel & 1))
+                         for m in motors]
 
     def handle(self, data: bytes) -> bytes | None:
         """One servo packet in, the JSON answer out (None: ignored, counted as bad)."""
@@ -783,13 +836,20 @@ class SitlFc:
                                 f"{self.start_timeout:g} s ({err or 'no servo packet'}); "
                                 f"its output:\n{self.process.log_tail()}")
         try:
-            self.params_unknown = sync_params(self.process.ports.params, self.params,
-                                              timeout=self.start_timeout,
-                                              sim_clock=lambda: self.bridge.sim_t)
+            self.params_unknown, got = sync_params(
+                self.process.ports.params, self.params, read=ROTOR_FUNCTION_PARAMS,
+                timeout=self.start_timeout, sim_clock=lambda: self.bridge.sim_t)
         except (OSError, ConnectionError) as e:
             self.close()
             raise SitlError(f"SITL's parameter link (TCP {self.process.ports.params}): "
                             f"{e}") from None
+        if needs_script_params(self.params):
+            try:
+                self.bridge.set_motors(motor_map(self.plant.vehicle, {**got, **self.params}))
+            except ValueError as e:
+                self.close()
+                raise SitlError(f"SITL's rotor outputs: {e}") from None
+        self.params_unknown = [n for n in self.params_unknown if n in self.params]
         return self
 
     def close(self) -> None:
