@@ -7,7 +7,6 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -19,16 +18,15 @@ from test_link_faults import _config
 from rqd.config import Config
 from rqd.drivers.fake.servo import Mode as ServoMode
 from rqd.net.client import Client, StateWaiter
+from rqd.runtime.procs import spawn, stop_all
 from rqd.runtime.recorder import read_log
 from rqd.sim.realtime import write_run_config
 from rqd.sim.rig import FakeHardware
 from rqd.sim.scenario import Start
 
 
-def _spawn(conf: Path, log: Path, err: Path) -> subprocess.Popen[bytes]:
-    return subprocess.Popen([sys.executable, "-m", "rqd", "run", "--config", str(conf),
-                             "--log", str(log)], stdout=subprocess.DEVNULL,
-                            stderr=open(err, "wb"), start_new_session=True)
+def _spawn(conf: Path, log: Path, err: Path) -> subprocess.Popen[str]:
+    return spawn(["run", "--config", str(conf), "--log", str(log)], err)
 
 
 def _wait(states: StateWaiter, pred: Any, timeout: float) -> dict[str, Any]:
@@ -46,7 +44,7 @@ def test_sigkill_mid_roll_then_restart_then_sigterm(sim_config: Config, tmp_path
                             int(cfg.zenoh.listen[0].rsplit(":", 1)[1]))
     hw = FakeHardware(cfg, start=Start(posture="flat"))
     hw.start_all()
-    procs: list[subprocess.Popen[bytes]] = []
+    procs: list[subprocess.Popen[str]] = []
     client = None
     try:
         d = _spawn(conf, tmp_path / "run1.mcap", tmp_path / "run1.err")
@@ -114,8 +112,5 @@ def test_sigkill_mid_roll_then_restart_then_sigterm(sim_config: Config, tmp_path
     finally:
         if client is not None:
             client.close()
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-                p.wait(5)
+        stop_all(procs, 5.0)
         hw.stop_all()

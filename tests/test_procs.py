@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import socket
 import subprocess
 import sys
@@ -83,3 +84,133 @@ def test_rss_mib_reads_this_process_and_a_child_and_nan_for_none() -> None:
         p.kill()
     assert child > 64.0  # the 64 MiB it allocated are resident
     assert math.isnan(rss_mib(2**22 + 12345))  # no such process
+
+
+# -- process lifetime: children end with their runner, however it ends ----------------------
+
+_CHILD = '''
+import json, os, signal, sys, time
+if sys.argv[1] == "deaf":
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+else:
+    def bye(*_):
+        print("SIGTERM", file=sys.stderr, flush=True)
+        sys.exit(0)
+    signal.signal(signal.SIGTERM, bye)
+print(json.dumps({"pid": os.getpid(), "pgid": os.getpgid(0)}), flush=True)
+time.sleep(60)
+'''
+
+_PARENT = '''
+import json, sys, threading, time
+from pathlib import Path
+from rqd.runtime.procs import Terminated, json_line, spawn, stop
+how, log = sys.argv[1], Path(sys.argv[2])
+box = []
+def start():
+    box.append(spawn([how], log, module="lifetime_child"))
+if "thread" in sys.argv[3:]:
+    th = threading.Thread(target=start)
+    th.start(); th.join()
+else:
+    start()
+c = box[0]
+try:
+    print(json.dumps(json_line(c, 20.0)), flush=True)
+    time.sleep(60)
+except Terminated as e:
+    sys.exit(e.exit_code)
+finally:
+    stop(c, 5.0)
+'''
+
+
+def _alive(pid: int) -> bool:
+    """Whether ``pid`` runs (a zombie, dead but not yet reaped, does not)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def _gone_within(pid: int, seconds: float) -> float | None:
+    """How long [s] until ``pid`` stopped running; None if it still runs after ``seconds``."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < seconds:
+        if not _alive(pid):
+            return time.monotonic() - t0
+        time.sleep(0.02)
+    return None
+
+
+@pytest.fixture
+def lifetime(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """A child module and a runner script on the children's PYTHONPATH."""
+    (tmp_path / "lifetime_child.py").write_text(_CHILD)
+    (tmp_path / "lifetime_parent.py").write_text(_PARENT)
+    monkeypatch.setenv("PYTHONPATH", str(tmp_path))
+    monkeypatch.setenv("RQD_ORPHAN_GRACE", "0.5")
+    return tmp_path
+
+
+def _runner(tmp: Path, how: str, *extra: str) -> tuple[subprocess.Popen[str], int, Path]:
+    log = tmp / f"child-{how}-{'-'.join(extra)}.log"
+    parent = spawn([how, str(log), *extra], tmp / "parent.log", module="lifetime_parent")
+    got = json_line(parent, 30.0)
+    pid = int(got["pid"])
+    assert got["pgid"] == pid  # the child leads a process group of its own
+    assert _alive(pid)
+    return parent, pid, log
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
+def test_sigterm_to_a_runner_stops_its_children_as_sigint_would(lifetime: Path, sig: int) -> None:
+    parent, child, log = _runner(lifetime, "polite")
+    try:
+        parent.send_signal(sig)
+        assert parent.wait(10.0) == 128 + sig  # its finally ran, then it exited by the signal
+        assert not _alive(child)
+        assert "SIGTERM" in log.read_text()  # stopped cleanly, not killed
+    finally:
+        stop_all([parent], 5.0)
+
+
+@pytest.mark.parametrize("where", ["main", "thread"])
+def test_a_child_dies_with_its_sigkilled_runner(lifetime: Path, where: str) -> None:
+    # forked from the main thread the kernel's PR_SET_PDEATHSIG sends the SIGTERM; forked
+    # from another thread (whose end would fire it early) the child's pidfd watch does
+    parent, child, log = _runner(lifetime, "polite", where)
+    try:
+        parent.kill()
+        parent.wait(5.0)
+        took = _gone_within(child, 5.0)
+        assert took is not None and took < 2.0, took
+        assert "SIGTERM" in log.read_text()  # a clean stop
+    finally:
+        stop_all([parent], 5.0)
+
+
+def test_a_child_deaf_to_sigterm_is_killed_after_the_grace(lifetime: Path) -> None:
+    parent, child, _ = _runner(lifetime, "deaf")
+    try:
+        parent.kill()
+        parent.wait(5.0)
+        took = _gone_within(child, 5.0)
+        assert took is not None and 0.4 < took < 3.0, took  # RQD_ORPHAN_GRACE = 0.5 s
+    finally:
+        stop_all([parent], 5.0)
+
+
+def test_tie_to_parent_needs_the_spawn_environment_and_names_a_bad_one(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    from rqd.runtime.procs import tie_to_parent
+
+    monkeypatch.delenv("RQD_PARENT_PID", raising=False)
+    assert tie_to_parent() is False
+    monkeypatch.setenv("RQD_PARENT_PID", "not-a-pid")
+    with pytest.raises(ProcessError, match="RQD_PARENT_PID"):
+        tie_to_parent()
+    r = subprocess.run([sys.executable, "-m", "rqd.runtime.child"], capture_output=True,
+                       text=True, timeout=30)
+    assert r.returncode == 2 and "usage" in r.stderr

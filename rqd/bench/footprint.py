@@ -6,10 +6,7 @@ after a while, running ``rqd run`` against ``rqd fakes`` on free loopback ports.
 
 from __future__ import annotations
 
-import os
-import signal
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -17,7 +14,7 @@ from typing import Any
 
 from rqd.bench.stats import table
 from rqd.config import bundled_config_dir, load_config
-from rqd.runtime.procs import rss_mib
+from rqd.runtime.procs import first_line, rss_mib, spawn, stop_all
 from rqd.sim.realtime import choose_ports, write_run_config
 
 HOLD_S = 600.0
@@ -36,17 +33,12 @@ def run(quick: bool = False, hold: float | None = None) -> dict[str, Any]:
         out = Path(tmp)
         fc, servo, z = choose_ports(cfg, free=True)
         conf = write_run_config(cfg, out, fc, servo, z)
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        fakes = subprocess.Popen([sys.executable, "-m", "rqd", "fakes", "--config", str(conf)],
-                                 stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-                                 env=env)
+        fakes = spawn(["fakes", "--config", str(conf)], subprocess.DEVNULL)
         daemon = None
         try:
-            assert fakes.stdout is not None
-            fakes.stdout.readline()
+            first_line(fakes, 30.0)
             t0 = time.monotonic()
-            daemon = subprocess.Popen([sys.executable, "-m", "rqd", "run", "--config",
-                                       str(conf)], stderr=subprocess.PIPE, text=True, env=env)
+            daemon = spawn(["run", "--config", str(conf)], subprocess.PIPE)
             ready = None
             assert daemon.stderr is not None
             for line in daemon.stderr:
@@ -59,13 +51,7 @@ def run(quick: bool = False, hold: float | None = None) -> dict[str, Any]:
             time.sleep(hold)
             rss1 = rss_mib(daemon.pid)
         finally:
-            for p in (daemon, fakes):
-                if p is not None and p.poll() is None:
-                    p.send_signal(signal.SIGTERM)
-                    try:
-                        p.wait(15)
-                    except subprocess.TimeoutExpired:
-                        p.kill()
+            stop_all([p for p in (daemon, fakes) if p is not None], 15.0)
     return {"startup_to_ready_s": ready, "rss_at_ready_mib": rss0,
             "rss_after_mib": rss1, "after_s": hold}
 

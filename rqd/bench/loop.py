@@ -19,7 +19,7 @@ from typing import Any
 
 from rqd.bench.stats import summarize, table
 from rqd.runtime.clock import LoopTiming, MonotonicClock
-from rqd.runtime.procs import free_port
+from rqd.runtime.procs import child_command, child_env, free_port, stop_children_on_sigterm
 
 STALL = 0.005  # s: lateness counted as a host stall, not in the percentiles
 FLOOD_RATE = 1000.0  # commands/s (issue 10, item 3)
@@ -103,9 +103,13 @@ class _StandInIO:
 
 
 async def _helper(*args: str) -> asyncio.subprocess.Process:
-    """``python -m rqd.bench.loop ARGS`` with its stdout piped."""
-    return await asyncio.create_subprocess_exec(sys.executable, "-m", "rqd.bench.loop", *args,
-                                                stdout=asyncio.subprocess.PIPE)
+    """``python -m rqd.bench.loop ARGS`` with its stdout piped, a child of this process as
+    :func:`rqd.runtime.procs.spawn` makes one (its own process group, ended on SIGTERM as on
+    SIGINT, dies with this process)."""
+    stop_children_on_sigterm()
+    return await asyncio.create_subprocess_exec(*child_command(list(args), "rqd.bench.loop"),
+                                                stdout=asyncio.subprocess.PIPE,
+                                                env=child_env(), process_group=0)
 
 
 async def _line(proc: asyncio.subprocess.Process, timeout: float) -> str:

@@ -114,9 +114,8 @@ class _Sentinel:
     """The bare-loop helper process and the stalls it reports."""
 
     def __init__(self, seconds: float) -> None:
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "rqd.bench.soak", "sentinel", str(SENTINEL_HZ), str(seconds)],
-            stdout=subprocess.PIPE, text=True)
+        self.proc = spawn(["sentinel", str(SENTINEL_HZ), str(seconds)], None,
+                          module="rqd.bench.soak")
         self.stalls: list[tuple[float, float]] = []
         self.ticks = 0
         self._th = threading.Thread(target=self._read, daemon=True)

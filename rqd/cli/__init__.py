@@ -57,8 +57,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         return int(args.func(args))
-    except KeyboardInterrupt:
-        return 130
+    except KeyboardInterrupt as e:  # SIGINT; SIGTERM/SIGHUP in a runner (procs.Terminated)
+        code = int(getattr(e, "exit_code", 130))
+        if code != 130:
+            print(f"rqd: {e}", file=sys.stderr)
+        return code
 
 
 if __name__ == "__main__":

@@ -1,7 +1,23 @@
 """The child processes of real-time runs, benches and tests (``rqd fakes``, ``rqd run``,
 ``rqd router``, bench workers) and the loopback ports they listen on: start one with its
 stderr in a log, read the JSON line it announces itself with, stop it; find a free port;
-read a process's resident memory. Every wait has a deadline."""
+read a process's resident memory. Every wait has a deadline.
+
+Process lifetime, one way for every runner (:func:`spawn`):
+
+- the runner owns each child's **process group** (the child leads a group of its own, so
+  a terminal's Ctrl-C reaches the runner alone and :func:`stop_all` can SIGKILL a child with
+  whatever it started);
+- the runner ends its children on **SIGTERM and SIGHUP as on SIGINT**: its first
+  :func:`spawn` makes those signals raise :class:`Terminated` (a KeyboardInterrupt) in its
+  main thread, so every ``finally`` that stops children runs;
+- a child **dies with its parent** even when the parent is SIGKILLed: it starts through
+  :mod:`rqd.runtime.child`, which asks the kernel for SIGTERM when the parent dies
+  (``PR_SET_PDEATHSIG``, Linux; the thread that forked must be the main thread, as it is
+  for :func:`spawn` from the main thread) and watches the parent itself (a pidfd): a child
+  still alive :data:`ORPHAN_GRACE` seconds after its parent's death is SIGKILLed with its
+  group. No ``preexec_fn`` (not safe with threads, and Zenoh's are always running).
+"""
 
 from __future__ import annotations
 
@@ -14,9 +30,24 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
+from types import FrameType
 from typing import Any
+
+CHILD_MODULE = "rqd.runtime.child"
+"""The small wrapper every child starts through: ties it to its parent, then runs the module."""
+PARENT_ENV = "RQD_PARENT_PID"
+"""Environment variable: the pid of the runner the child must not outlive."""
+DEATHSIG_ENV = "RQD_PDEATHSIG"
+"""Environment variable: "1" when the child may use PR_SET_PDEATHSIG (forked from the
+runner's main thread), "0" when only the pidfd watch applies."""
+ORPHAN_GRACE = 10.0
+"""s a child whose parent died has to stop cleanly (SIGTERM) before it and its process group
+get SIGKILL."""
+GRACE_ENV = "RQD_ORPHAN_GRACE"
+"""Environment variable: another grace [s] than :data:`ORPHAN_GRACE` (e.g. for a test)."""
 
 
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
@@ -55,21 +86,144 @@ class ProcessError(RuntimeError):
 
 
 def name(p: subprocess.Popen[str]) -> str:
-    """A short name for messages: the words after the interpreter."""
-    args = p.args if isinstance(p.args, list | tuple) else [p.args]
-    return " ".join(str(a) for a in args[1:4])
+    """A short name for messages: the module and words after the interpreter (and after
+    the :mod:`rqd.runtime.child` wrapper)."""
+    args = [str(a) for a in (p.args if isinstance(p.args, list | tuple) else [p.args])]
+    if CHILD_MODULE in args:
+        return " ".join(args[args.index(CHILD_MODULE) + 1:][:3])
+    return " ".join(args[1:4])
 
 
-def spawn(args: list[str], log: Path, module: str = "rqd", stdin: bool = False,
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP arrived at a process that owns children: raised in its main thread
+    as SIGINT raises KeyboardInterrupt (and caught wherever that is), so that the children are
+    stopped on the way out. ``exit_code`` is the shell's 128 + signal number."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(f"stopped by {signal.Signals(signum).name}")
+        self.signum = signum
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum
+
+
+def _raise_terminated(signum: int, _frame: FrameType | None) -> None:
+    raise Terminated(signum)
+
+
+def stop_children_on_sigterm() -> bool:
+    """From now on SIGTERM and SIGHUP raise :class:`Terminated` in the main thread, where
+    they still have their default action (a process with handlers of its own, or run under
+    ``nohup``, keeps them). Called by :func:`spawn`; idempotent. False when not called from
+    the main thread (Python sets handlers only there)."""
+    if threading.current_thread() is not threading.main_thread():
+        return False
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        if signal.getsignal(sig) == signal.SIG_DFL:
+            signal.signal(sig, _raise_terminated)
+    return True
+
+
+def child_command(args: list[str], module: str = "rqd",
+                  wrapper: tuple[str, ...] = ()) -> list[str]:
+    """The argv of ``python -m module *args`` started as a child tied to this process
+    (through :mod:`rqd.runtime.child`), behind ``wrapper`` if given (e.g. ``chrt -f 50``)."""
+    return [*wrapper, sys.executable, "-m", CHILD_MODULE, module, *args]
+
+
+def child_env() -> dict[str, str]:
+    """The environment of a child made by :func:`child_command`: this one, unbuffered, with
+    the parent's pid (and whether PR_SET_PDEATHSIG applies: only when forked from the main
+    thread, since the kernel fires it when the forking *thread* ends)."""
+    main = threading.current_thread() is threading.main_thread()
+    return dict(os.environ, PYTHONUNBUFFERED="1", **{PARENT_ENV: str(os.getpid()),
+                                                      DEATHSIG_ENV: "1" if main else "0"})
+
+
+def spawn(args: list[str], log: Path | int | None, module: str = "rqd", stdin: bool = False,
           wrapper: tuple[str, ...] = ()) -> subprocess.Popen[str]:
-    """``python -m module *args`` in a session of its own, stdout a pipe, stderr to ``log``
-    (``stdin`` a pipe too if asked), behind ``wrapper`` if given (e.g. ``chrt -f 50``)."""
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    with open(log, "w") as err:
-        return subprocess.Popen([*wrapper, sys.executable, "-m", module, *args],
-                                stdout=subprocess.PIPE,
-                                stdin=subprocess.PIPE if stdin else None, stderr=err,
-                                text=True, env=env, start_new_session=True)
+    """``python -m module *args`` as a child of this runner (see the module's docstring: its
+    own process group, dies with this process, stopped on SIGTERM as on SIGINT), stdout a
+    pipe, stderr to the file ``log`` (or ``subprocess.PIPE``/``DEVNULL``; None: this
+    process's), ``stdin`` a pipe too if asked, behind ``wrapper`` if given (e.g.
+    ``chrt -f 50``). Call it from the main thread (then PR_SET_PDEATHSIG applies)."""
+    stop_children_on_sigterm()
+    cmd, env = child_command(args, module, wrapper), child_env()
+    stdin_ = subprocess.PIPE if stdin else None
+    if isinstance(log, Path):
+        with open(log, "w") as err:
+            return subprocess.Popen(cmd, stdout=subprocess.PIPE, stdin=stdin_, stderr=err,
+                                    text=True, env=env, process_group=0)
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stdin=stdin_, stderr=log, text=True,
+                            env=env, process_group=0)
+
+
+def _set_pdeathsig(sig: int) -> bool:
+    """PR_SET_PDEATHSIG: the kernel sends ``sig`` to this process when its parent (thread)
+    ends. Linux only (False elsewhere, or when prctl refuses)."""
+    if not sys.platform.startswith("linux"):
+        return False
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return int(libc.prctl(_PR_SET_PDEATHSIG, int(sig), 0, 0, 0)) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def _watch_parent(ppid: int, fd: int | None, send_term: bool, grace: float) -> None:
+    """Block until the parent ``ppid`` has gone (its pidfd readable, else polling
+    getppid()), then SIGTERM this process (unless the kernel does, by PR_SET_PDEATHSIG) and,
+    should it still run ``grace`` seconds later, SIGKILL its process group (itself alone if
+    it leads none)."""
+    if fd is not None:
+        with selectors.DefaultSelector() as sel:
+            sel.register(fd, selectors.EVENT_READ)
+            while not sel.select():
+                pass
+        os.close(fd)
+    else:
+        while os.getppid() == ppid:
+            time.sleep(0.5)
+    if send_term:
+        os.kill(os.getpid(), signal.SIGTERM)
+    time.sleep(grace)
+    if os.getpgid(0) == os.getpid():
+        os.killpg(os.getpid(), signal.SIGKILL)
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
+def tie_to_parent() -> bool:
+    """In a child made by :func:`spawn` (:mod:`rqd.runtime.child` calls it before the
+    module runs): end this process when its parent ends, at once if it already has. False
+    when this process was not started so (nothing to tie to). The parent's variables are
+    removed from the environment, so this process's own children are not tied to it."""
+    parent = os.environ.pop(PARENT_ENV, None)
+    deathsig = os.environ.pop(DEATHSIG_ENV, "0") == "1"
+    if parent is None:
+        return False
+    try:
+        ppid = int(parent)
+        grace = float(os.environ.get(GRACE_ENV, ORPHAN_GRACE))
+    except ValueError as e:
+        raise ProcessError(f"bad {PARENT_ENV} or {GRACE_ENV} in the environment: {e}") from None
+    kernel = deathsig and _set_pdeathsig(signal.SIGTERM)
+    fd: int | None = None
+    with contextlib.suppress(AttributeError, OSError):
+        fd = os.pidfd_open(ppid)
+    if os.getppid() != ppid:  # the parent died before the tie held: follow it now
+        if fd is not None:
+            os.close(fd)
+        print(f"rqd: parent {ppid} gone before start-up; exiting", file=sys.stderr)
+        os._exit(1)
+    threading.Thread(target=_watch_parent, args=(ppid, fd, not kernel, grace),
+                     name="rqd-parent-watch", daemon=True).start()
+    return True
 
 
 def _line(p: subprocess.Popen[str], timeout: float) -> bytes | None:
@@ -130,7 +284,8 @@ def stop(p: subprocess.Popen[str] | None, timeout: float = 10.0) -> int | None:
 
 def stop_all(procs: list[subprocess.Popen[str]], timeout: float = 10.0) -> list[int | None]:
     """SIGTERM to all at once; whichever still runs after ``timeout`` [s] gets SIGKILL to its
-    process group. Their pipes are closed; the exit codes in order."""
+    process group, and what a child left in its group when it exited gets SIGKILL too.
+    Their pipes are closed; the exit codes in order."""
     for p in procs:
         if p.poll() is None:
             p.send_signal(signal.SIGTERM)
@@ -144,6 +299,9 @@ def stop_all(procs: list[subprocess.Popen[str]], timeout: float = 10.0) -> list[
             except (ProcessLookupError, PermissionError):
                 p.kill()
             p.wait(5)
+        else:  # a group it led outlives it only with leftovers in it (ESRCH otherwise)
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(p.pid, signal.SIGKILL)
         for f in (p.stdin, p.stdout):
             if f is not None:
                 with contextlib.suppress(OSError):

@@ -3,9 +3,9 @@
 Each supervised task is a coroutine factory. When one fails it is restarted after an
 exponentially growing delay (reset once it has run for ``healthy_after`` seconds); a task
 that is ``critical`` and fails more than ``max_restarts`` times in a row stops the daemon.
-SIGTERM and SIGINT set the stop event; :meth:`Supervisor.run` then cancels every task and
-runs the shutdown hooks (servo disabled, rotors stopped, log closed) in order, each under a
-deadline.
+SIGTERM, SIGINT and SIGHUP set the stop event; :meth:`Supervisor.run` then cancels every task
+and runs the shutdown hooks (servo disabled, rotors stopped, log closed) in order, each under
+a deadline.
 """
 
 from __future__ import annotations
@@ -71,9 +71,13 @@ class Supervisor:
                 for e in self._entries.values()}
 
     def install_signal_handlers(self) -> None:
-        """SIGTERM and SIGINT stop the daemon cleanly."""
+        """SIGTERM and SIGINT stop the daemon cleanly, and so does SIGHUP (a closed terminal)
+        unless it is ignored (``nohup``)."""
         loop = asyncio.get_running_loop()
-        for sig in (signal.SIGTERM, signal.SIGINT):
+        sigs = [signal.SIGTERM, signal.SIGINT]
+        if signal.getsignal(signal.SIGHUP) != signal.SIG_IGN:
+            sigs.append(signal.SIGHUP)
+        for sig in sigs:
             with contextlib.suppress(NotImplementedError, RuntimeError):
                 loop.add_signal_handler(sig, self.stop, f"signal {sig.name}")
 

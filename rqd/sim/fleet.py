@@ -384,6 +384,7 @@ def run_fleet_realtime(lead: Scenario, members: list[Member], out: Path,
     fc_ports: dict[str, int] = {}
     rcs: dict[str, tuple[int | None, int | None]] = {}
     router_rc: int | None = None
+    barrier: threading.Barrier | None = None
     try:
         router = spawn(["router", "--config", str(router_cfg), "--listen", router_ep],
                        out / "router.log")
@@ -456,7 +457,9 @@ def run_fleet_realtime(lead: Scenario, members: list[Member], out: Path,
             th.join()
     except RuntimeError as e:
         failure = str(e)
-    finally:
+    finally:  # also on SIGTERM (procs.Terminated): nothing of the run may outlive it
+        if barrier is not None:
+            barrier.abort()  # a drive thread still at the start line stops waiting
         for sub in subs:
             with contextlib.suppress(Exception):
                 sub.undeclare()
