@@ -69,6 +69,7 @@ def test_jetson_requires_authentication_and_access_control() -> None:
     assert d["scouting/multicast/enabled"] is False
 
 
+@pytest.mark.realtime
 async def test_only_the_operator_commands_while_state_flows(tmp_path: Path) -> None:
     port = free_port()
     dz = _jetson_zenoh(tmp_path, port)

@@ -7,6 +7,8 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import pytest
+
 from rqd.bench import loop, mpc, plant, sim, tick, zenoh
 
 
@@ -37,6 +39,7 @@ def test_tick_section() -> None:
     assert "target" in tick.render(res)
 
 
+@pytest.mark.sim
 def test_sim_section() -> None:
     res = sim.run(quick=True)
     for k in ("rolling", "hybrid"):
@@ -45,6 +48,7 @@ def test_sim_section() -> None:
     assert "speed-up" in sim.render(res)
 
 
+@pytest.mark.realtime
 def test_loop_section_with_the_command_flood() -> None:
     res = loop.run(quick=True, seconds=0.2, daemon_seconds=0.5, rates=(100,))
     e = res["rates"]["100"]
@@ -59,6 +63,7 @@ def test_loop_section_with_the_command_flood() -> None:
     assert "flood" in loop.render(res)
 
 
+@pytest.mark.realtime
 def test_zenoh_section() -> None:
     res = zenoh.run(quick=True)
     for k in ("state_latency_us", "command_rtt_us"):

@@ -9,6 +9,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
+import pytest
 from zenoh_util import daemon_zenoh, free_port
 
 from rqd.config import Config
@@ -84,6 +85,7 @@ def replace_model(m: Any, **kw: Any) -> Any:
     return m.model_copy(update=kw)
 
 
+@pytest.mark.realtime
 async def test_commands_state_and_systemd(sim_config: Config, tmp_path: Path) -> None:
     port = free_port()
     sock_path = str(tmp_path / "notify.sock")
@@ -153,6 +155,7 @@ async def test_commands_state_and_systemd(sim_config: Config, tmp_path: Path) ->
     assert {"/state", "/request", "/event", "/pose", "/command"} <= topics
 
 
+@pytest.mark.realtime
 async def test_tick_failure_makes_safe(sim_config: Config, tmp_path: Path) -> None:
     io = StandInIO()
     d = Daemon(_cfg(sim_config, free_port(), tmp_path), io, api_enabled=False)

@@ -57,6 +57,7 @@ def test_every_experiment_is_listed_with_criteria() -> None:
         assert sc.experiment and sc.criteria and sc.description
 
 
+@pytest.mark.sim
 @pytest.mark.slow
 @pytest.mark.parametrize("name", EXPERIMENTS)
 def test_experiment_passes_fast(runs: dict[str, SimResult], name: str) -> None:
@@ -111,6 +112,7 @@ def test_experiment_passes_fast(runs: dict[str, SimResult], name: str) -> None:
         assert f["overflight_clearance_m"] >= 0.3 and f["transitions"] == 3
 
 
+@pytest.mark.sim
 @pytest.mark.slow
 def test_exp2_trace_goes_fly_then_roll(runs: dict[str, SimResult]) -> None:
     tops: list[str] = []
@@ -120,6 +122,7 @@ def test_exp2_trace_goes_fly_then_roll(runs: dict[str, SimResult]) -> None:
     assert tops.index("flying") < tops.index("transitioning") < tops.index("rolling")
 
 
+@pytest.mark.sim
 @pytest.mark.slow
 def test_plots_are_real_pngs(runs: dict[str, SimResult], tmp_path: Path) -> None:
     made = {p.name for n in ("exp1", "exp4", "exp6") for p in
@@ -132,6 +135,7 @@ def test_plots_are_real_pngs(runs: dict[str, SimResult], tmp_path: Path) -> None
     assert not (tmp_path / "exp4" / "attitude.png").exists()  # no pilot, no Fig. 10 a/b
 
 
+@pytest.mark.sim
 @pytest.mark.slow
 def test_reports_and_all_table(runs: dict[str, SimResult]) -> None:
     reps = [report_dict(runs[n], "fast", "sim.toml", 0, load_scenario(n).experiment)
@@ -149,6 +153,7 @@ def test_reports_and_all_table(runs: dict[str, SimResult]) -> None:
     json.dumps(e6, default=str)  # JSON-able
 
 
+@pytest.mark.sim
 @pytest.mark.slow
 def test_cli_writes_report_plots_and_log(tmp_path: Path,
                                          capsys: pytest.CaptureFixture[str]) -> None:
@@ -214,6 +219,7 @@ def test_exp4_world_is_the_tunnel_moved() -> None:
     assert gap == pytest.approx(0.18)
 
 
+@pytest.mark.sim
 @pytest.mark.slow
 def test_exp4_without_the_corridor_hits_the_wall() -> None:
     sc = load_scenario("exp4")
@@ -329,6 +335,7 @@ def test_fake_fc_takes_manual_control_only_from_its_gcs(sim_config: Config) -> N
 
 # --- real time ------------------------------------------------------------------------------
 
+@pytest.mark.realtime
 @pytest.mark.slow
 def test_exp1_realtime_pilot_over_udp(tmp_path: Path) -> None:
     """The pilot as a pymavlink ground station (system id 255) on the fake FC's UDP port, the

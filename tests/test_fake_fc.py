@@ -145,6 +145,7 @@ def test_heading_conventions() -> None:
 
 # --- MAVSDK over UDP ------------------------------------------------------------------------
 
+@pytest.mark.realtime
 async def test_mavsdk_takeoff_hold_land_disarm() -> None:
     from mavsdk.asyncio import Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync
@@ -224,6 +225,7 @@ async def test_mavsdk_takeoff_hold_land_disarm() -> None:
 
 # --- Stabilize by hand (pymavlink as the GCS, system id 255) --------------------------------
 
+@pytest.mark.realtime
 def test_stabilize_manual_control_tracks_roll_pitch() -> None:
     cfg = config()
     plant = make_plant(cfg)
@@ -738,6 +740,7 @@ def test_corrupted_valid_packets_never_crash(edits: list[tuple[int, int, int]]) 
     _FC_FOR_FUZZ.tick(2.0)
 
 
+@pytest.mark.realtime
 def test_udp_garbage_then_service_continues() -> None:
     cfg = config()
     plant = make_plant(cfg)
@@ -804,6 +807,7 @@ def test_fault_hooks_drop_duplicate_silent_reboot() -> None:
     assert rig.cmd(400, 1) == 0
 
 
+@pytest.mark.realtime
 def test_pty_serial_link() -> None:
     if not hasattr(os, "openpty"):
         pytest.skip("no pseudo-terminals on this platform")
@@ -860,6 +864,7 @@ def test_dataflash_written_when_configured(tmp_path: Path) -> None:
     assert build_fc(config(), make_plant(config())).log is None
 
 
+@pytest.mark.realtime
 def test_a_starved_plant_thread_skips_ahead_and_says_how_far_behind() -> None:
     """Holding the runner's lock for 0.3 s starves the plant the way a loaded host does: it
     stands still, then skips ahead (no burst of catch-up physics under old commands), and the

@@ -12,6 +12,8 @@ from fault_harness import FaultSim, with_config
 
 from rqd.config import Config
 
+pytestmark = pytest.mark.sim
+
 LOW = 0.80
 """Fraction of the capacity drawn for 'low' (20 % left: below 25 %, above 10 %)."""
 CRITICAL = 0.93

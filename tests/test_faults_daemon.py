@@ -24,7 +24,7 @@ from rqd.config import Config
 from rqd.core.requests import RequestError, parse_request
 from rqd.net.session import cmd_key
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
 VERBS = ["arm", "disarm", "takeoff", "land", "goto", "velocity", "transition", "roll", "stop",
          "status", "nope", "ARM", "roll_", "x" * 40]

@@ -4,9 +4,12 @@ the real UDP link are in tests/test_faults_daemon.py."""
 
 from __future__ import annotations
 
+import pytest
 from fault_harness import FaultSim, with_config, without_extnav
 
 from rqd.config import Config
+
+pytestmark = pytest.mark.sim
 
 
 def _types_sent(sim: FaultSim) -> list[str]:

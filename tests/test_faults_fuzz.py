@@ -48,6 +48,8 @@ from rqd.drivers.fake.servo import FakeRmdx
 from rqd.drivers.mavlink_signing import Signing, SigningHop, strip_signature
 from rqd.sim.inproc import InProcessServo
 
+pytestmark = pytest.mark.fuzz
+
 EXAMPLES = int(os.environ.get("RQD_FUZZ_EXAMPLES", "0")) or None
 """Set RQD_FUZZ_EXAMPLES (e.g. 100000) for a long fuzz pass; CI runs the default."""
 FUZZ_SETTINGS: dict[str, Any] = {"deadline": None, **({"database": None} if EXAMPLES else {})}

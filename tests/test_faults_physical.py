@@ -12,6 +12,8 @@ from fault_harness import FaultSim, with_config
 from rqd.config import Config
 from rqd.drivers.fake.world import World, wall
 
+pytestmark = pytest.mark.sim
+
 
 def _push_during_stand_up(cfg: Config, push: float) -> tuple[FaultSim, float]:
     """Arm flat, stand up; on the way (theta 1.2..1.5 rad) the wheel plane gets an extra

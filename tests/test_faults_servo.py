@@ -16,6 +16,8 @@ from fault_harness import FaultSim
 from rqd.config import Config
 from rqd.drivers import rmdx
 
+pytestmark = pytest.mark.sim
+
 TRACK_BOUND_M = 0.05
 """Tracking error a degraded but working servo link must stay within (rms) [m]."""
 

@@ -21,7 +21,7 @@ from rqd.net.client import Client
 from rqd.net.session import build_config
 from rqd.sim.scenario import Start
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
 
 def _router(port: int) -> Any:

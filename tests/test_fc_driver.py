@@ -124,6 +124,7 @@ async def until(pred: Callable[[], bool], timeout: float, what: str) -> None:
         await asyncio.sleep(0.02)
 
 
+@pytest.mark.realtime
 async def test_telemetry_arrives_with_ages_in_enu(fc: FcDriver) -> None:
     tel = fc.telemetry
     await until(lambda: all(m is not None for m in (
@@ -142,6 +143,7 @@ async def test_telemetry_arrives_with_ages_in_enu(fc: FcDriver) -> None:
     assert fc.mode == "STABILIZE" and fc.armed is False
 
 
+@pytest.mark.realtime
 async def test_arm_take_off_fly_setpoint_land(fc: FcDriver, responder: MavResponder,
                                               sim_config: Config) -> None:
     tel = fc.telemetry
@@ -171,6 +173,7 @@ async def test_arm_take_off_fly_setpoint_land(fc: FcDriver, responder: MavRespon
     assert fc.mode == "LAND"
 
 
+@pytest.mark.realtime
 async def test_mode_change_and_refusal(fc: FcDriver) -> None:
     await fc.set_mode("guided")
     await until(lambda: fc.mode == "GUIDED", 2.0, "GUIDED in the heartbeat")
@@ -181,6 +184,7 @@ async def test_mode_change_and_refusal(fc: FcDriver) -> None:
     assert await fc.probe_actuators() == 0
 
 
+@pytest.mark.realtime
 async def test_unplugged_link_goes_lost_within_timeout_and_comes_back() -> None:
     r = MavResponder(heartbeat_period=0.1).start()
     port = r.port
@@ -205,6 +209,7 @@ async def test_unplugged_link_goes_lost_within_timeout_and_comes_back() -> None:
         r.stop()
 
 
+@pytest.mark.realtime
 async def test_link_comes_back_after_heartbeats_only_stop() -> None:
     """Telemetry flows but HEARTBEAT stops: the link drops after the heartbeat-loss limit;
     when heartbeats return the reconnected link is ok again (a heartbeat from before the
@@ -224,6 +229,7 @@ async def test_link_comes_back_after_heartbeats_only_stop() -> None:
             await d.stop()
 
 
+@pytest.mark.realtime
 async def test_command_never_acked_is_a_timeout_not_a_hang() -> None:
     with MavResponder(heartbeat_period=0.1, never_ack={400, 176}) as r:
         d = FcDriver(_cfg(r.url, command_timeout=0.6), time.monotonic)
@@ -241,6 +247,7 @@ async def test_command_never_acked_is_a_timeout_not_a_hang() -> None:
             await d.stop()
 
 
+@pytest.mark.realtime
 async def test_mavsdk_own_timeout_is_reported_as_timeout() -> None:
     with MavResponder(heartbeat_period=0.1, never_ack={21}) as r:
         d = FcDriver(_cfg(r.url, command_timeout=3.0), time.monotonic)
@@ -276,6 +283,7 @@ async def test_commands_without_link_fail_at_once_and_nothing_there_goes_lost() 
 
 # ---- against the project's fake flight controller (drivers/fake) on the plant ------------------
 
+@pytest.mark.realtime
 @pytest.mark.slow
 async def test_against_the_fake_fc_on_the_plant(sim_config: Config) -> None:
     """MAVSDK through the FC driver flies the fake ArduCopter on the plant, drives the rotors
@@ -324,6 +332,7 @@ async def test_against_the_fake_fc_on_the_plant(sim_config: Config) -> None:
         server.close()
 
 
+@pytest.mark.realtime
 @pytest.mark.slow
 async def test_serial_url_through_a_pseudo_terminal(sim_config: Config) -> None:
     """The Jetson's URL form (serial:///dev/...:921600) against the fake FC on a pty."""

@@ -235,6 +235,7 @@ async def _until(pred: Any, timeout: float, what: str) -> None:
         await asyncio.sleep(0.02)
 
 
+@pytest.mark.realtime
 async def test_fleet_through_router(sim_config: Config, tmp_path: Path,
                                     capsys: pytest.CaptureFixture[str]) -> None:
     router, banner = await asyncio.to_thread(start_router, _router_config(tmp_path),
@@ -469,6 +470,7 @@ def _exec(ns: str) -> tuple[str, ...]:
     return ("ip", "netns", "exec", ns)
 
 
+@pytest.mark.realtime
 def test_fleet_across_network_namespaces(netns: dict[str, str], tmp_path: Path) -> None:
     # the operator's namespace has no route to any vehicle's: only the router joins them
     ping = subprocess.run([*_exec(netns["operator"]), "ping", "-c1", "-W1", "10.254.2.2"],

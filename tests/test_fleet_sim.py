@@ -175,6 +175,7 @@ def test_proximity_pairs_and_contacts() -> None:
 
 # -- fast ----------------------------------------------------------------------------------
 
+@pytest.mark.sim
 @pytest.mark.slow
 def test_fast_fleet_of_three(tmp_path: Path) -> None:
     sc = load_scenario("fleet", {"duration": 8.0})
@@ -230,6 +231,7 @@ wait = {{ seconds = 8 }}
 """
 
 
+@pytest.mark.sim
 @pytest.mark.slow
 def test_fast_vehicle_is_stopped_by_a_parked_one(tmp_path: Path) -> None:
     park = tmp_path / "park.toml"
@@ -267,6 +269,7 @@ def _leftovers(marks: list[str]) -> list[str]:
     return [x for x in out if any(m in x for m in marks) and "ps -eo" not in x]
 
 
+@pytest.mark.realtime
 @pytest.mark.slow
 def test_realtime_fleet_of_two(tmp_path: Path) -> None:
     sc = load_scenario("fleet", {"duration": 4.0})
@@ -319,6 +322,7 @@ def _nobody_listens(port: int) -> bool:
     return True
 
 
+@pytest.mark.sim
 @pytest.mark.slow
 def test_cli_fleet_fast_reports(tmp_path: Path) -> None:
     r = subprocess.run([sys.executable, "-m", "rqd", "sim", "--vehicles", "2", "--fast",

@@ -62,6 +62,7 @@ def test_the_sim_config_rolls_on_mocap_with_20_ms_latency(sim_config: Config) ->
     assert sim_config.fakes.sensors.mocap_latency == pytest.approx(0.02)
 
 
+@pytest.mark.sim
 def test_rolling_state_error_on_the_circle_is_millimetres(sim_config: Config) -> None:
     sim, rec = rolling_sim(sim_config)
     t0 = sim.t + 1.0
@@ -77,6 +78,7 @@ def test_rolling_state_error_on_the_circle_is_millimetres(sim_config: Config) ->
     assert not sim.failsafe_events("pose_stale", t0)
 
 
+@pytest.mark.sim
 def test_a_one_second_mocap_dropout_coasts_on_odometry_and_the_gyro(sim_config: Config) -> None:
     sim, rec = rolling_sim(sim_config)
     sim.run(2.0)
@@ -95,6 +97,7 @@ def test_a_one_second_mocap_dropout_coasts_on_odometry_and_the_gyro(sim_config: 
     assert rec.rows[-1][7] < 1.5 * std0  # back on mocap
 
 
+@pytest.mark.sim
 def test_a_long_mocap_dropout_stops_the_vehicle_like_a_lost_link(sim_config: Config) -> None:
     sim, _ = rolling_sim(sim_config)
     sim.run(1.0)
@@ -111,6 +114,7 @@ def test_a_long_mocap_dropout_stops_the_vehicle_like_a_lost_link(sim_config: Con
     sim.wait(lambda s: "pose_stale" not in s["failsafes"], 3.0)
 
 
+@pytest.mark.sim
 def test_a_half_metre_mocap_outlier_is_rejected(sim_config: Config) -> None:
     sim, rec = rolling_sim(sim_config)
     sim.run(2.0)
@@ -140,6 +144,7 @@ def _true_xy(sim: FaultSim) -> np.ndarray:
     return np.array([float(c) for c in sim.plant.position()[:2]])
 
 
+@pytest.mark.sim
 def test_a_frozen_mocap_pose_is_not_followed(sim_config: Config) -> None:
     """The tracker sticks on its last pose (fresh stamps, the same pose) while the vehicle
     rolls on: the wheel odometry and the gyro disagree with it, the EKF gates it, and half of
@@ -167,6 +172,7 @@ def test_a_frozen_mocap_pose_is_not_followed(sim_config: Config) -> None:
     sim.wait(lambda s: s["mode"] == "rolling" and not s["failsafes"], 3.0)
 
 
+@pytest.mark.sim
 def test_mocap_arriving_a_second_late_is_refused_then_stops_the_vehicle(
         sim_config: Config) -> None:
     """A network that buffers: the samples carry their capture stamps but arrive 1 s late.
@@ -196,6 +202,7 @@ def test_mocap_arriving_a_second_late_is_refused_then_stops_the_vehicle(
     assert float(np.hypot(*(_true_xy(sim) - held))) < 0.02
 
 
+@pytest.mark.sim
 def test_without_forwarded_mocap_the_fc_on_external_nav_has_no_position(
         sim_config: Config) -> None:
     """The sim's FC takes its position from external navigation only: with rqd's mocap path
@@ -209,6 +216,7 @@ def test_without_forwarded_mocap_the_fc_on_external_nav_has_no_position(
     assert not r["ok"]
 
 
+@pytest.mark.sim
 def test_with_the_fc_as_pose_source_the_ekf_stays_out(sim_config: Config) -> None:
     cfg = with_config(sim_config, estimator={"pose_source": "fc"},
                       fakes__fc_params={"VISO_TYPE": 0, "EK3_SRC1_POSXY": 3,
@@ -282,6 +290,7 @@ def test_theta_is_filtered_and_carried_to_the_tick_time(sim_config: Config) -> N
     assert est is not None and not est.theta_fresh and est.theta == old.theta
 
 
+@pytest.mark.sim
 def test_rolling_a_line_there_and_back_keeps_the_pose(sim_config: Config) -> None:
     """The soak's script: 0.4 m forward, back, forward again. Each reversal pivots the vehicle
     round at 20-30 rad/s^2 of yaw acceleration; the EKF follows it (a soak run once lost the

@@ -20,6 +20,8 @@ from rqd.runtime.procs import free_port
 from rqd.sim.rig import FakeHardware
 from rqd.sim.scenario import Start
 
+pytestmark = pytest.mark.realtime
+
 
 def _config(base: Config, tmp: Path) -> Config:
     fc, servo, zp = free_port(socket.SOCK_DGRAM), free_port(), free_port()

@@ -259,6 +259,7 @@ async def _drive(cfg: Config, url: str, key_file: Path, connect_timeout: float =
     return d, out
 
 
+@pytest.mark.realtime
 async def test_signed_link_works_with_the_driver(tmp_path: Path) -> None:
     kf = _key_file(tmp_path, KEY)
     cfg = _signed_config(kf)
@@ -278,6 +279,7 @@ async def test_signed_link_works_with_the_driver(tmp_path: Path) -> None:
     assert rq["signed"] >= fake.accepted
 
 
+@pytest.mark.realtime
 async def test_a_wrong_key_is_refused_and_the_link_says_so(tmp_path: Path) -> None:
     cfg = _signed_config(_key_file(tmp_path, KEY))  # the FC's key
     plant = make_plant(cfg)
@@ -295,6 +297,7 @@ async def test_a_wrong_key_is_refused_and_the_link_says_so(tmp_path: Path) -> No
     assert not fc.armed
 
 
+@pytest.mark.realtime
 async def test_unsigned_rqd_is_ignored_by_a_signing_fc(tmp_path: Path) -> None:
     cfg = _signed_config(_key_file(tmp_path, KEY))
     plant = make_plant(cfg)
@@ -316,6 +319,7 @@ async def test_unsigned_rqd_is_ignored_by_a_signing_fc(tmp_path: Path) -> None:
     assert not fc.armed
 
 
+@pytest.mark.realtime
 async def test_signed_serial_link(tmp_path: Path) -> None:
     kf = _key_file(tmp_path, KEY)
     cfg = _signed_config(kf)
@@ -328,6 +332,7 @@ async def test_signed_serial_link(tmp_path: Path) -> None:
     assert pty.codec.signing is not None and pty.codec.signing.stats.accepted >= 4
 
 
+@pytest.mark.realtime
 async def test_a_missing_key_file_is_named(tmp_path: Path) -> None:
     cfg = _signed_config(tmp_path / "absent.key")
     _, out = await _drive(cfg, "udpout://127.0.0.1:9", tmp_path / "absent.key",

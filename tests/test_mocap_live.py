@@ -13,6 +13,8 @@ from fault_harness import LiveRig
 
 from rqd.config import Config
 
+pytestmark = pytest.mark.realtime
+
 
 @pytest.fixture
 def rig(sim_config: Config, tmp_path: Any) -> Iterator[LiveRig]:

@@ -24,6 +24,8 @@ from rqd.sim.realtime import write_run_config
 from rqd.sim.rig import FakeHardware
 from rqd.sim.scenario import Start
 
+pytestmark = pytest.mark.realtime
+
 
 def _spawn(conf: Path, log: Path, err: Path) -> subprocess.Popen[str]:
     return spawn(["run", "--config", str(conf), "--log", str(log)], err)

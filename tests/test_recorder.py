@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 from mcap.reader import make_reader
 
 from rqd.runtime.recorder import CHANNELS, Recorder, log_series, pose_message, read_log
@@ -104,6 +105,7 @@ while True:
 """
 
 
+@pytest.mark.realtime
 def test_sigkill_loses_at_most_about_a_second(tmp_path: Path) -> None:
     p = tmp_path / "killed.mcap"
     proc = subprocess.Popen([sys.executable, "-c", CHILD, str(p)], stdout=subprocess.PIPE,

@@ -14,6 +14,7 @@ from rqd.sim.fast import run_fast
 from rqd.sim.scenario import ScriptRunner, list_scenarios, load_scenario
 
 
+@pytest.mark.sim
 @pytest.mark.slow
 def test_hybrid_mission_passes(sim_config: Config, tmp_path: Path) -> None:
     sc = load_scenario("hybrid")
@@ -78,6 +79,7 @@ def test_cli_list(capsys: pytest.CaptureFixture[str]) -> None:
     assert "hybrid" in capsys.readouterr().out
 
 
+@pytest.mark.sim
 def test_state_message_has_the_contract_fields(sim_config: Config) -> None:
     """interfaces.md: every state field, rotors with thrust and dshot while rqd commands them."""
     sc = load_scenario("smoke")

@@ -30,6 +30,7 @@ def _modes(trace_modes: list[str]) -> list[str]:
     return out
 
 
+@pytest.mark.realtime
 @pytest.mark.slow
 def test_realtime_smoke_with_remote_cli(sim_config: Config, tmp_path: Path) -> None:
     sc = load_scenario("smoke")
@@ -99,6 +100,7 @@ def test_realtime_smoke_with_remote_cli(sim_config: Config, tmp_path: Path) -> N
     assert rt_fields - {"api"} == fast_fields, (rt_fields ^ fast_fields)
 
 
+@pytest.mark.realtime
 @pytest.mark.slow
 def test_realtime_hybrid_mission_over_the_real_protocols(sim_config: Config,
                                                          tmp_path: Path) -> None:
