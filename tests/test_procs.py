@@ -104,7 +104,7 @@ time.sleep(60)
 _PARENT = '''
 import json, sys, threading, time
 from pathlib import Path
-from rqd.runtime.procs import Terminated, json_line, spawn, stop
+from rqd.runtime.procs import exit_on_terminated, json_line, spawn, stop
 how, log = sys.argv[1], Path(sys.argv[2])
 box = []
 def start():
@@ -115,13 +115,12 @@ if "thread" in sys.argv[3:]:
 else:
     start()
 c = box[0]
-try:
-    print(json.dumps(json_line(c, 20.0)), flush=True)
-    time.sleep(60)
-except Terminated as e:
-    sys.exit(e.exit_code)
-finally:
-    stop(c, 5.0)
+with exit_on_terminated("lifetime_parent"):
+    try:
+        print(json.dumps(json_line(c, 20.0)), flush=True)
+        time.sleep(60)
+    finally:
+        stop(c, 5.0)
 '''
 
 
@@ -172,6 +171,8 @@ def test_sigterm_to_a_runner_stops_its_children_as_sigint_would(lifetime: Path, 
         assert parent.wait(10.0) == 128 + sig  # its finally ran, then it exited by the signal
         assert not _alive(child)
         assert "SIGTERM" in log.read_text()  # stopped cleanly, not killed
+        name = signal.Signals(sig).name
+        assert f"lifetime_parent: stopped by {name}" in (lifetime / "parent.log").read_text()
     finally:
         stop_all([parent], 5.0)
 

@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from rqd.bench.stats import summarize, table
-from rqd.runtime.procs import free_port, json_line, spawn, stop
+from rqd.runtime.procs import exit_on_terminated, free_port, json_line, spawn, stop
 
 P99_BAR = 0.010  # s: the bar on publish-to-receive latency
 STALL = 0.020  # s: a latency at or above this is a host stall, counted apart (as rqd.bench.zenoh)
@@ -326,4 +326,5 @@ def render(res: dict[str, Any]) -> str:
 if __name__ == "__main__":
     if len(sys.argv) == 3 and sys.argv[1] == "worker":
         sys.exit(worker(json.loads(sys.argv[2])))
-    print(render(run(quick="--full" not in sys.argv)))
+    with exit_on_terminated("rqd.bench.fleet"):
+        print(render(run(quick="--full" not in sys.argv)))

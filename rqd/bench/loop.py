@@ -19,7 +19,13 @@ from typing import Any
 
 from rqd.bench.stats import summarize, table
 from rqd.runtime.clock import LoopTiming, MonotonicClock
-from rqd.runtime.procs import child_command, child_env, free_port, stop_children_on_sigterm
+from rqd.runtime.procs import (
+    child_command,
+    child_env,
+    exit_on_terminated,
+    free_port,
+    stop_children_on_sigterm,
+)
 
 STALL = 0.005  # s: lateness counted as a host stall, not in the percentiles
 FLOOD_RATE = 1000.0  # commands/s (issue 10, item 3)
@@ -318,7 +324,8 @@ def main(argv: list[str] | None = None) -> None:
     elif a and a[0] == "flood":
         _flood_main(a[1], a[2], float(a[3]), float(a[4]))
     else:
-        print(render(run(quick="--quick" in a)))
+        with exit_on_terminated("rqd.bench.loop"):
+            print(render(run(quick="--quick" in a)))
 
 
 if __name__ == "__main__":

@@ -47,7 +47,7 @@ from rqd.bench.stats import table
 from rqd.config import Config, bundled_config_dir, load_config
 from rqd.net.client import Client
 from rqd.net.session import cmd_key
-from rqd.runtime.procs import first_line, rss_mib, spawn, stop
+from rqd.runtime.procs import exit_on_terminated, first_line, rss_mib, spawn, stop
 from rqd.sim.fast import links_ready
 from rqd.sim.realtime import choose_ports, write_run_config
 
@@ -572,8 +572,9 @@ def main(argv: list[str] | None = None) -> None:
         return
     seconds = float(a[a.index("--seconds") + 1]) if "--seconds" in a else None
     keep = Path(a[a.index("--keep") + 1]) if "--keep" in a else None
-    res = run(quick="--quick" in a, seconds=seconds, keep=keep, trace="--trace" in a,
-              realtime="--realtime" in a)
+    with exit_on_terminated("rqd.bench.soak"):
+        res = run(quick="--quick" in a, seconds=seconds, keep=keep, trace="--trace" in a,
+                  realtime="--realtime" in a)
     print(render(res))
     if "--json" in a:
         print(json.dumps(res, default=str))

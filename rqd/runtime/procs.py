@@ -32,6 +32,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -110,6 +111,18 @@ class Terminated(KeyboardInterrupt):
 
 def _raise_terminated(signum: int, _frame: FrameType | None) -> None:
     raise Terminated(signum)
+
+
+@contextlib.contextmanager
+def exit_on_terminated(prog: str) -> Iterator[None]:
+    """For a runner's ``__main__``: :class:`Terminated` ends the program with one line on
+    stderr and the exit code 128 + signal, not a traceback (``rqd``'s own entry point does
+    this for every sub-command)."""
+    try:
+        yield
+    except Terminated as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        raise SystemExit(e.exit_code) from None
 
 
 def stop_children_on_sigterm() -> bool:
