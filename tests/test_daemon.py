@@ -155,7 +155,6 @@ async def test_commands_state_and_systemd(sim_config: Config, tmp_path: Path) ->
     assert {"/state", "/request", "/event", "/pose", "/command"} <= topics
 
 
-@pytest.mark.realtime
 async def test_tick_failure_makes_safe(sim_config: Config, tmp_path: Path) -> None:
     io = StandInIO()
     d = Daemon(_cfg(sim_config, free_port(), tmp_path), io, api_enabled=False)

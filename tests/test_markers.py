@@ -1,6 +1,6 @@
 """The test markers stay true, so that ``-m 'not realtime'`` stays the quick loop: a test that
-runs the stack against the wall clock (a real-time run, the live daemon, a real-time plant
-runner) carries ``realtime``; one that runs a closed-loop scenario in virtual time (the fast
+runs the stack against the wall clock (a real-time run, the daemon's own loop, a real-time
+plant runner) carries ``realtime`` (a daemon stepped by the test does not); one that runs a closed-loop scenario in virtual time (the fast
 sim, the fault harness) carries ``sim`` (or ``realtime``, when it does both). Read from the
 test files' source: a test's own body and the module-level helpers and fixtures it names."""
 
@@ -13,8 +13,8 @@ from pathlib import Path
 import pytest
 
 TESTS = Path(__file__).resolve().parent
-REALTIME = re.compile(r"\b(run_realtime|run_fleet_realtime|RealTimeRunner|LiveRig|Daemon|"
-                      r"FakeHardware)\b")
+REALTIME = re.compile(r"\b(run_realtime|run_fleet_realtime|RealTimeRunner|LiveRig|FakeHardware)\b"
+                      r"|create_task\((d|daemon)\.(run|control_loop)\(\)\)")  # the daemon's loop
 SIM = re.compile(r"\b(run_fast|run_fleet_fast|FaultSim)\b")
 
 

@@ -93,7 +93,7 @@ def _ports(out: Path, cmds: list[str]) -> tuple[list[int], list[int]]:
     its processes' command lines name (the truth endpoint, the router)."""
     text = " ".join(f.read_text() for f in out.rglob("run-config.toml"))
     tcp = {int(x) for x in re.findall(r"servo_port = (\d+)", text)}
-    tcp |= {int(x) for x in re.findall(r"tcp/127\.0\.0\.1:(\d+)", text + " ".join(cmds))}
+    tcp |= {int(x) for x in re.findall(r"(?:tcp|tls)/127\.0\.0\.1:(\d+)", text + " ".join(cmds))}
     udp = {int(x) for x in re.findall(r"fc_port = (\d+)", text)}
     return sorted(tcp), sorted(udp)
 

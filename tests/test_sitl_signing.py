@@ -24,7 +24,7 @@ from zenoh_util import free_port
 from rqd.cli import main as rqd_main
 from rqd.drivers.mavlink_signing import Signing, SigningHop, load_key
 
-pytestmark = [pytest.mark.sitl, pytest.mark.slow]
+pytestmark = [pytest.mark.sitl, pytest.mark.slow, pytest.mark.realtime]
 
 SITL = os.environ.get("RQD_SITL", "")
 GCS = (255, 190)

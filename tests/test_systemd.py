@@ -99,6 +99,7 @@ def test_rqd_never_changes_its_own_scheduling_or_limits() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 @pytest.mark.skipif(shutil.which("strace") is None or shutil.which("systemd-analyze") is None,
                     reason="needs strace and systemd-analyze")
 def test_the_daemons_system_calls_pass_the_units_filter(tmp_path: Path) -> None:
