@@ -1,8 +1,9 @@
 """The test markers stay true, so that ``-m 'not realtime'`` stays the quick loop: a test that
 runs the stack against the wall clock (a real-time run, the daemon's own loop, a real-time
-plant runner) carries ``realtime`` (a daemon stepped by the test does not); one that runs a closed-loop scenario in virtual time (the fast
-sim, the fault harness) carries ``sim`` (or ``realtime``, when it does both). Read from the
-test files' source: a test's own body and the module-level helpers and fixtures it names."""
+plant runner) carries ``realtime`` (a daemon stepped by the test does not); one that runs a
+closed-loop scenario in virtual time (the fast sim, the fault harness) carries ``sim`` (or
+``realtime``, when it does both). Read from the test files' source: a test's own body and the
+module-level helpers and fixtures it names."""
 
 from __future__ import annotations
 
