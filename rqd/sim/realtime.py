@@ -4,7 +4,9 @@ Three processes, as on the vehicle plus a ground station: ``rqd fakes`` (plant, 
 controller on UDP, fake servo behind socketcand), ``rqd run`` (the daemon: MAVSDK to the fake
 FC, python-can to the fake servo, Zenoh for commands), and this one, which plays the
 scenario's script over Zenoh exactly as ``rqd cmd`` would and measures. Free ports are picked
-for every link; both children are stopped (SIGTERM, then SIGKILL) whatever happens.
+for every link; both children are stopped (SIGTERM, then SIGKILL) whatever happens, SIGTERM
+or SIGHUP to this process included, and they die with it when it is killed
+(:func:`rqd.runtime.procs.spawn`).
 """
 
 from __future__ import annotations
