@@ -115,6 +115,7 @@ async def _helper(*args: str) -> asyncio.subprocess.Process:
     stop_children_on_sigterm()
     return await asyncio.create_subprocess_exec(*child_command(list(args), "rqd.bench.loop"),
                                                 stdout=asyncio.subprocess.PIPE,
+                                                stdin=asyncio.subprocess.DEVNULL,
                                                 env=child_env(), process_group=0)
 
 

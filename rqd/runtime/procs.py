@@ -159,11 +159,12 @@ def spawn(args: list[str], log: Path | int | None, module: str = "rqd", stdin: b
     """``python -m module *args`` as a child of this runner (see the module's docstring: its
     own process group, dies with this process, stopped on SIGTERM as on SIGINT), stdout a
     pipe, stderr to the file ``log`` (or ``subprocess.PIPE``/``DEVNULL``; None: this
-    process's), ``stdin`` a pipe too if asked, behind ``wrapper`` if given (e.g.
-    ``chrt -f 50``). Call it from the main thread (then PR_SET_PDEATHSIG applies)."""
+    process's), stdin a pipe if asked, else /dev/null (a child in a process group of its own
+    must not read the terminal), behind ``wrapper`` if given (e.g. ``chrt -f 50``). Call it
+    from the main thread (then PR_SET_PDEATHSIG applies)."""
     stop_children_on_sigterm()
     cmd, env = child_command(args, module, wrapper), child_env()
-    stdin_ = subprocess.PIPE if stdin else None
+    stdin_ = subprocess.PIPE if stdin else subprocess.DEVNULL  # never the terminal's
     if isinstance(log, Path):
         with open(log, "w") as err:
             return subprocess.Popen(cmd, stdout=subprocess.PIPE, stdin=stdin_, stderr=err,
