@@ -363,6 +363,7 @@ def read_params(conn, deadline: float) -> dict[str, float]:  # type: ignore[no-u
     return dict(got.values())
 
 
+@pytest.mark.realtime
 @pytest.mark.sitl
 def test_sitl_lockstepped_at_rest_converges_and_the_disarmed_vehicle_stays_put_60s(
         sim_config: Config, tmp_path: Path) -> None:
@@ -476,6 +477,7 @@ def sitl_fakes(tmp_path: Path):  # type: ignore[no-untyped-def]
     assert proc.returncode == 0, (tmp_path / "fakes.log").read_text()[-2000:]
 
 
+@pytest.mark.realtime
 @pytest.mark.sitl
 @pytest.mark.slow
 async def test_an_unmodified_mavsdk_client_flies_the_rqd_fakes_sitl_stack(
@@ -568,6 +570,7 @@ def _gone(pid: int, within: float) -> bool:
     return False
 
 
+@pytest.mark.realtime
 @pytest.mark.sitl
 def test_sitl_dies_with_a_sigkilled_rqd_fakes(tmp_path: Path) -> None:
     """No SITL left behind: a SIGKILL of ``rqd fakes`` takes SITL with it (PDEATHSIG)."""
