@@ -667,3 +667,20 @@ class RollingMpc:
         lay = self.lay
         qp.u[lay.r_c:lay.r_s] = np.where(hp.active[:, None], rhs, OSQP_INF).ravel()
         return qp
+
+
+def rollout(start: ArrayLike, plan: ArrayLike, dt: float) -> F64:
+    """(N+1, 2) positions [m] the unicycle reaches from ``start`` [x, y, v, yaw] under the
+    planned inputs ``plan`` (N, 2) [a, w], step ``dt`` [s], by forward Euler steps: the MPC's
+    predicted horizon, to draw."""
+    x, y, v, yaw = (float(q) for q in np.asarray(start, dtype=float).reshape(NX))
+    u = np.asarray(plan, dtype=float).reshape(-1, NU)
+    out = np.empty((u.shape[0] + 1, 2))
+    out[0] = x, y
+    for k, (a, w) in enumerate(u.tolist()):
+        x += v * math.cos(yaw) * dt
+        y += v * math.sin(yaw) * dt
+        v += a * dt
+        yaw += w * dt
+        out[k + 1] = x, y
+    return out

@@ -413,3 +413,20 @@ def build_path(spec: CirclePath | LinePath | WaypointPath, cfg: Controllers,
     prof = SpeedProfile(v0=min(max(v0, 0.0), cfg.mpc.speed_max), cruise=cruise,
                         accel=pc.accel, decel=pc.decel, length=total)
     return Path(segs, prof, t0)
+
+
+def polyline(path: Path, spacing: float = 0.01, max_points: int = 2000) -> F64:
+    """(M, 2) points [m] along ``path``, about ``spacing`` [m] apart (at most ``max_points``):
+    what to draw of it. An endless circle is drawn once round."""
+    if spacing <= 0 or max_points < 2:
+        raise ValueError("polyline: spacing must be > 0 and max_points >= 2")
+    lengths = [s.length if math.isfinite(s.length)
+               else 2 * math.pi / max(abs(s.curvature), 1e-9) for s in path.segments]
+    total = sum(lengths)
+    step = max(spacing, total / (max_points - 1))
+    parts: list[F64] = []
+    for seg, length in zip(path.segments, lengths, strict=True):
+        s = np.linspace(0.0, length, max(2, math.ceil(length / step) + 1))
+        x, y, _ = _seg_points(seg, s)
+        parts.append(np.column_stack([np.broadcast_to(x, s.shape), np.broadcast_to(y, s.shape)]))
+    return np.vstack(parts)

@@ -154,7 +154,8 @@ def run(args: argparse.Namespace) -> int:
         prog = _Progress(sc.name, len(sc.steps), args.quiet)
         if mode == "fast":
             from rqd.sim.fast import run_fast
-            res = run_fast(cfg, sc, out, progress=prog)
+            res = run_fast(cfg, sc, out, progress=prog, live=cfg.foxglove.enabled,
+                           announce=lambda m: print(m, file=sys.stderr, flush=True))
         else:
             from rqd.sim.realtime import run_realtime
             res = run_realtime(cfg, sc, out, progress=prog, free_ports=args.free_ports,

@@ -20,7 +20,7 @@ from rqd.config.base import Model
 from rqd.config.controllers import Controllers
 from rqd.config.estimator import Estimator
 from rqd.config.links import Links
-from rqd.config.runtime import Failsafe, Fakes, Logging, Loop
+from rqd.config.runtime import Failsafe, Fakes, Foxglove, Logging, Loop
 from rqd.config.vehicle import Vehicle
 from rqd.config.zenoh import Zenoh
 
@@ -41,6 +41,7 @@ class Config(Model):
     loop: Loop = Loop()
     failsafe: Failsafe = Failsafe()
     logging: Logging = Logging()
+    foxglove: Foxglove = Foxglove()
     fakes: Fakes = Fakes()
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from rqd.config.base import Model
 
@@ -100,6 +100,40 @@ class Logging(Model):
                                               "writer's index, kept for each file's footer, "
                                               "stays bounded on a long run; 0: never [s]")
     enabled: bool = True
+
+
+class Foxglove(Model):
+    """The live Foxglove view: a Foxglove WebSocket server (``foxglove.websocket.v1``) fed
+    with the flight log's channels. The protocol has no authentication: on the vehicle it
+    stays on loopback and users reach it through an SSH tunnel."""
+
+    enabled: bool = Field(False, description="Serve the live view")
+    listen: str = Field("127.0.0.1:8765", description="HOST:PORT the server binds (port 0: "
+                                                      "any free one, announced in an event)")
+    scene_rate: float = Field(10.0, gt=0, le=200,
+                              description="/scene updates per second (the wheel, rotors, "
+                                          "path, horizon, corridor, obstacles) [Hz]")
+    backlog: int = Field(256, ge=16, le=65536,
+                         description="Messages queued per client; a slow client loses the "
+                                     "oldest, never delays the loop")
+
+    @field_validator("listen")
+    @classmethod
+    def _listen(cls, v: str) -> str:
+        host, sep, port = v.rpartition(":")
+        if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+            raise ValueError(f"listen must be HOST:PORT with a port 0..65535 (got {v!r})")
+        return v
+
+    @property
+    def host(self) -> str:
+        """The address to bind."""
+        return self.listen.rpartition(":")[0].strip("[]")
+
+    @property
+    def port(self) -> int:
+        """The port to bind (0: any)."""
+        return int(self.listen.rpartition(":")[2])
 
 
 class Sensors(Model):

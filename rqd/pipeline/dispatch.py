@@ -19,7 +19,7 @@ from rqd.controllers import allocation, wheel
 from rqd.controllers.base import Status
 from rqd.controllers.corridor import CorridorSpec, usable_half_width
 from rqd.controllers.mpc import RollingMpc
-from rqd.controllers.paths import Path, build_path
+from rqd.controllers.paths import Path, build_path, polyline
 from rqd.controllers.transition import Target, TransitionController
 from rqd.controllers.yaw_loop import YawRateLoop, YawRateReference
 from rqd.core.machine import (
@@ -51,6 +51,27 @@ class DispatchResult:
     """Per controller: ok, reason, solve time [s], iterations, saturated."""
     reference: dict[str, Any] = field(default_factory=dict)
     """The reference being tracked (position, yaw, speed, theta)."""
+    preview: Preview | None = None
+    """While rolling: what the MPC looks at (for the live view and the log, not the state)."""
+
+
+@dataclass(frozen=True)
+class Preview:
+    """The rolling MPC's view of one tick: the path, the reference over the horizon, the
+    state it started from and the inputs it planned (its predicted horizon follows from
+    those: :func:`rqd.controllers.mpc.rollout`)."""
+
+    path: np.ndarray
+    """(M, 2) the whole path [m], world ENU."""
+    reference: np.ndarray
+    """(N+1, 2) the reference positions over the horizon [m]."""
+    start: tuple[float, float, float, float]
+    """[x, y, v, yaw] the MPC started from [m, m, m/s, rad]."""
+    plan: np.ndarray
+    """(N, 2) the planned inputs [a, w] [m/s^2, rad/s]."""
+    dt: float
+    """Horizon step [s]."""
+    corridor: CorridorSpec | None = None
 
 
 def _status_json(s: Status) -> dict[str, Any]:
@@ -73,8 +94,10 @@ class Dispatcher:
         self._path: Path | None = None
         self._path_key: float | None = None
         self._path_error = ""
+        self._path_xy: np.ndarray | None = None
         self._goal_key: float | None = None
         self._mpc_failures = 0
+        self._preview: Preview | None = None
 
     def step(self, now: float, est: Estimate | None,
              commands: tuple[Command, ...]) -> DispatchResult:
@@ -128,12 +151,13 @@ class Dispatcher:
         act = Actuation(wheel=wheel_mode, wheel_torque=wheel_torque, rotors=rotors,
                         flight_actions=tuple(actions), setpoint=setpoint, disarm=disarm,
                         saturated=tuple(saturated))
-        return DispatchResult(act, tstat, rstat, ctrl, ref)
+        return DispatchResult(act, tstat, rstat, ctrl, ref, self._preview if rolling else None)
 
     # -- rolling -------------------------------------------------------------------------
     def _roll(self, now: float, est: Estimate | None, c: RollReference) -> tuple[
             WheelMode, float, tuple[float, float, float, float], RollStatus, dict[str, Any],
             dict[str, Any], list[str]]:
+        self._preview = None
         if est is None:
             self._mpc_failures += 1
             rs = RollStatus(started_at=c.started_at, mpc_failures=self._mpc_failures)
@@ -145,6 +169,7 @@ class Dispatcher:
                 self._path = build_path(c.path, self.cfg.controllers,
                                         (est.x, est.y, est.heading), c.started_at, est.speed)
                 self.mpc.set_corridor(self._corridor(c.path))
+                self._path_xy = polyline(self._path)
             except ValueError as e:
                 self._path = None
                 self._path_error = str(e)
@@ -171,6 +196,10 @@ class Dispatcher:
                      abs(cmd.accel) / mcfg.accel_max)
         rstat = RollStatus(started_at=c.started_at, path_done=bool(hz.finished),
                            mpc_failures=self._mpc_failures, wheel_demand=demand)
+        x0 = (est.x, est.y, est.speed, est.heading)
+        if self._path_xy is not None:
+            self._preview = Preview(self._path_xy, hz.x[:, :2], x0, cmd.plan, mcfg.dt,
+                                    self.mpc.corridor)
         xr = hz.x[0]
         ref = {"kind": "path", "position": [float(xr[0]), float(xr[1])],
                "speed": float(xr[2]), "yaw": float(xr[3]),

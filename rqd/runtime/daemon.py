@@ -28,10 +28,12 @@ from rqd.controllers.estimator import parse_mocap
 from rqd.core.machine import Link
 from rqd.core.requests import VERBS
 from rqd.net.api import ZenohApi
+from rqd.net.foxglove import FoxgloveError
 from rqd.net.pki import CertificateWatch, tls_certificates
 from rqd.pipeline.ports import Snapshot, VehicleIO
 from rqd.pipeline.pose_source import MocapArrival
 from rqd.pipeline.tick import Tick, TickResult
+from rqd.runtime.channels import scene_for
 from rqd.runtime.clock import Clock, LoopTiming, MonotonicClock, RelativeClock
 from rqd.runtime.recorder import Recorder
 from rqd.runtime.sdnotify import Notifier
@@ -45,6 +47,22 @@ class DaemonIO(VehicleIO, Protocol):
     """The vehicle I/O port plus the drivers' life cycle (the daemon starts and stops it)."""
 
     async def start(self) -> None: ...
+    def _serve_foxglove(self, rec: Recorder) -> None:
+        """Start the live view; a port that cannot be had is an event, never fatal."""
+        fx = self.cfg.foxglove
+        try:
+            port = rec.serve(fx, name=f"rqd {self.cfg.zenoh.vehicle_id}")
+        except FoxgloveError as e:
+            self.shell.event({"t": 0.0, "level": "warning", "kind": "foxglove",
+                              "message": str(e)})
+            return
+        self.foxglove_port = port
+        self.shell.event({"t": 0.0, "level": "info", "kind": "foxglove",
+                          "message": f"live view on ws://{fx.host}:{port}", "port": port})
+
+    foxglove_port: int | None = None
+    """The live Foxglove server's port while it runs."""
+
     async def stop(self) -> None: ...
 
 
@@ -108,12 +126,19 @@ class Daemon:
     async def start(self) -> None:
         """Start the drivers, the API and the log (not the loop)."""
         self.t0 = 0.0
-        if self.cfg.logging.enabled:
-            path = self.log_path or (Path(self.cfg.logging.directory)
-                                     / time.strftime("rqd-%Y%m%d-%H%M%S.mcap"))
-            self.shell.recorder = Recorder(path, self.cfg.logging.chunk_seconds,
-                                           rotate_seconds=self.cfg.logging.rotate_seconds)
+        cfg = self.cfg
+        if cfg.logging.enabled or cfg.foxglove.enabled:
+            path = None
+            if cfg.logging.enabled:
+                path = self.log_path or (Path(cfg.logging.directory)
+                                         / time.strftime("rqd-%Y%m%d-%H%M%S.mcap"))
+            self.shell.recorder = Recorder(
+                path, cfg.logging.chunk_seconds, rotate_seconds=cfg.logging.rotate_seconds,
+                scene=scene_for(cfg.vehicle, vid=cfg.zenoh.vehicle_id),
+                scene_rate=cfg.foxglove.scene_rate)
             self.shell.recorder.start()
+            if cfg.foxglove.enabled:
+                self._serve_foxglove(self.shell.recorder)
         await self.io.start()
         if self.api_enabled:
             self.api = ZenohApi(self.cfg.zenoh, VERBS, self.clock.now)
@@ -121,6 +146,22 @@ class Daemon:
             if self.cfg.zenoh.tls is not None:  # the session opened: the files were good
                 self.certificates = CertificateWatch(tls_certificates(self.cfg.zenoh.tls),
                                                      self.cfg.zenoh.tls.expiry_warning_days)
+
+    def _serve_foxglove(self, rec: Recorder) -> None:
+        """Start the live view; a port that cannot be had is an event, never fatal."""
+        fx = self.cfg.foxglove
+        try:
+            port = rec.serve(fx, name=f"rqd {self.cfg.zenoh.vehicle_id}")
+        except FoxgloveError as e:
+            self.shell.event({"t": 0.0, "level": "warning", "kind": "foxglove",
+                              "message": str(e)})
+            return
+        self.foxglove_port = port
+        self.shell.event({"t": 0.0, "level": "info", "kind": "foxglove",
+                          "message": f"live view on ws://{fx.host}:{port}", "port": port})
+
+    foxglove_port: int | None = None
+    """The live Foxglove server's port while it runs."""
 
     async def stop(self) -> None:
         """Stop safely: vehicle first, then API and log."""

@@ -1,15 +1,22 @@
-"""The flight log: every run writes an MCAP file.
+"""The flight log: every run writes an MCAP file, and the live Foxglove view serves the same
+channels.
 
-Channels (JSON messages with JSON schemas): ``/state``, ``/command``, ``/reference``,
-``/controller``, ``/event``, ``/health``, and ``/pose`` as Foxglove's well-known
-``foxglove.PoseInFrame`` so Foxglove and PlotJuggler show it as a 3D pose. Writing happens on
-a thread fed by a bounded queue, so the control loop never waits on the disk; the writer
-finishes a chunk every ``chunk_seconds``, so a killed process loses at most about that much
-(plus the queue). An MCAP writer keeps every chunk's index for the footer (about 1.4 kB a
-chunk here, 5 MB an hour at 2 chunks a second), so a run longer than ``rotate_seconds``
-continues in the next file of its series, ``X.mcap``, ``X.001.mcap``, ``X.002.mcap``, ...
-(:func:`log_series`), each a complete log. :func:`read_log` reads a finished file or one cut
-short by a kill.
+Channels (one Foxglove SDK context, :mod:`rqd.net.foxglove`): rqd's JSON channels
+``/state``, ``/command``, ``/reference``, ``/controller``, ``/health``, ``/request`` (JSON
+schemas), Foxglove's well-known ``/tf`` (foxglove.FrameTransforms), ``/pose``
+(foxglove.PoseInFrame), ``/scene`` (foxglove.SceneUpdate) and ``/event`` (foxglove.Log), and
+numeric ``/plot/...`` channels (:mod:`rqd.runtime.channels`). The file is written by the SDK's
+MCAP writer, and a WebSocket server started on the same context (:meth:`Recorder.serve`)
+sends a client exactly what the log holds, so a log replays as the live view looked.
+
+Building and writing happen on a thread fed by a bounded queue, so the control loop never
+waits on the disk or a client; the writer finishes a chunk every ``chunk_seconds``, so a
+killed process loses at most about that much (plus the queue). An MCAP writer keeps every
+chunk's index for the footer (about 1.4 kB a chunk here, 5 MB an hour at 2 chunks a second),
+so a run longer than ``rotate_seconds`` continues in the next file of its series,
+``X.mcap``, ``X.001.mcap``, ``X.002.mcap``, ... (:func:`log_series`), each a complete log.
+:func:`read_log` reads a finished file or one cut short by a kill, old logs (every channel
+JSON) as well as new ones.
 """
 
 from __future__ import annotations
@@ -22,56 +29,25 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
+import foxglove
+from foxglove.mcap import MCAPCompression, MCAPWriteOptions, MCAPWriter
+from foxglove.websocket import WebSocketServer
 from mcap.exceptions import McapError
 from mcap.stream_reader import StreamReader
-from mcap.writer import CompressionType, Writer
+
+from rqd.config.runtime import Foxglove
+from rqd.net.foxglove import JSON_CHANNELS, LiveChannels, start_server
+from rqd.runtime.channels import NO_EXTRAS, TOPICS, Extras, Scene
 
 log = logging.getLogger(__name__)
 
-POSE_SCHEMA = {
-    "title": "foxglove.PoseInFrame",
-    "type": "object",
-    "properties": {
-        "timestamp": {"type": "object", "properties": {"sec": {"type": "integer"},
-                                                       "nsec": {"type": "integer"}}},
-        "frame_id": {"type": "string"},
-        "pose": {"type": "object", "properties": {
-            "position": {"type": "object", "properties": {
-                k: {"type": "number"} for k in ("x", "y", "z")}},
-            "orientation": {"type": "object", "properties": {
-                k: {"type": "number"} for k in ("x", "y", "z", "w")}},
-        }},
-    },
-}
+CHANNELS: dict[str, str] = {**{k: v[0] for k, v in JSON_CHANNELS.items()}, **TOPICS}
+"""Every topic of the log: topic -> schema name."""
 
-
-def _object_schema(title: str, description: str) -> dict[str, Any]:
-    return {"title": title, "description": description, "type": "object"}
-
-
-CHANNELS: dict[str, tuple[str, dict[str, Any]]] = {
-    "/state": ("rqd.State", _object_schema("rqd.State", "the Zenoh state message")),
-    "/command": ("rqd.Command", _object_schema("rqd.Command", "commands to drivers")),
-    "/reference": ("rqd.Reference", _object_schema("rqd.Reference", "controller references")),
-    "/controller": ("rqd.ControllerStatus",
-                    _object_schema("rqd.ControllerStatus", "solve time, iterations, status")),
-    "/event": ("rqd.Event", _object_schema("rqd.Event", "mode changes, failsafes, refusals")),
-    "/health": ("rqd.Health", _object_schema("rqd.Health", "link states and ages")),
-    "/request": ("rqd.Request", _object_schema("rqd.Request", "remote commands and replies")),
-    "/pose": ("foxglove.PoseInFrame", POSE_SCHEMA),
-}
-
-
-def pose_message(t: float, position: Any, quat_wxyz: Any, frame: str = "world") -> dict[str, Any]:
-    """A foxglove.PoseInFrame from a position [m] and a [w, x, y, z] quaternion at t [s]."""
-    sec = int(t)
-    w, x, y, z = (float(v) for v in quat_wxyz)
-    px, py, pz = (float(v) for v in position)
-    return {"timestamp": {"sec": sec, "nsec": int((t - sec) * 1e9)}, "frame_id": frame,
-            "pose": {"position": {"x": px, "y": py, "z": pz},
-                     "orientation": {"x": x, "y": y, "z": z, "w": w}}}
+WRITABLE = {*JSON_CHANNELS, "/event"}
+"""Topics :meth:`Recorder.write` takes (the others come from :meth:`Recorder.publish`)."""
 
 
 @dataclass
@@ -100,76 +76,104 @@ def log_series(path: Path) -> list[Path]:
 
 
 class Recorder:
-    """An MCAP flight log written on its own thread."""
+    """The flight log (``path``; None: no file) and the live view's channels, written on
+    their own thread."""
 
-    def __init__(self, path: Path, chunk_seconds: float = 0.5, max_queue: int = 20000,
-                 rotate_seconds: float = 0.0) -> None:
+    def __init__(self, path: Path | None, chunk_seconds: float = 0.5, max_queue: int = 20000,
+                 rotate_seconds: float = 0.0, scene: Scene | None = None,
+                 scene_rate: float = 10.0) -> None:
         self.path = path
         self.chunk_seconds = chunk_seconds
         self.rotate_seconds = rotate_seconds
         """[s] of log time after which the log continues in the next file of its series, at a
         chunk boundary (0: never)"""
         self.stats = RecorderStats()
+        self.context = foxglove.Context()
+        """The SDK context every channel, the MCAP writer and the live server share."""
+        self.channels: LiveChannels | None = None
+        self.server: WebSocketServer | None = None
+        self._scene, self._scene_rate = scene, scene_rate
         self._q: queue.Queue[tuple[str, int, Any] | None] = queue.Queue(maxsize=max_queue)
         self._thread: threading.Thread | None = None
-        self._stream: IO[bytes] | None = None
+        self._writer: MCAPWriter | None = None
 
     def start(self) -> None:
         """Open the file and start the writer thread."""
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._stream = open(self.path, "wb")  # noqa: SIM115 (closed by the thread)
+        self.channels = LiveChannels(self.context, self._scene, self._scene_rate)
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._writer = self._open(self.path)
         self._thread = threading.Thread(target=self._run, name="rqd-recorder", daemon=True)
         self._thread.start()
 
+    def serve(self, cfg: Foxglove, name: str = "rqd") -> int:
+        """Start the live Foxglove server on these channels; its port (FoxgloveError if it
+        cannot listen)."""
+        self.server = start_server(self.context, cfg, name)
+        return int(self.server.port)
+
+    def _open(self, path: Path) -> MCAPWriter:
+        return foxglove.open_mcap(path, allow_overwrite=True, context=self.context,
+                                  writer_options=MCAPWriteOptions(
+                                      compression=MCAPCompression.Zstd,
+                                      chunk_size=4 * 1024 * 1024, profile=""))
+
     def write(self, topic: str, t: float, msg: Any) -> None:
         """Queue one message for ``topic`` at time t [s]; dropped (and counted) when full."""
-        if topic not in CHANNELS:
-            raise ValueError(f"unknown log topic {topic!r}")
+        if topic not in WRITABLE:
+            raise ValueError(f"unknown log topic {topic!r} (one of {sorted(WRITABLE)})")
+        self._put((topic, int(t * 1e9), msg))
+
+    def publish(self, t: float, state: dict[str, Any], extras: Extras = NO_EXTRAS) -> None:
+        """Queue one state message at t [s] for every channel made from it (``/state``,
+        ``/health``, ``/tf``, ``/pose``, ``/scene``, the plots): the one call the control
+        loop makes per state publication."""
+        self._put(("", int(t * 1e9), (t, state, extras)))
+
+    def _put(self, item: tuple[str, int, Any]) -> None:
         try:
-            self._q.put_nowait((topic, int(t * 1e9), msg))
+            self._q.put_nowait(item)
         except queue.Full:
             self.stats.dropped += 1
 
     def close(self, timeout: float = 5.0) -> None:
-        """Write what is queued, finish the file (footer, index) and stop the thread."""
-        if self._thread is None:
-            return
-        try:
-            self._q.put(None, timeout=timeout)
-        except queue.Full:
-            self.stats.dropped += 1
-        self._thread.join(timeout)
-        self._thread = None
+        """Write what is queued, finish the file (footer, index), stop the thread and the
+        server."""
+        if self._thread is not None:
+            try:
+                self._q.put(None, timeout=timeout)
+            except queue.Full:
+                self.stats.dropped += 1
+            self._thread.join(timeout)
+            self._thread = None
+        if self.server is not None:
+            self.server.stop()
+            self.server = None
 
     def _run(self) -> None:
-        assert self._stream is not None
-        stream, k = self._stream, 0
+        k = 0
         while True:
             self.stats.files = k + 1
-            ended = self._write_file(stream)
-            stream.close()
+            ended = self._write_file()
+            if self._writer is not None:
+                self._writer.close()
+                self._writer = None
             if ended:
                 return
             k += 1
+            assert self.path is not None
             try:
-                stream = open(segment_path(self.path, k), "wb")  # noqa: SIM115 (closed above)
-            except OSError as e:
-                log.error("log: cannot open %s, logging stops: %s", segment_path(self.path, k), e)
-                self._drain()
-                return
+                self._writer = self._open(segment_path(self.path, k))
+            except Exception as e:  # the SDK's I/O errors: the live view goes on without a log
+                log.error("log: cannot open %s, logging stops: %s", segment_path(self.path, k),
+                          e)
+                self.path = None
 
-    def _write_file(self, stream: IO[bytes]) -> bool:
+    def _write_file(self) -> bool:
         """One file of the series; True at the end of the log, False when it is time for the
         next file."""
-        w = Writer(stream, compression=CompressionType.ZSTD, chunk_size=4 * 1024 * 1024)
-        w.start(profile="", library="rqd")
-        ids: dict[str, int] = {}
-        for topic, (name, schema) in CHANNELS.items():
-            sid = w.register_schema(name=name, encoding="jsonschema",
-                                    data=json.dumps(schema).encode())
-            ids[topic] = w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
-        w.flush()
-        seq = 0
+        assert self.channels is not None
+        ch = self.channels
         last_flush = time.monotonic()
         first_ns: int | None = None  # log time of the file's first message
         last_ns = 0
@@ -177,72 +181,62 @@ class Recorder:
             try:
                 item = self._q.get(timeout=self.chunk_seconds / 2)
             except queue.Empty:
-                item = ("", 0, None)
+                item = ("", -1, None)
             if item is None:
-                w.finish()
                 return True
             topic, t_ns, msg = item
-            if topic:
+            if t_ns >= 0:
                 try:
-                    data = json.dumps(msg, default=_default).encode()
-                    w.add_message(channel_id=ids[topic], log_time=t_ns, publish_time=t_ns,
-                                  data=data, sequence=seq)
-                    seq += 1
+                    if topic:
+                        ch.write(topic, t_ns, msg)
+                    else:
+                        ch.publish(*msg)
                     self.stats.written += 1
                     first_ns = t_ns if first_ns is None else first_ns
                     last_ns = max(last_ns, t_ns)
-                except (TypeError, ValueError) as e:
+                except (TypeError, ValueError, OverflowError) as e:
                     self.stats.errors += 1
-                    log.warning("log: cannot encode a %s message: %s", topic, e)
+                    log.warning("log: cannot encode a %s message: %s", topic or "state", e)
             now = time.monotonic()
             if now - last_flush >= self.chunk_seconds:
-                w.flush()
-                self.stats.chunks += 1
                 last_flush = now
-                if (self.rotate_seconds > 0 and first_ns is not None
-                        and last_ns - first_ns >= self.rotate_seconds * 1e9):
-                    w.finish()
-                    return False
-
-    def _drain(self) -> None:
-        """Nothing can be written any more: count what comes as dropped until the end."""
-        while (item := self._q.get()) is not None:
-            if item[0]:
-                self.stats.dropped += 1
-
-
-def _default(o: Any) -> Any:
-    if hasattr(o, "tolist"):
-        return o.tolist()
-    if hasattr(o, "model_dump"):
-        return o.model_dump(mode="json")
-    if hasattr(o, "__dataclass_fields__"):
-        return {k: getattr(o, k) for k in o.__dataclass_fields__}
-    return str(o)
+                if self._writer is not None:
+                    self._writer.flush()
+                    self.stats.chunks += 1
+                    if (self.rotate_seconds > 0 and first_ns is not None
+                            and last_ns - first_ns >= self.rotate_seconds * 1e9):
+                        return False
 
 
 @dataclass(frozen=True)
 class LogMessage:
-    """One message read back from a log."""
+    """One message read back from a log: ``data`` decoded when its encoding is JSON, else the
+    raw bytes (decode by ``schema``, e.g. protobuf ``foxglove.SceneUpdate``)."""
 
     topic: str
     t: float
     data: Any
+    schema: str = ""
+    encoding: str = "json"
 
 
 def read_log(path: Path) -> Iterator[LogMessage]:
     """Messages of an MCAP log in file order; stops quietly where a killed writer stopped."""
-    from mcap.records import Channel, Message
+    from mcap.records import Channel, Message, Schema
 
-    topics: dict[int, str] = {}
+    channels: dict[int, tuple[str, str, int]] = {}
+    schemas: dict[int, str] = {}
     with open(path, "rb") as f:
         reader = StreamReader(f, skip_magic=False)
         try:
             for rec in reader.records:
-                if isinstance(rec, Channel):
-                    topics[rec.id] = rec.topic
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = rec.name
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = (rec.topic, rec.message_encoding, rec.schema_id)
                 elif isinstance(rec, Message):
-                    yield LogMessage(topics.get(rec.channel_id, "?"), rec.log_time / 1e9,
-                                     json.loads(rec.data))
+                    topic, enc, sid = channels.get(rec.channel_id, ("?", "json", 0))
+                    data = json.loads(rec.data) if enc == "json" else bytes(rec.data)
+                    yield LogMessage(topic, rec.log_time / 1e9, data, schemas.get(sid, ""), enc)
         except (McapError, EOFError, ValueError, KeyError) as e:
             log.debug("log %s ends early: %s", path, e)

@@ -27,9 +27,10 @@ from rqd.core.requests import Reply, RequestError, parse_request
 from rqd.pipeline.ports import Actuation, Incoming, Snapshot, VehicleIO
 from rqd.pipeline.pose_source import MocapArrival
 from rqd.pipeline.tick import Tick, TickResult, state_message
+from rqd.runtime.channels import Extras, Other
 from rqd.runtime.clock import LoopTiming
 from rqd.runtime.procs import rss_mib as read_rss_mib
-from rqd.runtime.recorder import Recorder, pose_message
+from rqd.runtime.recorder import Recorder
 
 log = logging.getLogger(__name__)
 
@@ -99,6 +100,8 @@ class Shell:
     state_extras: Callable[[], dict[str, Any]] | None = None
     health_extras: Callable[[float], dict[str, dict[str, Any]]] | None = None
     """More items for the state's ``health`` at time t (the daemon's TLS certificates)."""
+    others: tuple[Other, ...] = ()
+    """The other vehicles of a fleet, for the live view's scene (a fleet simulation sets it)."""
     log_events: bool = True
     """Events also go to the process log (the daemon's journal); virtual-time runs keep
     theirs in their report instead."""
@@ -228,12 +231,8 @@ class Shell:
         self.last_state = msg
         for hook in self.on_state:
             hook(t, msg, snap, res)
-        if self.recorder is not None:
-            self.recorder.write("/state", t, msg)
-            self.recorder.write("/health", t, msg["health"])
-            if snap.pose is not None and snap.attitude is not None:
-                self.recorder.write("/pose", t, pose_message(t, snap.pose.position,
-                                                             snap.attitude.quaternion))
+        if self.recorder is not None:  # the flight log and the live view: one call
+            self.recorder.publish(t, msg, Extras(res.dispatch.preview, self.others))
 
     def cancel_pending(self, code: str, message: str) -> None:
         """Answer every request still waiting (at shutdown)."""

@@ -17,6 +17,8 @@ from typing import Any
 
 from rqd.config import Config
 from rqd.drivers.fake.plant import Plant
+from rqd.net.foxglove import FoxgloveError
+from rqd.runtime.channels import Other, scene_for
 from rqd.runtime.recorder import Recorder
 from rqd.runtime.shell import ScriptedRequest, Shell
 from rqd.sim.inproc import InProcessPilot
@@ -80,15 +82,27 @@ class FastVehicle:
 
     def __init__(self, cfg: Config, sc: Scenario, out: Path | None = None,
                  progress: Callable[[float, dict[str, Any]], None] | None = None,
-                 plant: Plant | None = None) -> None:
+                 plant: Plant | None = None, live: bool = False) -> None:
+        """``live``: serve the run on the config's Foxglove server (``foxglove.listen``)."""
         self.wall0 = time.perf_counter()
         self.cfg, self.sc, self.progress = cfg, sc, progress
         self.plant = plant if plant is not None else build_plant(cfg, sc)
         rec: Recorder | None = None
-        if out is not None and cfg.logging.enabled:
-            rec = Recorder(out / "log.mcap", cfg.logging.chunk_seconds,
-                           rotate_seconds=cfg.logging.rotate_seconds)
+        self.live_port: int | None = None
+        """The live Foxglove server's port, when ``live``."""
+        self.live_error = ""
+        logged = out is not None and cfg.logging.enabled
+        if logged or live:
+            rec = Recorder(out / "log.mcap" if out is not None and logged else None,
+                           cfg.logging.chunk_seconds, rotate_seconds=cfg.logging.rotate_seconds,
+                           scene=scene_for(cfg.vehicle, sc.world.boxes, cfg.zenoh.vehicle_id),
+                           scene_rate=cfg.foxglove.scene_rate)
             rec.start()
+            if live:
+                try:
+                    self.live_port = rec.serve(cfg.foxglove, name=f"rqd sim {sc.name}")
+                except FoxgloveError as e:
+                    self.live_error = f"{e}; the run goes on without the live view"
         self.events: list[dict[str, Any]] = []
         self.rig = VirtualRig(cfg, self.plant, mocap=uses_mocap(cfg))
         self.shell = Shell(cfg, self.rig.io, recorder=rec, on_event=[self.events.append],
@@ -107,6 +121,15 @@ class FastVehicle:
         self.plant_events: list[dict[str, Any]] = []
         self.pilot: InProcessPilot | None = None
         self.running = True
+
+    @property
+    def others(self) -> tuple[Other, ...]:
+        """The other vehicles of a fleet, in this one's frame (set by :mod:`rqd.sim.fleet`)."""
+        return self.shell.others
+
+    @others.setter
+    def others(self, value: tuple[Other, ...]) -> None:
+        self.shell.others = value
 
     @property
     def rec(self) -> Recorder | None:
@@ -200,9 +223,15 @@ class FastVehicle:
 
 
 def run_fast(cfg: Config, sc: Scenario, out: Path | None = None,
-             progress: Callable[[float, dict[str, Any]], None] | None = None) -> SimResult:
-    """Run ``sc`` in virtual time; write ``log.mcap`` into ``out`` when given."""
-    v = FastVehicle(cfg, sc, out, progress)
+             progress: Callable[[float, dict[str, Any]], None] | None = None,
+             live: bool = False,
+             announce: Callable[[str], None] | None = None) -> SimResult:
+    """Run ``sc`` in virtual time; write ``log.mcap`` into ``out`` when given; ``live``:
+    serve it on the Foxglove server too (its address told to ``announce``)."""
+    v = FastVehicle(cfg, sc, out, progress, live=live)
+    if announce is not None and (v.live_port is not None or v.live_error):
+        announce(v.live_error or f"rqd sim: foxglove ws://{cfg.foxglove.host}:{v.live_port} "
+                                 "(layout configs/foxglove/rqd.json)")
     try:
         while v.advance():
             pass

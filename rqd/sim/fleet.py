@@ -35,6 +35,7 @@ from typing import Any
 from rqd.config import Config
 from rqd.drivers.fake.plant import Plant
 from rqd.drivers.fake.world import Box, Collider, World, body_axis, wheel_box, wheel_gap
+from rqd.runtime.channels import Other
 from rqd.sim.fast import FastVehicle, SimResult
 from rqd.sim.realtime import TruthSamples
 from rqd.sim.rig import TRUTH_RATE, place, truth_key, truth_sample
@@ -233,6 +234,10 @@ def _complete(lead: Scenario, members: list[Member], results: list[SimResult],
             r.passed = r.passed and all(c["pass"] for c in crit)
 
 
+def _quat4(q: Any) -> tuple[float, float, float, float]:
+    return float(q[0]), float(q[1]), float(q[2]), float(q[3])
+
+
 def _world_pose(plant: Plant, offset: Vec2) -> tuple[Vec3, Vec3]:
     p = plant.position()
     q = plant.attitude()
@@ -270,6 +275,10 @@ def run_fleet_fast(lead: Scenario, members: list[Member], out: Path | None = Non
                                                                          strict=True)]
                 for i, m in enumerate(members):
                     prox.update(m.vid, *poses[i], vehicles[i].t)
+                    vehicles[i].others = tuple(
+                        Other(o.vid, (poses[j][0][0] - m.offset[0], poses[j][0][1] - m.offset[1],
+                                      poses[j][0][2]), _quat4(vehicles[j].plant.attitude()))
+                        for j, o in enumerate(members) if j != i)
                     for j, o in enumerate(members):
                         if j != i:
                             (x, y, z), axis = poses[j]

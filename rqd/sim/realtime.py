@@ -46,10 +46,14 @@ def _toml_value(v: Any) -> str:
 
 
 def write_run_config(cfg: Config, out: Path, fc_port: int, servo_port: int,
-                     zenoh_port: int, router: str | None = None) -> Path:
+                     zenoh_port: int, router: str | None = None,
+                     foxglove_port: int | None = None) -> Path:
     """A config for this run: the given config with fresh loopback ports and logs in ``out``;
-    the daemon a Zenoh peer listening on ``zenoh_port``, or a client of ``router``."""
+    the daemon a Zenoh peer listening on ``zenoh_port``, or a client of ``router``; its live
+    Foxglove view on ``foxglove_port`` (None: a free one)."""
     data = cfg.model_dump(mode="json", exclude_none=True)
+    data["foxglove"]["listen"] = (f"{cfg.foxglove.host}:"
+                                  f"{free_port() if foxglove_port is None else foxglove_port}")
     # SITL serves MAVLink on TCP (fakes.fc_port is its SERIAL0), the fake FC on UDP
     scheme = "tcpout" if cfg.fakes.fc == "sitl" else "udpout"
     data["links"]["fc"]["url"] = f"{scheme}://127.0.0.1:{fc_port}"
@@ -228,7 +232,11 @@ def run_realtime(cfg: Config, sc: Scenario, out: Path,
                  f"tcp/127.0.0.1:{z_port}), fc {'tcpout' if cfg.fakes.fc == 'sitl' else 'udpout'}"
                  f"://127.0.0.1:{fc_port}, servo "
                  f"socketcand 127.0.0.1:{servo_port}")
-    run_cfg = write_run_config(cfg, out, fc_port, servo_port, z_port)
+    fx = cfg.foxglove
+    fx_port = fx.port if not free_ports and fx.port and port_free(fx.port) else free_port()
+    if announce is not None and fx.enabled:
+        announce(f"rqd sim: foxglove ws://{fx.host}:{fx_port} (layout configs/foxglove/rqd.json)")
+    run_cfg = write_run_config(cfg, out, fc_port, servo_port, z_port, foxglove_port=fx_port)
     fakes = daemon = None
     client: Client | None = None
     drive: Drive | None = None

@@ -1,0 +1,152 @@
+"""The live Foxglove view: a Foxglove WebSocket server (``foxglove.websocket.v1``, the
+Foxglove SDK) and the channels rqd logs, bound to one SDK context that the flight log's MCAP
+writer shares, so the live view and the log carry the same channels.
+
+Everything here runs on the flight log's thread (:class:`rqd.runtime.recorder.Recorder`): the control
+loop only queues the state; the SDK hands each client its messages from its own threads with
+a bounded backlog per client (the oldest dropped), so a slow or vanished client never delays
+a tick. The protocol has no authentication: keep ``foxglove.listen`` on loopback on the
+vehicle and reach it through an SSH tunnel.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any
+
+import foxglove
+from foxglove import Context, Schema
+from foxglove.channels import (
+    FrameTransformsChannel,
+    LogChannel,
+    PoseInFrameChannel,
+    SceneUpdateChannel,
+)
+from foxglove.websocket import WebSocketServer
+
+from rqd.config.runtime import Foxglove
+from rqd.runtime.channels import (
+    PLOTS,
+    Extras,
+    Scene,
+    event_log,
+    frame_transforms,
+    plot_schema,
+    plots,
+    pose_in_frame,
+    scene_update,
+    wheel_angle,
+)
+
+JSON_CHANNELS: dict[str, tuple[str, str]] = {
+    "/state": ("rqd.State", "the Zenoh state message"),
+    "/command": ("rqd.Command", "commands to drivers"),
+    "/reference": ("rqd.Reference", "controller references"),
+    "/controller": ("rqd.ControllerStatus", "solve time, iterations, status"),
+    "/health": ("rqd.Health", "link states and ages"),
+    "/request": ("rqd.Request", "remote commands and replies"),
+}
+"""rqd's own JSON channels: topic -> (schema name, description)."""
+
+
+class FoxgloveError(RuntimeError):
+    """The live view could not start (its cause named)."""
+
+
+def start_server(ctx: Context, cfg: Foxglove, name: str) -> WebSocketServer:
+    """Serve ``ctx``'s channels on ``cfg.listen``; FoxgloveError if it cannot bind."""
+    try:
+        return foxglove.start_server(name=name, host=cfg.host, port=cfg.port, context=ctx,
+                                     message_backlog_size=cfg.backlog)
+    except Exception as e:  # the SDK raises its own error types for bind failures
+        raise FoxgloveError(f"foxglove: cannot listen on {cfg.listen}: {e}") from e
+
+
+def _default(o: Any) -> Any:
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    if hasattr(o, "model_dump"):
+        return o.model_dump(mode="json")
+    if hasattr(o, "__dataclass_fields__"):
+        return {k: getattr(o, k) for k in o.__dataclass_fields__}
+    return str(o)
+
+
+def encode_json(msg: Any) -> bytes:
+    """A JSON message as the channels carry it (NaN and infinity as null)."""
+    return json.dumps(_clean(msg), default=_default, allow_nan=False).encode()
+
+
+def _clean(o: Any) -> Any:
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _clean(v) for k, v in o.items()}
+    if isinstance(o, list | tuple):
+        return [_clean(v) for v in o]
+    return o
+
+
+class LiveChannels:
+    """rqd's channels on one SDK context: the JSON topics, the typed Foxglove ones and the
+    numeric plots; :meth:`publish` turns one state message into all of its channels."""
+
+    def __init__(self, ctx: Context, scene: Scene | None, scene_rate: float = 10.0) -> None:
+        """``scene`` None: no ``/scene`` (nothing to draw the vehicle with)."""
+        self.ctx = ctx
+        self.scene = scene
+        self.scene_period = 1.0 / scene_rate
+        self.json: dict[str, foxglove.Channel] = {}
+        for topic, (name, desc) in JSON_CHANNELS.items():
+            schema = {"title": name, "description": desc, "type": "object"}
+            self.json[topic] = self._json_channel(topic, name, schema)
+        for topic, (name, _) in PLOTS.items():
+            self.json[topic] = self._json_channel(topic, name, plot_schema(topic))
+        self.tf = FrameTransformsChannel("/tf", context=ctx)
+        self.pose = PoseInFrameChannel("/pose", context=ctx)
+        self.scene_ch = SceneUpdateChannel("/scene", context=ctx)
+        self.event = LogChannel("/event", context=ctx)
+        self.angle = 0.0
+        self._t_prev: float | None = None
+        self._next_scene = -math.inf
+
+    def _json_channel(self, topic: str, name: str, schema: dict[str, Any]) -> foxglove.Channel:
+        return foxglove.Channel(topic, schema=Schema(name=name, encoding="jsonschema",
+                                                     data=json.dumps(schema).encode()),
+                                message_encoding="json", context=self.ctx)
+
+    @property
+    def topics(self) -> set[str]:
+        """Every topic."""
+        return {*self.json, "/tf", "/pose", "/scene", "/event"}
+
+    def write(self, topic: str, t_ns: int, msg: Any) -> None:
+        """One message of a JSON topic, or an event dict on ``/event``."""
+        if topic == "/event":
+            self.event.log(event_log(msg), log_time=t_ns)
+        else:
+            self.json[topic].log(encode_json(msg), log_time=t_ns)
+
+    def publish(self, t: float, state: dict[str, Any], extras: Extras) -> None:
+        """The state message at t [s] on ``/state``, ``/health``, ``/tf``, ``/pose``, the
+        plots and, at most every ``scene_period``, ``/scene``."""
+        t_ns = round(t * 1e9)
+        self.json["/state"].log(encode_json(state), log_time=t_ns)
+        if "health" in state:
+            self.json["/health"].log(encode_json(state["health"]), log_time=t_ns)
+        omega = (state.get("wheel") or {}).get("omega")
+        if self._t_prev is not None:
+            self.angle = wheel_angle(self.angle, omega, t - self._t_prev)
+        self._t_prev = t
+        tf = frame_transforms(t, state, self.angle)
+        if tf is not None:
+            self.tf.log(tf, log_time=t_ns)
+        pose = pose_in_frame(t, state)
+        if pose is not None:
+            self.pose.log(pose, log_time=t_ns)
+        for topic, msg in plots(state).items():
+            self.json[topic].log(encode_json(msg), log_time=t_ns)
+        if self.scene is not None and t + 1e-9 >= self._next_scene:
+            self._next_scene = max(self._next_scene + self.scene_period, t)
+            self.scene_ch.log(scene_update(t, state, self.scene, extras), log_time=t_ns)
