@@ -194,7 +194,7 @@ def pose_in_frame(t: float, state: dict[str, Any]) -> PoseInFrame | None:
     if bp is None:
         return None
     pos, q = bp
-    return PoseInFrame(timestamp=stamp(t), frame_id=WORLD, pose=_pose(*pos, q=q))
+    return PoseInFrame(timestamp=stamp(t), frame_id=WORLD, pose=_pose(pos[0], pos[1], pos[2], q))
 
 
 _LEVELS = {"debug": LogLevel.Debug, "info": LogLevel.Info, "warning": LogLevel.Warning,
@@ -218,7 +218,8 @@ def plots(state: dict[str, Any]) -> dict[str, dict[str, Any]]:
     """The numeric channels of one state message: topic -> JSON message (None: not known)."""
     ref = state.get("reference") or {}
     err = ref.get("error") if ref.get("kind") == "path" else None
-    tracking = {"along_cm": None, "cross_cm": None, "distance_cm": None, "yaw_deg": None}
+    tracking: dict[str, float | None] = {"along_cm": None, "cross_cm": None,
+                                         "distance_cm": None, "yaw_deg": None}
     if err is not None and len(err) == 4:
         tracking = {"along_cm": _num(err[0], 100), "cross_cm": _num(err[1], 100),
                     "distance_cm": _num(math.hypot(err[0], err[1]), 100),
@@ -292,8 +293,8 @@ def _wheel_entity(vehicle: Vehicle, ts: Timestamp, segments: int = 48) -> SceneE
 
 def _box_entities(boxes: Sequence[Box], ts: Timestamp) -> list[SceneEntity]:
     return [SceneEntity(timestamp=ts, frame_id=WORLD, id=f"obstacle/{i}/{b.name}",
-                        cubes=[CubePrimitive(pose=_pose(*b.center,
-                                                        q=quat_from_euler(0.0, 0.0, b.yaw)),
+                        cubes=[CubePrimitive(pose=_pose(b.center[0], b.center[1], b.center[2],
+                                                        quat_from_euler(0.0, 0.0, b.yaw)),
                                              size=Vector3(x=b.size[0], y=b.size[1], z=b.size[2]),
                                              color=_color((0.55, 0.5, 0.45), 0.8))])
             for i, b in enumerate(boxes)]
@@ -379,7 +380,7 @@ def _others(others: Sequence[Other], vehicle: Vehicle, ts: Timestamp) -> list[Sc
         q = o.orientation
         out.append(SceneEntity(
             timestamp=ts, frame_id=WORLD, id=f"vehicle/{o.vid}",
-            cylinders=[CylinderPrimitive(pose=_pose(*o.position, q=q),
+            cylinders=[CylinderPrimitive(pose=_pose(o.position[0], o.position[1], o.position[2], q),
                                          size=Vector3(x=2 * g.wheel_radius, y=2 * g.wheel_radius,
                                                       z=g.width_rolling),
                                          bottom_scale=1.0, top_scale=1.0,
@@ -419,7 +420,7 @@ def scene_update(t: float, state: dict[str, Any], scene: Scene,
     target = ref.get("target") if ref.get("kind") not in (None, "path", "transition") else None
     if target is not None and len(target) == 3 and None not in target:
         ents.append(SceneEntity(timestamp=ts, frame_id=WORLD, id="setpoint", spheres=[
-            SpherePrimitive(pose=_pose(*(float(v) for v in target)),
+            SpherePrimitive(pose=_pose(float(target[0]), float(target[1]), float(target[2])),
                             size=Vector3(x=0.05, y=0.05, z=0.05),
                             color=_color((0.1, 0.8, 0.9), 0.8))]))
     else:

@@ -47,22 +47,6 @@ class DaemonIO(VehicleIO, Protocol):
     """The vehicle I/O port plus the drivers' life cycle (the daemon starts and stops it)."""
 
     async def start(self) -> None: ...
-    def _serve_foxglove(self, rec: Recorder) -> None:
-        """Start the live view; a port that cannot be had is an event, never fatal."""
-        fx = self.cfg.foxglove
-        try:
-            port = rec.serve(fx, name=f"rqd {self.cfg.zenoh.vehicle_id}")
-        except FoxgloveError as e:
-            self.shell.event({"t": 0.0, "level": "warning", "kind": "foxglove",
-                              "message": str(e)})
-            return
-        self.foxglove_port = port
-        self.shell.event({"t": 0.0, "level": "info", "kind": "foxglove",
-                          "message": f"live view on ws://{fx.host}:{port}", "port": port})
-
-    foxglove_port: int | None = None
-    """The live Foxglove server's port while it runs."""
-
     async def stop(self) -> None: ...
 
 
