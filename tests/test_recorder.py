@@ -12,7 +12,7 @@ from pathlib import Path
 
 from mcap.reader import make_reader
 
-from rqd.runtime.recorder import CHANNELS, Recorder, log_series, pose_message, read_log
+from rqd.runtime.recorder import CHANNELS, Recorder, log_series, read_log
 
 
 def test_round_trip(tmp_path: Path) -> None:
@@ -21,24 +21,28 @@ def test_round_trip(tmp_path: Path) -> None:
     r.start()
     for i in range(200):
         t = i * 0.01
-        r.write("/state", t, {"t": t, "mode": "rolling"})
-        r.write("/pose", t, pose_message(t, [i * 0.01, 0, 0.18], [1, 0, 0, 0]))
+        r.publish(t, {"t": t, "mode": "rolling", "position": [i * 0.01, 0, 0.18],
+                      "attitude": [0.0, 0.0, 0.0]})
     r.write("/event", 2.0, {"t": 2.0, "level": "info", "kind": "mode", "message": "x"})
     r.close()
-    assert r.stats.written == 401 and r.stats.dropped == 0
+    assert r.stats.written == 201 and r.stats.dropped == 0
     with open(p, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
         assert summary is not None
         topics = {c.topic for c in summary.channels.values()}
-        assert topics == set(CHANNELS)
+        # every channel with a message (no scene: the recorder was given no vehicle)
+        assert topics == set(CHANNELS) - {"/command", "/reference", "/controller", "/request",
+                                          "/health", "/scene"}
         schemas = {s.name: s.encoding for s in summary.schemas.values()}
-        assert schemas["foxglove.PoseInFrame"] == "jsonschema"
+        assert schemas["foxglove.PoseInFrame"] == "protobuf"
+        assert schemas["rqd.State"] == "jsonschema"
         msgs = list(reader.iter_messages(topics=["/pose"]))
     assert len(msgs) == 200
-    poses = list(m for m in read_log(p) if m.topic == "/pose")
-    assert poses[-1].data["pose"]["position"]["x"] == 1.99
-    assert poses[-1].data["pose"]["orientation"]["w"] == 1.0
+    poses = [m for m in read_log(p) if m.topic == "/pose"]
+    assert poses[-1].schema == "foxglove.PoseInFrame" and isinstance(poses[-1].data, bytes)
+    states = [m for m in read_log(p) if m.topic == "/state"]
+    assert states[-1].data["position"][0] == 1.99
 
 
 def test_a_long_log_continues_in_the_next_file_of_its_series(tmp_path: Path) -> None:
@@ -82,7 +86,7 @@ def test_unencodable_message_counted_not_fatal(tmp_path: Path) -> None:
     p = tmp_path / "log.mcap"
     r = Recorder(p)
     r.start()
-    r.write("/state", 0.0, {"x": float("nan")})  # json allows NaN; fine
+    r.write("/state", 0.0, {"x": float("nan")})  # NaN is written as null
     r.write("/state", 0.1, {"bad": {1, 2}})  # a set: encoded via str()
     r.write("/state", 0.2, {"ok": 1})
     r.close()

@@ -3,7 +3,8 @@
 daemon's control loop (a :class:`rqd.runtime.daemon.Daemon` with its Zenoh API on loopback and a
 stand-in vehicle IO lying flat, disarmed) idle and under a flood of 1000 ``status`` commands/s
 from a Zenoh client process, with a bare ``time.sleep`` loop in a third process running over
-the very same window for the ratio.
+the very same window for the ratio; and the daemon at 50 Hz with the live Foxglove view off,
+on, and on with a Foxglove client process subscribed to every channel (windows interleaved).
 
 ``python -m rqd.bench.loop`` prints the table; :func:`run` returns the figures.
 """
@@ -169,6 +170,110 @@ async def _daemon_vs_bare(hz: int, seconds: float, flood: bool) -> dict[str, Any
     return out
 
 
+async def _daemon_foxglove(hz: int, seconds: float, live: bool,
+                           client: bool) -> dict[str, Any]:
+    """The daemon's lateness [us] at ``hz`` with the live Foxglove view off, on, or on with a
+    client process subscribed to every channel and reading (state at every tick)."""
+    from rqd.config import bundled_config_dir, load_config
+    from rqd.config.runtime import Foxglove
+    from rqd.config.zenoh import Zenoh
+    from rqd.runtime.daemon import Daemon
+
+    base = load_config(bundled_config_dir() / "sim.toml")
+    cfg = base.model_copy(update={
+        "zenoh": Zenoh(mode="peer", vehicle_id="bench",
+                       listen=(f"tcp/127.0.0.1:{free_port()}",), state_rate=float(hz)),
+        "logging": base.logging.model_copy(update={"enabled": False}),
+        "foxglove": Foxglove(enabled=live, listen="127.0.0.1:0"),
+        "loop": base.loop.model_copy(update={"flight_rate": float(hz)})})
+    d = Daemon(cfg, _StandInIO())
+    await d.start()
+    task = asyncio.create_task(d.control_loop())
+    proc: asyncio.subprocess.Process | None = None
+    out: dict[str, Any] = {}
+    try:
+        if client:
+            assert d.foxglove_port is not None, "the live view did not start"
+            proc = await _helper("fxclient", str(d.foxglove_port), str(seconds + 1.0))
+            await _line(proc, START_TIMEOUT)  # "subscribed"
+        d.timing = LoopTiming(1.0 / hz, STALL)
+        await asyncio.sleep(seconds)
+        rep = d.timing.report()
+        out = {"n": rep.ticks, "median": rep.late_median_s * 1e6, "p99": rep.late_p99_s * 1e6,
+               "max": rep.late_max_s * 1e6, "stalls": rep.stalls, "missed": rep.missed}
+        if proc is not None:
+            out["client"] = json.loads(await _line(proc, seconds + START_TIMEOUT))
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        if proc is not None:
+            if proc.returncode is None:
+                with contextlib.suppress(ProcessLookupError):
+                    proc.kill()
+            await proc.wait()
+        await d.stop()
+    return out
+
+
+async def _foxglove_windows(seconds: float, hz: int = 50, rounds: int = 3) -> dict[str, Any]:
+    """Off / on / on with a client, interleaved in ``rounds`` so they see the same load; the
+    medians and p99s are the medians over rounds."""
+    import statistics
+
+    cases = {"off": (False, False), "on": (True, False), "client": (True, True)}
+    per: dict[str, list[dict[str, Any]]] = {k: [] for k in cases}
+    for _ in range(rounds):
+        for k, (live, client) in cases.items():
+            per[k].append(await _daemon_foxglove(hz, seconds / rounds, live, client))
+    out: dict[str, Any] = {"hz": hz}
+    for k, runs in per.items():
+        out[k] = {"median": statistics.median(r["median"] for r in runs),
+                  "p99": statistics.median(r["p99"] for r in runs),
+                  "missed": sum(r["missed"] for r in runs), "n": sum(r["n"] for r in runs),
+                  "stalls": sum(r["stalls"] for r in runs)}
+    out["client"]["messages"] = sum(r["client"]["messages"] for r in per["client"])
+    out["client"]["topics"] = sorted({t for r in per["client"] for t in r["client"]["topics"]})
+    off = out["off"]["median"]
+    out["client_over_off_median"] = out["client"]["median"] / off if off > 0 else None
+    return out
+
+
+def _fxclient_main(port: int, seconds: float) -> None:
+    """Helper process: a Foxglove WebSocket client subscribed to every channel, reading;
+    prints "subscribed", then ``{messages, topics}``."""
+    import websockets
+
+    async def go() -> dict[str, Any]:
+        async with websockets.connect(f"ws://127.0.0.1:{port}",
+                                      subprotocols=["foxglove.websocket.v1", "foxglove.sdk.v1"],
+                                      max_size=None) as ws:
+            chans: dict[int, str] = {}
+            end = time.monotonic() + 2.0
+            while time.monotonic() < end:
+                try:
+                    m = json.loads(await asyncio.wait_for(ws.recv(), 0.3))
+                except TimeoutError:
+                    break
+                chans.update({c["id"]: c["topic"] for c in m.get("channels", [])})
+            subs = {i: cid for i, cid in enumerate(chans, start=1)}
+            await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                {"id": i, "channelId": cid} for i, cid in subs.items()]}))
+            print("subscribed", flush=True)
+            n, seen, t_end = 0, set(), time.monotonic() + seconds
+            while time.monotonic() < t_end:
+                try:
+                    raw = await asyncio.wait_for(ws.recv(), 0.2)
+                except TimeoutError:
+                    continue
+                if isinstance(raw, bytes) and raw[:1] == b"\x01":
+                    n += 1
+                    seen.add(chans[subs[int.from_bytes(raw[1:5], "little")]])
+            return {"messages": n, "topics": sorted(seen)}
+
+    print(json.dumps(asyncio.run(go())), flush=True)
+
+
 async def _daemon_rates(seconds: float, rates: tuple[int, ...]) -> dict[str, Any]:
     return {str(hz): {"idle": await _daemon_vs_bare(hz, seconds, False),
                       "flood": await _daemon_vs_bare(hz, seconds, True)}
@@ -268,6 +373,7 @@ def run(quick: bool = False, seconds: float | None = None,
     if daemon_seconds is None:
         daemon_seconds = 2.0 if quick else 6.0
     res["daemon"] = asyncio.run(_daemon_rates(daemon_seconds, rates))
+    res["foxglove"] = asyncio.run(_foxglove_windows(daemon_seconds * 3))
     res["target_rqd_over_bare"] = 2.0
     res["target_missed_fraction"] = 0.001
     return res
@@ -302,17 +408,31 @@ def render(res: dict[str, Any]) -> str:
                 f"{FLOOD_RATE:.0f} commands/s over Zenoh; bare loop in a process of its own, "
                 f"same window (targets: rqd/bare <= {res['target_rqd_over_bare']:.0f}x, missed "
                 f"<= {100 * res['target_missed_fraction']:.1f} %)\n" + table(drows))
+    fx = res.get("foxglove")
+    if fx:
+        frows = [["live view", "median us", "p99 us", "stalls", "missed"]]
+        for k, label in (("off", "off"), ("on", "on, no client"),
+                         ("client", "on, a client on every channel")):
+            x = fx[k]
+            frows.append([label, f"{x['median']:.1f}", f"{x['p99']:.1f}", str(x["stalls"]),
+                          f"{x['missed']}/{x['n']}"])
+        out += (f"\nDaemon at {fx['hz']} Hz (state every tick) with the live Foxglove view: "
+                f"client/off median {fx['client_over_off_median']:.2f}x (target <= 1.1x); the "
+                f"client got {fx['client']['messages']} messages on "
+                f"{len(fx['client']['topics'])} topics\n" + table(frows))
     return out
 
 
 def main(argv: list[str] | None = None) -> None:
     """``python -m rqd.bench.loop`` (the table), or a helper: ``bare HZ SECONDS``,
-    ``flood ENDPOINT VID RATE SECONDS``."""
+    ``flood ENDPOINT VID RATE SECONDS``, ``fxclient PORT SECONDS``."""
     a = sys.argv[1:] if argv is None else argv
     if a and a[0] == "bare":
         _bare_main(float(a[1]), float(a[2]))
     elif a and a[0] == "flood":
         _flood_main(a[1], a[2], float(a[3]), float(a[4]))
+    elif a and a[0] == "fxclient":
+        _fxclient_main(int(a[1]), float(a[2]))
     else:
         print(render(run(quick="--quick" in a)))
 

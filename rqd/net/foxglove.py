@@ -150,3 +150,57 @@ class LiveChannels:
         if self.scene is not None and t + 1e-9 >= self._next_scene:
             self._next_scene = max(self._next_scene + self.scene_period, t)
             self.scene_ch.log(scene_update(t, state, self.scene, extras), log_time=t_ns)
+
+
+def layout() -> str:
+    """The Foxglove layout that ships as ``configs/foxglove/rqd.json`` (JSON): the 3D panel on
+    the scene following the body, plots of the tracking error and of theta with its
+    reference, the mode and failsafe timeline, the battery and the loop's lateness, and the
+    event log. Regenerate the file with ``python -m rqd.net.foxglove``."""
+    import foxglove.layouts as fl
+
+    def plot(title: str, *series: tuple[str, str]) -> fl.PlotPanel:
+        return fl.PlotPanel(title=title, config=fl.PlotConfig(
+            paths=[fl.PlotSeries(value=v, label=lab) for v, lab in series],
+            show_legend=True, legend_display="top"))
+
+    three_d = fl.ThreeDeePanel(title="vehicle", config=fl.ThreeDeeConfig(
+        follow_tf="body", fixed_frame="world", follow_mode="follow-position",
+        topics={"/scene": fl.BaseRendererSceneUpdateTopicSettings(visible=True),
+                "/pose": fl.BaseRendererPoseTopicSettings(visible=False)}))
+    timeline = fl.StateTransitionsPanel(title="mode and failsafes", config=fl.StateTransitionsConfig(
+        paths=[fl.StateTransitionsSeries(value="/plot/status.mode", label="mode"),
+               fl.StateTransitionsSeries(value="/plot/status.substate", label="substate"),
+               fl.StateTransitionsSeries(value="/plot/status.failsafe", label="failsafes")]))
+    plots_col = fl.SplitContainer(direction="column", items=[
+        fl.SplitItem(content=plot("tracking error [cm]",
+                                  ("/plot/tracking.cross_cm", "cross-track"),
+                                  ("/plot/tracking.along_cm", "along-track"))),
+        fl.SplitItem(content=plot("theta [deg]", ("/plot/theta.theta_deg", "theta"),
+                                  ("/plot/theta.reference_deg", "reference"))),
+        fl.SplitItem(content=plot("battery [V] and loop lateness [ms]",
+                                  ("/plot/battery.voltage", "voltage"),
+                                  ("/plot/loop.late_p99_ms", "p99 lateness"))),
+    ])
+    right = fl.SplitContainer(direction="column", items=[
+        fl.SplitItem(proportion=3, content=plots_col),
+        fl.SplitItem(proportion=1, content=timeline),
+        fl.SplitItem(proportion=1, content=fl.LogPanel(title="events", config=fl.LogConfig(
+            topic_to_render="/event"))),
+    ])
+    root = fl.Layout(content=fl.SplitContainer(direction="row", items=[
+        fl.SplitItem(proportion=3, content=three_d),
+        fl.SplitItem(proportion=2, content=right),
+    ]))
+    return json.dumps(json.loads(root.to_json()), indent=2) + "\n"
+
+
+if __name__ == "__main__":
+    import sys
+    from pathlib import Path
+
+    out = Path(sys.argv[1]) if len(sys.argv) > 1 else (
+        Path(__file__).resolve().parents[2] / "configs" / "foxglove" / "rqd.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(layout())
+    print(out)
