@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import websockets
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
@@ -325,3 +326,20 @@ def test_frames_and_plots_are_pure_functions_of_the_state(sim_config: Config) ->
     upd = scene_update(1.5, st, sc, Extras())
     assert upd.encode()  # a complete, encodable SceneUpdate
     assert set(JSON_CHANNELS) | set(TOPICS) == set(CHANNELS)
+
+
+def test_the_path_polyline_and_the_predicted_horizon() -> None:
+    from rqd.config import load_config
+    from rqd.controllers.mpc import rollout
+    from rqd.controllers.paths import build_path, parse_path, polyline
+
+    cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "sim.toml")
+    circle = build_path(parse_path({"kind": "circle", "radius": 0.25, "clockwise": False,
+                                    "speed": 0.18}), cfg.controllers, (0.0, 0.0, 0.0), 0.0, 0.0)
+    pts = polyline(circle)
+    centre = pts.mean(axis=0)
+    r = np.hypot(*(pts - centre).T)
+    assert np.allclose(r, 0.25, atol=2e-3) and len(pts) > 100  # once round, 1 cm apart
+    # straight ahead at 0.2 m/s for 10 steps of 0.1 s, no input: 0.2 m along x
+    out = rollout([0.0, 0.0, 0.2, 0.0], np.zeros((10, 2)), 0.1)
+    assert out.shape == (11, 2) and out[-1] == pytest.approx([0.2, 0.0])

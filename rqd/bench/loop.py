@@ -243,10 +243,12 @@ def _fxclient_main(port: int, seconds: float) -> None:
     """Helper process: a Foxglove WebSocket client subscribed to every channel, reading;
     prints "subscribed", then ``{messages, topics}``."""
     import websockets
+    from websockets.typing import Subprotocol
 
     async def go() -> dict[str, Any]:
         async with websockets.connect(f"ws://127.0.0.1:{port}",
-                                      subprotocols=["foxglove.websocket.v1", "foxglove.sdk.v1"],
+                                      subprotocols=[Subprotocol("foxglove.websocket.v1"),
+                                                    Subprotocol("foxglove.sdk.v1")],
                                       max_size=None) as ws:
             chans: dict[int, str] = {}
             end = time.monotonic() + 2.0
