@@ -57,6 +57,11 @@ def test_loop_section_with_the_command_flood() -> None:
     flood = d["flood"]
     assert flood["flood"]["sent"] > 0 and flood["commands"]["commands"] > 0
     assert "flood" in loop.render(res)
+    fx = res["foxglove"]  # the daemon with the live view off, on, and a client attached
+    for k in ("off", "on", "client"):
+        _figures(fx[k], "median", "p99", "missed", "n")
+    assert fx["client"]["messages"] > 0 and "/scene" in fx["client"]["topics"]
+    assert "live Foxglove view" in loop.render(res)
 
 
 def test_zenoh_section() -> None:
