@@ -196,7 +196,7 @@ async def _daemon_foxglove(hz: int, seconds: float, live: bool,
             assert d.foxglove_port is not None, "the live view did not start"
             proc = await _helper("fxclient", str(d.foxglove_port), str(seconds + 1.0))
             await _line(proc, START_TIMEOUT)  # "subscribed"
-        d.timing = LoopTiming(1.0 / hz, STALL)
+        d.shell.timing = LoopTiming(1.0 / hz, STALL)
         await asyncio.sleep(seconds)
         rep = d.timing.report()
         out = {"n": rep.ticks, "median": rep.late_median_s * 1e6, "p99": rep.late_p99_s * 1e6,

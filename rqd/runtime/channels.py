@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from foxglove.messages import (
@@ -50,10 +50,23 @@ from rqd.config.vehicle import Vehicle
 from rqd.controllers.frames import quat_from_euler
 from rqd.controllers.mixer import rotor_positions
 from rqd.controllers.mpc import rollout
-from rqd.drivers.fake.world import Box
 from rqd.pipeline.dispatch import Preview
 
 WORLD, BODY, WHEEL = "world", "body", "wheel"
+
+
+class Box(Protocol):
+    """An obstacle as the scene draws it (a scenario world's box: ``rqd.drivers.fake.world``;
+    not imported, so the daemon loads nothing of the simulation)."""
+
+    @property
+    def center(self) -> tuple[float, float, float]: ...
+    @property
+    def size(self) -> tuple[float, float, float]: ...
+    @property
+    def yaw(self) -> float: ...
+    @property
+    def name(self) -> str: ...
 
 PLOTS: dict[str, tuple[str, dict[str, str]]] = {
     "/plot/tracking": ("rqd.plot.Tracking", {
