@@ -210,6 +210,23 @@ def test_the_log_of_the_same_run_has_the_same_channels_and_schemas(
     assert states and {"rolling", "flying"} <= {m.data["mode"] for m in states}
 
 
+@pytest.mark.slow
+def test_the_state_rate_per_mode_is_what_the_readme_says(live_run: dict[str, Any]) -> None:
+    """State (and the live channels with it) at 50 Hz rolling and in transitions, 20 Hz on
+    the ground and flying: once a tick, at most zenoh.state_rate."""
+    gaps: dict[str, list[float]] = {}
+    prev: tuple[float, str] | None = None
+    for m in read_log(live_run["log"]):
+        if m.topic == "/state":
+            if prev is not None and m.data["mode"] == prev[1]:
+                gaps.setdefault(prev[1], []).append(m.t - prev[0])
+            prev = (m.t, m.data["mode"])
+    rate = {k: 1.0 / float(np.median(v)) for k, v in gaps.items() if len(v) >= 5}
+    for mode, hz in (("rolling", 50), ("transitioning", 50), ("taking_off", 20),
+                     ("landing", 20), ("disarmed", 20)):
+        assert rate.get(mode) == pytest.approx(hz, rel=0.02), (mode, rate)
+
+
 def test_a_client_that_never_reads_holds_nothing_back(tmp_path: Path,
                                                       sim_config: Config) -> None:
     """A subscribed client that stops reading: the log's thread goes on at full speed (the
