@@ -1,1 +1,2 @@
-"""Zenoh: the daemon's API, sessions, the remote client and the fleet router."""
+"""The network: Zenoh (the daemon's API, sessions, the remote client, the fleet router) and
+the live Foxglove view."""
