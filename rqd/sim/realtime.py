@@ -227,15 +227,15 @@ def run_realtime(cfg: Config, sc: Scenario, out: Path,
     out.mkdir(parents=True, exist_ok=True)
     fc_port, servo_port, z_port = choose_ports(cfg, free_ports)
     truth_port = free_port()
-    if announce is not None:
-        announce(f"rqd sim: zenoh tcp/127.0.0.1:{z_port} (rqd cmd status --connect "
-                 f"tcp/127.0.0.1:{z_port}), fc {'tcpout' if cfg.fakes.fc == 'sitl' else 'udpout'}"
-                 f"://127.0.0.1:{fc_port}, servo "
-                 f"socketcand 127.0.0.1:{servo_port}")
     fx = cfg.foxglove
     fx_port = fx.port if not free_ports and fx.port and port_free(fx.port) else free_port()
-    if announce is not None and fx.enabled:
-        announce(f"rqd sim: foxglove ws://{fx.host}:{fx_port} (layout configs/foxglove/rqd.json)")
+    if announce is not None:  # one line: scripts read the Zenoh endpoint from it
+        live = (f", foxglove ws://{fx.host}:{fx_port} (layout configs/foxglove/rqd.json)"
+                if fx.enabled else "")
+        scheme = "tcpout" if cfg.fakes.fc == "sitl" else "udpout"
+        announce(f"rqd sim: zenoh tcp/127.0.0.1:{z_port} (rqd cmd status --connect "
+                 f"tcp/127.0.0.1:{z_port}), fc {scheme}://127.0.0.1:{fc_port}, servo "
+                 f"socketcand 127.0.0.1:{servo_port}{live}")
     run_cfg = write_run_config(cfg, out, fc_port, servo_port, z_port, foxglove_port=fx_port)
     fakes = daemon = None
     client: Client | None = None
