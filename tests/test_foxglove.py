@@ -32,6 +32,7 @@ from rqd.net.foxglove import JSON_CHANNELS, layout
 from rqd.runtime.channels import (
     TOPICS,
     Extras,
+    Other,
     frame_transforms,
     plots,
     scene_for,
@@ -342,6 +343,9 @@ def test_frames_and_plots_are_pure_functions_of_the_state(sim_config: Config) ->
     sc = scene_for(sim_config.vehicle)
     upd = scene_update(1.5, st, sc, Extras())
     assert upd.encode()  # a complete, encodable SceneUpdate
+    other = Other("rq2", (1.0, 0.0, 0.18), (1.0, 0.0, 0.0, 0.0))
+    with_other = scene_update(1.5, st, sc, Extras(others=(other,)))
+    assert b"vehicle/rq2" in with_other.encode() and b"vehicle/rq2" not in upd.encode()
     assert set(JSON_CHANNELS) | set(TOPICS) == set(CHANNELS)
 
 
