@@ -217,14 +217,16 @@ async def _daemon_foxglove(hz: int, seconds: float, live: bool,
 
 
 async def _foxglove_windows(seconds: float, hz: int = 50, rounds: int = 3) -> dict[str, Any]:
-    """Off / on / on with a client, interleaved in ``rounds`` so they see the same load; the
-    medians and p99s are the medians over rounds."""
+    """Off / on / on with a client, interleaved in ``rounds`` (each starting with another
+    case) so they see the same load; the medians and p99s are the medians over rounds."""
     import statistics
 
     cases = {"off": (False, False), "on": (True, False), "client": (True, True)}
     per: dict[str, list[dict[str, Any]]] = {k: [] for k in cases}
-    for _ in range(rounds):
-        for k, (live, client) in cases.items():
+    order = list(cases)
+    for i in range(rounds):  # each round starts with another case (no order bias)
+        for k in order[i % 3:] + order[:i % 3]:
+            live, client = cases[k]
             per[k].append(await _daemon_foxglove(hz, seconds / rounds, live, client))
     out: dict[str, Any] = {"hz": hz}
     for k, runs in per.items():
@@ -236,6 +238,8 @@ async def _foxglove_windows(seconds: float, hz: int = 50, rounds: int = 3) -> di
     out["client"]["topics"] = sorted({t for r in per["client"] for t in r["client"]["topics"]})
     off = out["off"]["median"]
     out["client_over_off_median"] = out["client"]["median"] / off if off > 0 else None
+    on = out["on"]["median"]
+    out["client_over_on_median"] = out["client"]["median"] / on if on > 0 else None
     return out
 
 
@@ -419,7 +423,8 @@ def render(res: dict[str, Any]) -> str:
             frows.append([label, f"{x['median']:.1f}", f"{x['p99']:.1f}", str(x["stalls"]),
                           f"{x['missed']}/{x['n']}"])
         out += (f"\nDaemon at {fx['hz']} Hz (state every tick) with the live Foxglove view: "
-                f"client/off median {fx['client_over_off_median']:.2f}x (target <= 1.1x); the "
+                f"client/off median {fx['client_over_off_median']:.2f}x, client/on "
+                f"{fx['client_over_on_median']:.2f}x (target <= 1.1x); the "
                 f"client got {fx['client']['messages']} messages on "
                 f"{len(fx['client']['topics'])} topics\n" + table(frows))
     return out
