@@ -74,8 +74,12 @@ def _default(o: Any) -> Any:
 
 
 def encode_json(msg: Any) -> bytes:
-    """A JSON message as the channels carry it (NaN and infinity as null)."""
-    return json.dumps(_clean(msg), default=_default, allow_nan=False).encode()
+    """A JSON message as the channels carry it (NaN and infinity as null: Foxglove reads
+    strict JSON). The state rarely holds one, so the walk that replaces them runs only then."""
+    try:
+        return json.dumps(msg, default=_default, allow_nan=False).encode()
+    except ValueError:
+        return json.dumps(_clean(msg), default=_default, allow_nan=False).encode()
 
 
 def _clean(o: Any) -> Any:

@@ -194,7 +194,7 @@ class Recorder:
                     self.stats.written += 1
                     first_ns = t_ns if first_ns is None else first_ns
                     last_ns = max(last_ns, t_ns)
-                except (TypeError, ValueError, OverflowError) as e:
+                except Exception as e:  # one bad message must not end the log or the view
                     self.stats.errors += 1
                     log.warning("log: cannot encode a %s message: %s", topic or "state", e)
             now = time.monotonic()
