@@ -23,6 +23,7 @@ from rqd.core.machine import (
     TransitionStatus,
 )
 from rqd.core.modes import (
+    CHECKS,
     REQUESTS,
     REQUIREMENTS,
     SUBSTATES,
@@ -126,6 +127,36 @@ def test_reason_for_a_lost_link_names_age_and_limit() -> None:
 ])
 def test_each_condition_explains_itself(cond: Cond, kw: dict[str, Any], needle: str) -> None:
     assert needle in (check(cond, facts(**kw)) or "")
+
+
+def test_every_condition_has_a_check_that_holds_on_good_facts() -> None:
+    assert set(CHECKS) == set(Cond)
+    good = facts(wheel_speed=0.0, held=Posture.UPRIGHT, forced=True, aborting=False)
+    holding = {c for c in Cond if check(c, good) is None}
+    # facts cannot hold opposites at once: airborne/on_ground, flat/upright, aborting/not,
+    # the held postures
+    assert set(Cond) - holding == {Cond.AIRBORNE, Cond.FLAT, Cond.ABORTING,
+                                   Cond.HELD_AIRBORNE, Cond.HELD_FLAT}
+
+
+@pytest.mark.parametrize(("cond", "kw", "reason"), [
+    (Cond.FLAT, {"theta": None, "airborne": True}, "in the air"),
+    (Cond.UPRIGHT, {"theta": None},
+     "not upright (theta unknown; upright is 1.57 ± 0.15 rad)"),
+    (Cond.AIRBORNE, {}, "not in the air"),
+    (Cond.ON_GROUND, {"airborne": True}, "in the air"),
+    (Cond.ABORTING, {}, "not aborting"),
+    (Cond.NOT_ABORTING, {"aborting": True}, "an abort is under way"),
+    (Cond.NO_Z, {"has_z": True}, "z applies to flying only"),
+    (Cond.WHEEL_STOPPED, {}, "wheel speed unknown"),
+    (Cond.POSE_FRESH, {"pose_age_s": None, "pose_problem": "estimator diverged"},
+     "estimator diverged"),
+    (Cond.HELD_AIRBORNE, {"held": Posture.FLAT}, "held on the ground"),
+    (Cond.HELD_UPRIGHT, {"held": Posture.FLAT}, "held flat, not upright"),
+    (Cond.HELD_FLAT, {"held": Posture.TILTED}, "held tilted, not flat"),
+])
+def test_condition_reasons_word_for_word(cond: Cond, kw: dict[str, Any], reason: str) -> None:
+    assert check(cond, facts(**kw)) == reason
 
 
 def test_no_row_gives_a_hint() -> None:

@@ -13,11 +13,11 @@ Angles: theta is the pivot angle of the transition [rad], 0 lying flat, pi/2 upr
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from enum import StrEnum
 
-__all__ = ["REQUIREMENTS", "TABLE", "Cond", "Facts", "LinkFact", "Mode", "Posture", "Row",
+__all__ = ["CHECKS", "REQUIREMENTS", "TABLE", "Cond", "Facts", "LinkFact", "Mode", "Posture", "Row",
            "Substate", "Trigger", "check", "choose", "phrase", "unmet"]
 
 
@@ -200,60 +200,74 @@ def _theta(f: Facts) -> str:
     return "unknown" if f.theta is None else f"{f.theta:.2f} rad"
 
 
+def _pose_fresh(f: Facts) -> str | None:
+    if f.pose_age_s is None:
+        return f.pose_problem or "no pose received yet"
+    if f.pose_age_s > f.pose_limit_s:
+        return f"pose stale (age {secs(f.pose_age_s)} s > {secs(f.pose_limit_s)} s)"
+    return None
+
+
+def _upright(f: Facts) -> str | None:
+    if f.posture is Posture.UPRIGHT:
+        return None
+    return (f"not upright (theta {_theta(f)}; upright is {math.pi / 2:.2f} "
+            f"± {f.upright_tolerance:.2f} rad)")
+
+
+def _flat(f: Facts) -> str | None:
+    if f.posture is Posture.FLAT:
+        return None
+    if f.airborne:
+        return "in the air"
+    return f"not lying flat (theta {_theta(f)}; flat is 0 ± {f.flat_tolerance:.2f} rad)"
+
+
+def _wheel_stopped(f: Facts) -> str | None:
+    if f.wheel_speed is None:
+        return "wheel speed unknown"
+    if abs(f.wheel_speed) > f.stopped_speed:
+        return f"still rolling at {abs(f.wheel_speed):.2f} m/s (send stop first)"
+    return None
+
+
+def _held(want: Posture) -> Callable[[Facts], str | None]:
+    def held(f: Facts) -> str | None:
+        if f.held is want:
+            return None
+        if want is Posture.AIRBORNE:
+            return "held on the ground"
+        return f"held {f.held.value}, not {want.value}"
+    return held
+
+
+CHECKS: Mapping[Cond, Callable[[Facts], str | None]] = {
+    Cond.FC_LINK: lambda f: _link("flight-controller", f.fc),
+    Cond.SERVO_LINK: lambda f: _link("servo", f.servo),
+    Cond.POSE_FRESH: _pose_fresh,
+    Cond.UPRIGHT: _upright,
+    Cond.FLAT: _flat,
+    Cond.BATTERY_OK: lambda f: f.battery_problem,
+    Cond.ARMED: lambda f: None if f.armed else "not armed (the flight controller reports disarmed)",
+    Cond.AIRBORNE: lambda f: None if f.airborne else "not in the air",
+    Cond.ON_GROUND: lambda f: "in the air" if f.airborne else None,
+    Cond.FORCED: lambda f: None if f.forced else (
+        "in the air: disarming would drop the vehicle "
+        "(send disarm with force=true for an emergency stop)"),
+    Cond.WHEEL_STOPPED: _wheel_stopped,
+    Cond.ABORTING: lambda f: None if f.aborting else "not aborting",
+    Cond.NOT_ABORTING: lambda f: "an abort is under way" if f.aborting else None,
+    Cond.NO_Z: lambda f: "z applies to flying only" if f.has_z else None,
+    Cond.HELD_AIRBORNE: _held(Posture.AIRBORNE),
+    Cond.HELD_UPRIGHT: _held(Posture.UPRIGHT),
+    Cond.HELD_FLAT: _held(Posture.FLAT),
+}
+"""Each condition's test: None when it holds, otherwise why not (every :class:`Cond` has one)."""
+
+
 def check(cond: Cond, f: Facts) -> str | None:
     """None when ``cond`` holds; otherwise the reason it does not, for a person."""
-    match cond:
-        case Cond.FC_LINK:
-            return _link("flight-controller", f.fc)
-        case Cond.SERVO_LINK:
-            return _link("servo", f.servo)
-        case Cond.POSE_FRESH:
-            if f.pose_age_s is None:
-                return f.pose_problem or "no pose received yet"
-            if f.pose_age_s > f.pose_limit_s:
-                return f"pose stale (age {secs(f.pose_age_s)} s > {secs(f.pose_limit_s)} s)"
-            return None
-        case Cond.UPRIGHT:
-            if f.posture is Posture.UPRIGHT:
-                return None
-            return (f"not upright (theta {_theta(f)}; upright is {math.pi / 2:.2f} "
-                    f"± {f.upright_tolerance:.2f} rad)")
-        case Cond.FLAT:
-            if f.posture is Posture.FLAT:
-                return None
-            if f.airborne:
-                return "in the air"
-            return f"not lying flat (theta {_theta(f)}; flat is 0 ± {f.flat_tolerance:.2f} rad)"
-        case Cond.BATTERY_OK:
-            return f.battery_problem
-        case Cond.ARMED:
-            return None if f.armed else "not armed (the flight controller reports disarmed)"
-        case Cond.AIRBORNE:
-            return None if f.airborne else "not in the air"
-        case Cond.ON_GROUND:
-            return "in the air" if f.airborne else None
-        case Cond.FORCED:
-            return None if f.forced else ("in the air: disarming would drop the vehicle "
-                                          "(send disarm with force=true for an emergency stop)")
-        case Cond.WHEEL_STOPPED:
-            if f.wheel_speed is None:
-                return "wheel speed unknown"
-            if abs(f.wheel_speed) > f.stopped_speed:
-                return f"still rolling at {abs(f.wheel_speed):.2f} m/s (send stop first)"
-            return None
-        case Cond.ABORTING:
-            return None if f.aborting else "not aborting"
-        case Cond.NOT_ABORTING:
-            return "an abort is under way" if f.aborting else None
-        case Cond.NO_Z:
-            return "z applies to flying only" if f.has_z else None
-        case Cond.HELD_AIRBORNE:
-            return None if f.held is Posture.AIRBORNE else "held on the ground"
-        case Cond.HELD_UPRIGHT:
-            return None if f.held is Posture.UPRIGHT else f"held {f.held.value}, not upright"
-        case Cond.HELD_FLAT:
-            return None if f.held is Posture.FLAT else f"held {f.held.value}, not flat"
-    raise AssertionError(cond)  # pragma: no cover
+    return CHECKS[cond](f)
 
 
 REQUIREMENTS: Mapping[Mode, tuple[Cond, ...]] = {
