@@ -455,39 +455,38 @@ def _cleared(spec: Spec, t: Track, mode: Mode) -> bool:
     raise AssertionError(spec.clear)  # pragma: no cover
 
 
-def update(now: float, inp: Inputs, th: Thresholds, state: FailsafeState, mode: Mode,
-           effective: Mode, specs: tuple[Spec, ...] = SPECS) -> Decision:
-    """One step of every failsafe. ``mode`` is the core's mode (for clear rules), ``effective``
-    the mode whose actions apply (FAILSAFE counts as the posture it holds)."""
-    tracks: list[Track] = []
-    changes: list[Change] = []
-    conds: dict[str, str | None] = {}
-    for spec, t in zip(specs, state.tracks, strict=True):
-        # a failsafe is watched only in the modes its table lists
-        watched = spec.action_for(effective, now - t.since if t.active else 0.0, th) > A.NONE
-        msg = spec.condition(inp, th) if watched else None
-        conds[spec.kind] = msg
-        # (replace only what changes: this runs for every failsafe on every tick)
-        if msg is not None:
-            pending = t.pending_since if t.pending_since is not None else now
-            if t.pending_since is None:
-                t = replace(t, pending_since=pending)
-            if not t.active and now - pending >= spec.delay(th) - 1e-9:
-                t = replace(t, active=True, since=now, message=msg, applied=Action.NONE,
-                            mode_at_apply=None)
-                changes.append(Change(spec.kind, "triggered",
-                                      spec.action_for(effective, 0.0, th), msg, spec.way_out))
-            elif t.active and t.message != msg:
-                t = replace(t, message=msg)
-        else:
-            if t.pending_since is not None:
-                t = replace(t, pending_since=None)
-            if t.active and _cleared(spec, t, mode):
-                changes.append(Change(spec.kind, "cleared", Action.NONE,
-                                      f"{spec.kind} cleared", spec.way_out))
-                t = Track(spec.kind)
-        tracks.append(t)
-    # the most severe action among active failsafes; apply it if any of them rose
+def _raised(spec: Spec, t: Track, msg: str, now: float, th: Thresholds, effective: Mode,
+            changes: list[Change]) -> Track:
+    """A track whose condition holds (``msg``): pending, then active once its delay is over."""
+    # (replace only what changes: this runs for every failsafe on every tick)
+    pending = t.pending_since if t.pending_since is not None else now
+    if t.pending_since is None:
+        t = replace(t, pending_since=pending)
+    if not t.active and now - pending >= spec.delay(th) - 1e-9:
+        t = replace(t, active=True, since=now, message=msg, applied=Action.NONE,
+                    mode_at_apply=None)
+        changes.append(Change(spec.kind, "triggered", spec.action_for(effective, 0.0, th), msg,
+                              spec.way_out))
+    elif t.active and t.message != msg:
+        t = replace(t, message=msg)
+    return t
+
+
+def _quiet(spec: Spec, t: Track, mode: Mode, changes: list[Change]) -> Track:
+    """A track whose condition does not hold: no longer pending, cleared when its rule says."""
+    if t.pending_since is not None:
+        t = replace(t, pending_since=None)
+    if t.active and _cleared(spec, t, mode):
+        changes.append(Change(spec.kind, "cleared", Action.NONE, f"{spec.kind} cleared",
+                              spec.way_out))
+        t = Track(spec.kind)
+    return t
+
+
+def _most_severe(specs: tuple[Spec, ...], tracks: list[Track], now: float, th: Thresholds,
+                 effective: Mode, changes: list[Change]) -> tuple[Action, str, bool]:
+    """(action, cause, rose): the most severe action among the active ``tracks``, the failsafe
+    it is for, and whether any active track's action rose (recorded in ``tracks``)."""
     best, cause, rose = Action.NONE, "", False
     for i, (spec, t) in enumerate(zip(specs, tracks, strict=True)):
         if not t.active:
@@ -500,6 +499,25 @@ def update(now: float, inp: Inputs, th: Thresholds, state: FailsafeState, mode: 
             tracks[i] = replace(t, applied=a, mode_at_apply=None)
         if a > best:
             best, cause = a, spec.kind
+    return best, cause, rose
+
+
+def update(now: float, inp: Inputs, th: Thresholds, state: FailsafeState, mode: Mode,
+           effective: Mode, specs: tuple[Spec, ...] = SPECS) -> Decision:
+    """One step of every failsafe. ``mode`` is the core's mode (for clear rules), ``effective``
+    the mode whose actions apply (FAILSAFE counts as the posture it holds)."""
+    tracks: list[Track] = []
+    changes: list[Change] = []
+    conds: dict[str, str | None] = {}
+    for spec, t in zip(specs, state.tracks, strict=True):
+        # a failsafe is watched only in the modes its table lists
+        watched = spec.action_for(effective, now - t.since if t.active else 0.0, th) > A.NONE
+        msg = spec.condition(inp, th) if watched else None
+        conds[spec.kind] = msg
+        tracks.append(_quiet(spec, t, mode, changes) if msg is None
+                      else _raised(spec, t, msg, now, th, effective, changes))
+    # the most severe action among active failsafes; apply it if any of them rose
+    best, cause, rose = _most_severe(specs, tracks, now, th, effective, changes)
     apply = best if rose and best >= Action.WARN else Action.NONE
     # the very same state when no track changed (the core then keeps its state value)
     same = all(a is b for a, b in zip(tracks, state.tracks, strict=True))
