@@ -216,6 +216,55 @@ class Inputs:
     roll: RollStatus = RollStatus()
 
 
+# --- flags: what this step's inputs say, once ---------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Flags:
+    """What one step's inputs say, computed once per step (as PX4 feeds its mode checks and
+    its failsafe one ``FailsafeFlags``). The mode requirements' :class:`~rqd.core.modes.Facts`
+    and the failsafe conditions' :class:`rqd.core.failsafe.Inputs` are both views of these
+    flags and of the core's state at the moment they are asked for."""
+
+    fc: LinkFact
+    servo: LinkFact
+    pose_age_s: float | None
+    """Age of the pose [s]; None: no pose."""
+    theta: float | None
+    """Pivot angle [rad]; None: unknown."""
+    wheel_speed: float | None
+    """Ground speed of the wheel [m/s]; None: unknown."""
+    battery_problem: str | None
+    """What keeps the battery from being fine (unknown, critical or low), or None."""
+    operator_lost: str | None
+    """Why no operator is there (None: one is, or operators are not watched)."""
+
+    @classmethod
+    def of(cls, cfg: Config, th: fs.Thresholds, now: float, i: Inputs) -> Flags:
+        """The flags of inputs ``i`` at time ``now`` [s]."""
+        if i.battery is None:
+            battery: str | None = "battery state unknown"
+        else:
+            crit, low = fs.battery_problems(
+                fs.Inputs(voltage=i.battery.voltage, remaining=i.battery.remaining), th)
+            battery = crit or low
+        return cls(fc=LinkFact(i.fc.ok, i.fc.age_s, cfg.links.fc.timeout),
+                   servo=LinkFact(i.servo.ok, i.servo.age_s, cfg.links.servo.timeout),
+                   pose_age_s=None if i.pose is None else max(0.0, now - i.pose.t),
+                   theta=None if i.tilt is None else i.tilt.theta,
+                   wheel_speed=None if i.wheel is None
+                   else i.wheel.omega * cfg.vehicle.geometry.wheel_radius,
+                   battery_problem=battery, operator_lost=_operator_lost(i.operator))
+
+
+def _operator_lost(op: Link | None) -> str | None:
+    if op is None or op.ok:
+        return None
+    if math.isinf(op.age_s):
+        return "no operator connected (no liveliness token under rqd/op/*/alive)"
+    return f"operator link lost (the last operator left {secs(op.age_s)} s ago)"
+
+
 # --- commands ----------------------------------------------------------------------------------
 
 
@@ -434,45 +483,182 @@ def _trigger_of(req: Request) -> Trigger | None:
     return None
 
 
+# --- per-mode tables: what entering a mode sets, what reality is watched for in it -------------
+
+_MEMORY: Mapping[str, Any] = {"transition": None, "roll": None, "setpoint": None,
+                              "stream_t": None, "altitude": None, "held": Posture.UNKNOWN}
+"""The state fields that belong to some mode, at their value outside it."""
+_KEEPS: Mapping[Mode, frozenset[str]] = {
+    Mode.TAKING_OFF: frozenset({"altitude"}),
+    Mode.FLYING: frozenset({"setpoint", "stream_t"}),
+    Mode.FAILSAFE: frozenset({"setpoint", "stream_t", "held"}),
+    Mode.TRANSITIONING: frozenset({"transition"}),
+    Mode.ROLLING: frozenset({"roll"}),
+}
+"""The fields of :data:`_MEMORY` a mode keeps on entry (rolling: ``roll`` while tracking)."""
+
+
+@dataclass(frozen=True)
+class _Entry:
+    """One mode change under way: from ``src`` into ``dst``/``sub``, why, and the request."""
+
+    src: Mode
+    dst: Mode
+    sub: Substate
+    trigger: Trigger
+    reason: str
+    req: Request | None
+
+
+def _resets(e: _Entry) -> dict[str, Any]:
+    keep = _KEEPS.get(e.dst, frozenset())
+    if e.dst is Mode.ROLLING and e.sub is not Substate.TRACKING:
+        keep = frozenset()
+    return {k: v for k, v in _MEMORY.items() if k not in keep}
+
+
+def _enter_taking_off(st: _Step, e: _Entry) -> dict[str, Any]:
+    req = e.req
+    alt = req.altitude if isinstance(req, TakeoffRequest) and req.altitude else None
+    if alt is None:
+        alt = st.s.altitude or st.core.cfg.controllers.flight.takeoff_altitude
+    st.cmds.append(FlightAction("takeoff", alt))
+    return {"altitude": alt}
+
+
+def _enter_landing(st: _Step, e: _Entry) -> dict[str, Any]:
+    st.cmds.append(FlightAction("land"))
+    return {}
+
+
+def _enter_disarmed(st: _Step, e: _Entry) -> dict[str, Any]:
+    if e.trigger is Trigger.FC_DISARMED:  # it is disarmed already
+        return {}
+    req = e.req
+    if e.trigger is Trigger.DISARM and not (isinstance(req, DisarmRequest) and req.force):
+        st.cmds.append(FlightAction("disarm"))
+    else:
+        st.cmds.append(Disarm(e.reason))
+    return {"disarm_until": st.now + st.core.cfg.links.fc.command_timeout}
+
+
+def _enter_flying(st: _Step, e: _Entry) -> dict[str, Any]:
+    return st.flight_setpoint(e.trigger, e.req)
+
+
+def _enter_failsafe(st: _Step, e: _Entry) -> dict[str, Any]:
+    held = Posture.AIRBORNE if e.src in _AIR_MODES else st.facts().posture
+    pose = st.inp.pose
+    setpoint = None
+    if held is Posture.AIRBORNE and pose is not None:
+        setpoint = FlightSetpoint("position", pose.x, pose.y, pose.z)
+    return {"held": held, "setpoint": setpoint, "stream_t": None}
+
+
+def _enter_transitioning(st: _Step, e: _Entry) -> dict[str, Any]:
+    to: Literal["rolling", "flying"] = "rolling" if e.sub in TO_ROLL else "flying"
+    tr, now = st.s.transition, st.now
+    if e.src is Mode.TRANSITIONING and tr is not None and tr.to == to:
+        return {"transition": replace(tr, phase=e.sub, phase_since=now)}
+    return {"transition": TransitionState(to=to, phase=e.sub, started_at=now, phase_since=now,
+                                          aborting=e.src is Mode.TRANSITIONING)}
+
+
+def _enter_rolling(st: _Step, e: _Entry) -> dict[str, Any]:
+    if e.sub is Substate.TRACKING and isinstance(e.req, RollRequest | GotoRequest):
+        return {"roll": RollReference(st.path(e.req), st.now)}
+    return {}
+
+
+ON_ENTER: Mapping[Mode, Callable[[_Step, _Entry], dict[str, Any]]] = {
+    Mode.TAKING_OFF: _enter_taking_off,
+    Mode.LANDING: _enter_landing,
+    Mode.DISARMED: _enter_disarmed,
+    Mode.FLYING: _enter_flying,
+    Mode.FAILSAFE: _enter_failsafe,
+    Mode.TRANSITIONING: _enter_transitioning,
+    Mode.ROLLING: _enter_rolling,
+}
+"""Per mode, what entering it commands and sets beyond :func:`_resets` (LANDED: nothing)."""
+
+
+def _watch_taking_off(st: _Step) -> None:
+    s, i, pose = st.s, st.inp, st.inp.pose
+    if s.altitude is not None and pose is not None \
+            and i.landed in (LandedState.IN_AIR, LandedState.UNKNOWN) \
+            and pose.z >= s.altitude - st.core.cfg.failsafe.altitude_tolerance:
+        st.take(Trigger.REACHED_ALTITUDE, f"reached {pose.z:.2f} m")
+
+
+def _watch_landing(st: _Step) -> None:
+    i, pose = st.inp, st.inp.pose
+    if i.landed is LandedState.ON_GROUND or (
+            i.landed is LandedState.UNKNOWN and pose is not None
+            and pose.z <= st.core.cfg.controllers.flight.landed_altitude):
+        st.take(Trigger.TOUCHDOWN, "touched down")
+
+
+def _watch_transitioning(st: _Step) -> None:
+    if st.s.transition is not None:
+        st.transition_phase(st.s.transition)
+
+
+def _watch_rolling(st: _Step) -> None:
+    s, i = st.s, st.inp
+    if s.substate is Substate.TRACKING and s.roll is not None:
+        if i.roll.path_done and i.roll.started_at == s.roll.started_at:
+            st.take(Trigger.PATH_DONE, "end of the path")
+    elif s.substate is Substate.STOPPING:
+        v = st.flags.wheel_speed
+        if v is not None and abs(v) <= st.core.cfg.failsafe.stall_speed:
+            st.take(Trigger.STOPPED, "wheel stopped")
+
+
+WATCH: Mapping[Mode, Callable[[_Step], None]] = {
+    Mode.TAKING_OFF: _watch_taking_off,
+    Mode.LANDING: _watch_landing,
+    Mode.TRANSITIONING: _watch_transitioning,
+    Mode.ROLLING: _watch_rolling,
+}
+"""Per mode, what the vehicle or a controller reports that moves the machine on in it (every
+mode also follows the flight controller's arming and its own landing)."""
+
+
+def _label(mode: Mode, sub: Substate) -> str:
+    return mode.value + (f".{sub.value}" if sub is not Substate.NONE else "")
+
+
 class _Step:
     """The mutable scratchpad of one step (local to :meth:`Core.step`; never escapes)."""
 
-    def __init__(self, core: Core, now: float, inp: Inputs, state: State) -> None:
+    def __init__(self, core: Core, now: float, inp: Inputs, state: State,
+                 flags: Flags | None = None) -> None:
         self.core, self.now, self.inp, self.s = core, now, inp, state
+        self.flags = flags if flags is not None else Flags.of(core.cfg, core.th, now, inp)
         self.cmds: list[Command] = []
         self.events: list[Event] = []
         self.replies: list[ReplyTo] = []
         self.conditions: Mapping[str, str | None] = {}
+        self._facts: tuple[State, Facts] | None = None
 
-    # -- facts --------------------------------------------------------------------------------
+    # -- the flags seen with the state --------------------------------------------------------
     def facts(self, forced: bool = False, has_z: bool = False) -> Facts:
-        c, i, s = self.core.cfg, self.inp, self.s
-        crit, low = fs.battery_problems(self.fs_inputs(), self.core.th)
-        if i.battery is None:
-            battery: str | None = "battery state unknown"
-        else:
-            battery = crit or low
-        return Facts(
-            fc=LinkFact(i.fc.ok, i.fc.age_s, c.links.fc.timeout),
-            servo=LinkFact(i.servo.ok, i.servo.age_s, c.links.servo.timeout),
-            pose_age_s=None if i.pose is None else max(0.0, self.now - i.pose.t),
-            pose_limit_s=c.failsafe.pose_timeout, pose_problem=i.pose_problem,
-            theta=None if i.tilt is None else i.tilt.theta,
-            flat_tolerance=c.failsafe.flat_tolerance,
-            upright_tolerance=c.failsafe.upright_tolerance,
-            armed=i.armed, airborne=self.airborne(),
-            battery_problem=battery, wheel_speed=self.wheel_speed(),
-            stopped_speed=c.failsafe.stall_speed,
-            aborting=s.transition is not None and s.transition.aborting,
-            held=s.held, forced=forced, has_z=has_z)
+        """The mode requirements' view of the flags and the state now (built once per state)."""
+        if self._facts is None or self._facts[0] is not self.s:
+            self._facts = (self.s, self._facts_now())
+        f = self._facts[1]
+        return replace(f, forced=forced, has_z=has_z) if forced or has_z else f
 
-    def operator_lost(self) -> str | None:
-        op = self.inp.operator
-        if op is None or op.ok:
-            return None
-        if math.isinf(op.age_s):
-            return "no operator connected (no liveliness token under rqd/op/*/alive)"
-        return f"operator link lost (the last operator left {secs(op.age_s)} s ago)"
+    def _facts_now(self) -> Facts:
+        c, fl, s = self.core.cfg.failsafe, self.flags, self.s
+        return Facts(
+            fc=fl.fc, servo=fl.servo, pose_age_s=fl.pose_age_s, pose_limit_s=c.pose_timeout,
+            pose_problem=self.inp.pose_problem, theta=fl.theta,
+            flat_tolerance=c.flat_tolerance, upright_tolerance=c.upright_tolerance,
+            armed=self.inp.armed, airborne=self.airborne(),
+            battery_problem=fl.battery_problem, wheel_speed=fl.wheel_speed,
+            stopped_speed=c.stall_speed,
+            aborting=s.transition is not None and s.transition.aborting, held=s.held)
 
     def airborne(self) -> bool:
         lands = self.inp.landed
@@ -481,15 +667,12 @@ class _Step:
                 self.s.mode is Mode.FAILSAFE and self.s.held is Posture.AIRBORNE)
         return lands in (LandedState.IN_AIR, LandedState.TAKING_OFF, LandedState.LANDING)
 
-    def wheel_speed(self) -> float | None:
-        w = self.inp.wheel
-        return None if w is None else w.omega * self.core.cfg.vehicle.geometry.wheel_radius
-
     def fs_inputs(self) -> fs.Inputs:
-        c, i, s, now = self.core.cfg, self.inp, self.s, self.now
-        tr = s.transition
+        """The failsafe conditions' view of the flags and the state now."""
+        c, fl, i, s, now = self.core.cfg, self.flags, self.inp, self.s, self.now
+        tr = s.transition if s.mode is Mode.TRANSITIONING else None
         phase_elapsed, phase_timeout, ctrl_abort = 0.0, math.inf, None
-        if s.mode is Mode.TRANSITIONING and tr is not None:
+        if tr is not None:
             phase_elapsed = now - tr.phase_since
             phase_timeout = PHASES[tr.phase].timeout(c)
             st = i.transition
@@ -500,24 +683,21 @@ class _Step:
             stream = now - s.stream_t
         tracking = s.mode is Mode.ROLLING and s.substate is Substate.TRACKING
         return fs.Inputs(
-            fc_ok=i.fc.ok, fc_age_s=i.fc.age_s, fc_limit_s=c.links.fc.timeout,
-            servo_ok=i.servo.ok, servo_age_s=i.servo.age_s, servo_limit_s=c.links.servo.timeout,
-            pose_age_s=None if i.pose is None else max(0.0, now - i.pose.t),
-            pose_problem=i.pose_problem, setpoint_age_s=stream,
+            fc_ok=fl.fc.ok, fc_age_s=fl.fc.age_s, fc_limit_s=fl.fc.limit_s,
+            servo_ok=fl.servo.ok, servo_age_s=fl.servo.age_s, servo_limit_s=fl.servo.limit_s,
+            pose_age_s=fl.pose_age_s, pose_problem=i.pose_problem, setpoint_age_s=stream,
             voltage=None if i.battery is None else i.battery.voltage,
             remaining=None if i.battery is None else i.battery.remaining,
-            theta=None if i.tilt is None else i.tilt.theta,
-            transitioning=s.mode is Mode.TRANSITIONING,
+            theta=fl.theta, transitioning=s.mode is Mode.TRANSITIONING,
             lying=self.effective(s.mode) in (Mode.LANDED, Mode.DISARMED),
-            to_roll=tr is not None and tr.to == "rolling" and s.mode is Mode.TRANSITIONING,
-            aborting=tr is not None and tr.aborting,
+            to_roll=tr is not None and tr.to == "rolling",
+            aborting=s.transition is not None and s.transition.aborting,
             phase_elapsed_s=phase_elapsed, phase_timeout_s=phase_timeout,
-            controller_aborted=ctrl_abort, wheel_speed=self.wheel_speed(),
+            controller_aborted=ctrl_abort, wheel_speed=fl.wheel_speed,
             wheel_demand=i.roll.wheel_demand if tracking else 0.0,
             yaw_rate=0.0 if i.attitude is None else i.attitude.yaw_rate,
             tracking=tracking, collision=i.collision, collision_what=i.collision_what,
-            servo_faults=i.servo_faults,
-            operator_lost=self.operator_lost(),
+            servo_faults=i.servo_faults, operator_lost=fl.operator_lost,
             mpc_failures=i.roll.mpc_failures if tracking else 0)
 
     def effective(self, mode: Mode, held: Posture | None = None) -> Mode:
@@ -555,70 +735,22 @@ class _Step:
 
     def enter(self, dst: Mode, sub: Substate, trigger: Trigger, reason: str,
               req: Request | None) -> None:
-        s, now, c, i = self.s, self.now, self.core.cfg, self.inp
-        src, src_sub = s.mode, s.substate
-        upd: dict[str, Any] = {"mode": dst, "substate": sub}
-        if dst is not src:
-            upd["since"] = now
-        if dst is not Mode.TRANSITIONING:
-            upd["transition"] = None
-        if not (dst is Mode.ROLLING and sub is Substate.TRACKING):
-            upd["roll"] = None
-        if dst not in (Mode.FLYING, Mode.FAILSAFE):
-            upd["setpoint"], upd["stream_t"] = None, None
-        if dst is not Mode.TAKING_OFF:
-            upd["altitude"] = None
-        pose = i.pose
-        match dst:
-            case Mode.TAKING_OFF:
-                alt = req.altitude if isinstance(req, TakeoffRequest) and req.altitude else None
-                alt = alt if alt is not None else (s.altitude or c.controllers.flight.takeoff_altitude)
-                upd["altitude"] = alt
-                self.cmds.append(FlightAction("takeoff", alt))
-            case Mode.LANDING:
-                self.cmds.append(FlightAction("land"))
-            case Mode.DISARMED:
-                if trigger is Trigger.FC_DISARMED:
-                    pass
-                elif trigger is Trigger.DISARM and not (isinstance(req, DisarmRequest)
-                                                        and req.force):
-                    self.cmds.append(FlightAction("disarm"))
-                    upd["disarm_until"] = now + c.links.fc.command_timeout
-                else:
-                    self.cmds.append(Disarm(reason))
-                    upd["disarm_until"] = now + c.links.fc.command_timeout
-            case Mode.FLYING:
-                upd.update(self._flight_setpoint(trigger, req))
-            case Mode.FAILSAFE:
-                held = Posture.AIRBORNE if src in _AIR_MODES else self.facts().posture
-                upd["held"] = held
-                if held is Posture.AIRBORNE and pose is not None:
-                    upd["setpoint"] = FlightSetpoint("position", pose.x, pose.y, pose.z)
-                else:
-                    upd["setpoint"] = None
-                upd["stream_t"] = None
-            case Mode.TRANSITIONING:
-                to: Literal["rolling", "flying"] = "rolling" if sub in TO_ROLL else "flying"
-                tr = s.transition
-                if src is Mode.TRANSITIONING and tr is not None and tr.to == to:
-                    upd["transition"] = replace(tr, phase=sub, phase_since=now)
-                else:
-                    upd["transition"] = TransitionState(
-                        to=to, phase=sub, started_at=now, phase_since=now,
-                        aborting=src is Mode.TRANSITIONING)
-            case Mode.ROLLING:
-                if sub is Substate.TRACKING and isinstance(req, RollRequest | GotoRequest):
-                    upd["roll"] = RollReference(self._path(req), now)
-        if dst is not Mode.FAILSAFE:
-            upd["held"] = Posture.UNKNOWN
+        """Enter ``dst``/``sub``: the fields other modes own reset, then :data:`ON_ENTER`."""
+        s = self.s
+        e = _Entry(s.mode, dst, sub, trigger, reason, req)
+        upd: dict[str, Any] = {"mode": dst, "substate": sub, **_resets(e)}
+        if dst is not s.mode:
+            upd["since"] = self.now
+        hook = ON_ENTER.get(dst)
+        if hook is not None:
+            upd.update(hook(self, e))
         self.s = replace(s, **upd)
-        a = f"{src.value}" + (f".{src_sub.value}" if src_sub is not Substate.NONE else "")
-        b = f"{dst.value}" + (f".{sub.value}" if sub is not Substate.NONE else "")
+        a, b = _label(s.mode, s.substate), _label(dst, sub)
         if a != b:
             self.event("info", "mode", f"{a} -> {b}: {reason}", mode=dst.value,
-                       substate=sub.value, previous=src.value, trigger=trigger.value)
+                       substate=sub.value, previous=s.mode.value, trigger=trigger.value)
 
-    def _flight_setpoint(self, trigger: Trigger, req: Request | None) -> dict[str, Any]:
+    def flight_setpoint(self, trigger: Trigger, req: Request | None) -> dict[str, Any]:
         s, pose = self.s, self.inp.pose
         if isinstance(req, VelocityRequest):
             return {"setpoint": FlightSetpoint("velocity", req.vx, req.vy, req.vz),
@@ -636,7 +768,7 @@ class _Step:
             z = s.altitude
         return {"setpoint": FlightSetpoint("position", pose.x, pose.y, z), "stream_t": None}
 
-    def _path(self, req: RollRequest | GotoRequest) -> Path:
+    def path(self, req: RollRequest | GotoRequest) -> Path:
         pose = self.inp.pose
         assert pose is not None  # rolling requires a fresh pose
         if isinstance(req, GotoRequest):
@@ -654,45 +786,36 @@ class _Step:
 
     # -- 1. reality ---------------------------------------------------------------------------
     def reality(self) -> None:
-        i, c, now = self.inp, self.core.cfg, self.now
-        if self.s.disarm_until is not None and i.fc.ok and not i.armed:
-            self.s = replace(self.s, disarm_until=None)
-        elif self.s.disarm_until is not None and now > self.s.disarm_until:
-            self.event("error", "fc", "the flight controller did not confirm the disarm within "
-                       f"{c.links.fc.command_timeout:.1f} s")
-            self.s = replace(self.s, disarm_until=None)
+        """The flight controller's arming and landing, then what :data:`WATCH` says for the
+        mode."""
+        self._disarm_confirmed()
+        i = self.inp
         if i.fc.ok and not i.armed and self.s.mode is not Mode.DISARMED:
             self.take(Trigger.FC_DISARMED, "the flight controller reports disarmed")
         if i.fc.ok and i.armed and self.s.mode is Mode.DISARMED and self.s.disarm_until is None:
             self.take(Trigger.FC_ARMED, "the flight controller reports armed")
-        s = self.s
-        if s.mode in (Mode.FLYING, Mode.TAKING_OFF) and i.fc.ok and i.fc_mode in FC_LANDING_MODES:
+        if self.s.mode in (Mode.FLYING, Mode.TAKING_OFF) and i.fc.ok \
+                and i.fc_mode in FC_LANDING_MODES:
             self.event("warning", "fc_failsafe",
                        f"the flight controller switched itself to {i.fc_mode} (its own failsafe "
                        "or a pilot): rqd follows it and lands", fc_mode=i.fc_mode)
             self.take(Trigger.FC_LANDING, f"the flight controller is in {i.fc_mode}")
-            s = self.s
-        pose = i.pose
-        if s.mode is Mode.TAKING_OFF and s.altitude is not None and pose is not None \
-                and i.landed in (LandedState.IN_AIR, LandedState.UNKNOWN) \
-                and pose.z >= s.altitude - c.failsafe.altitude_tolerance:
-            self.take(Trigger.REACHED_ALTITUDE, f"reached {pose.z:.2f} m")
-        elif s.mode is Mode.LANDING and (
-                i.landed is LandedState.ON_GROUND
-                or (i.landed is LandedState.UNKNOWN and pose is not None
-                    and pose.z <= c.controllers.flight.landed_altitude)):
-            self.take(Trigger.TOUCHDOWN, "touched down")
-        elif s.mode is Mode.TRANSITIONING and s.transition is not None:
-            self._transition(s.transition)
-        elif s.mode is Mode.ROLLING and s.substate is Substate.TRACKING and s.roll is not None:
-            if i.roll.path_done and i.roll.started_at == s.roll.started_at:
-                self.take(Trigger.PATH_DONE, "end of the path")
-        elif s.mode is Mode.ROLLING and s.substate is Substate.STOPPING:
-            v = self.wheel_speed()
-            if v is not None and abs(v) <= c.failsafe.stall_speed:
-                self.take(Trigger.STOPPED, "wheel stopped")
+        watch = WATCH.get(self.s.mode)
+        if watch is not None:
+            watch(self)
 
-    def _transition(self, tr: TransitionState) -> None:
+    def _disarm_confirmed(self) -> None:
+        until, i = self.s.disarm_until, self.inp
+        if until is None:
+            return
+        if i.fc.ok and not i.armed:
+            self.s = replace(self.s, disarm_until=None)
+        elif self.now > until:
+            self.event("error", "fc", "the flight controller did not confirm the disarm within "
+                       f"{self.core.cfg.links.fc.command_timeout:.1f} s")
+            self.s = replace(self.s, disarm_until=None)
+
+    def transition_phase(self, tr: TransitionState) -> None:
         c, now, i = self.core.cfg, self.now, self.inp
         spec = PHASES[tr.phase]
         elapsed = now - tr.phase_since
@@ -708,9 +831,8 @@ class _Step:
         if elapsed < spec.min_time(c) - 1e-9:
             return
         if spec.done is Done.AT_TARGET:
-            f = self.facts()
             want = Posture.UPRIGHT if tr.to == "rolling" else Posture.FLAT
-            done = f.posture is want
+            done = self.facts().posture is want
         else:
             st = i.transition
             done = st.done and not st.aborted and st.started_at == tr.started_at
@@ -758,60 +880,88 @@ class _Step:
 
     # -- 3. requests --------------------------------------------------------------------------
     def request(self, env: Envelope) -> None:
-        req, s, core = env.request, self.s, self.core
-        verb = req.verb
+        """Answer request ``env``: refused, a no-op, accepted, or (arm, disarm) pending until
+        the flight controller confirms."""
+        req = env.request
         if isinstance(req, StatusRequest):
-            self.reply(env.id, verb, Reply.success(**self.status()))
+            self.reply(env.id, req.verb, Reply.success(**self.status()))
             return
         trig = _trigger_of(req)
         assert trig is not None
+        row = self._admit(env, trig)
+        if row is not None:
+            self._accept(env, trig, row)
+
+    def _admit(self, env: Envelope, trig: Trigger) -> Row | None:
+        """The row request ``env`` takes, or None when it has been answered already (refused,
+        or nothing to do)."""
+        req, s, core = env.request, self.s, self.core
         if isinstance(req, RollRequest) and req.path.speed > core.cfg.controllers.mpc.speed_max:
             self.refuse(env, f"cannot roll: path speed {req.path.speed:g} m/s is above the "
                         f"rolling limit {core.cfg.controllers.mpc.speed_max:g} m/s",
                         ErrorCode.INVALID)
-            return
+            return None
         f = self.facts(forced=isinstance(req, DisarmRequest) and req.force,
                        has_z=isinstance(req, GotoRequest) and req.z is not None)
         row = choose(s.mode, s.substate, trig, f, core.table)
         if isinstance(row, str):
             self.refuse(env, row)
-            return
+            return None
         if row.noop:
-            self.reply(env.id, verb, Reply.success(note=row.note, mode=s.mode.value,
-                                                   substate=s.substate.value))
-            return
-        held = f.posture if row.dst is Mode.FAILSAFE else None
-        blk = fs.blocking(s.failsafe, self.conditions, self.effective(row.dst, held), core.th,
-                          self.now, core.specs)
-        if blk:
-            spec, t = blk[0]
-            self.refuse(env, f"cannot {phrase(trig)}: failsafe {spec.kind} is active "
-                        f"({t.message}). Way out: {spec.way_out}")
-            return
-        if isinstance(req, GotoRequest) and row.dst is Mode.ROLLING and s.mode is not Mode.FLYING:
-            pose = self.inp.pose
-            assert pose is not None
-            if math.hypot(req.x - pose.x, req.y - pose.y) < 1e-3:
-                self.reply(env.id, verb, Reply.success(note="already there", mode=s.mode.value))
-                return
+            self.reply(env.id, req.verb, Reply.success(note=row.note, mode=s.mode.value,
+                                                       substate=s.substate.value))
+            return None
+        if self._blocked(env, trig, row, f) or self._already_there(env, row):
+            return None
         if row.dst is Mode.ROLLING and isinstance(req, RollRequest | GotoRequest):
             try:
-                self._path(req)
+                self.path(req)
             except (ValidationError, ValueError) as e:
                 self.refuse(env, f"cannot {phrase(trig)}: {e}", ErrorCode.INVALID)
-                return
+                return None
+        return row
+
+    def _blocked(self, env: Envelope, trig: Trigger, row: Row, f: Facts) -> bool:
+        """Refuse ``env`` (and say True) when an active failsafe forbids where ``row`` leads."""
+        core = self.core
+        held = f.posture if row.dst is Mode.FAILSAFE else None
+        blk = fs.blocking(self.s.failsafe, self.conditions, self.effective(row.dst, held),
+                          core.th, self.now, core.specs)
+        if not blk:
+            return False
+        spec, t = blk[0]
+        self.refuse(env, f"cannot {phrase(trig)}: failsafe {spec.kind} is active "
+                    f"({t.message}). Way out: {spec.way_out}")
+        return True
+
+    def _already_there(self, env: Envelope, row: Row) -> bool:
+        """Answer a goto on the ground to where the vehicle stands (and say True)."""
+        req, s = env.request, self.s
+        if not (isinstance(req, GotoRequest) and row.dst is Mode.ROLLING
+                and s.mode is not Mode.FLYING):
+            return False
+        pose = self.inp.pose
+        assert pose is not None
+        if math.hypot(req.x - pose.x, req.y - pose.y) >= 1e-3:
+            return False
+        self.reply(env.id, req.verb, Reply.success(note="already there", mode=s.mode.value))
+        return True
+
+    def _accept(self, env: Envelope, trig: Trigger, row: Row) -> None:
+        """Act on admitted request ``env``: arm and disarm wait for the flight controller."""
+        verb, timeout = env.request.verb, self.core.cfg.links.fc.command_timeout
         if row.deferred:
             self._supersede(want_armed=False)
             self.cmds.append(FlightAction("arm"))
             self.s = replace(self.s, pending=(*self.s.pending, Pending(
-                env.id, verb, True, self.now + core.cfg.links.fc.command_timeout)))
+                env.id, verb, True, self.now + timeout)))
             return
         if trig is Trigger.DISARM:
             self._supersede(want_armed=True)
-        self.enter(row.dst, row.dst_sub, trig, f"{verb} requested", req)
+        self.enter(row.dst, row.dst_sub, trig, f"{verb} requested", env.request)
         if trig is Trigger.DISARM:
             self.s = replace(self.s, pending=(*self.s.pending, Pending(
-                env.id, verb, False, self.now + core.cfg.links.fc.command_timeout)))
+                env.id, verb, False, self.now + timeout)))
             return
         self.reply(env.id, verb, Reply.success(mode=self.s.mode.value,
                                                substate=self.s.substate.value))
@@ -920,7 +1070,7 @@ class Core:
 
     def step(self, now: float, inputs: Inputs, state: State) -> tuple[State, Output]:
         """One decision at time ``now`` [s]."""
-        st = _Step(self, now, inputs, state)
+        st = _Step(self, now, inputs, state, Flags.of(self.cfg, self.th, now, inputs))
         st.reality()
         st.failsafes()
         for env in inputs.requests:
