@@ -17,12 +17,14 @@ from hypothesis import strategies as st
 
 from rqd.config import bundled_config_dir, load_config
 from rqd.controllers.paths import CirclePath
+from rqd.core import failsafe as fs
 from rqd.core.machine import (
     Attitude,
     Battery,
     Core,
     Disarm,
     Envelope,
+    Flags,
     FlightAction,
     FlightSetpoint,
     Inputs,
@@ -40,6 +42,7 @@ from rqd.core.machine import (
     TransitionStatus,
     WheelSpeed,
     WheelStop,
+    _Step,
 )
 from rqd.core.modes import SUBSTATES, Mode, Substate
 from rqd.core.requests import parse_request
@@ -539,3 +542,48 @@ def test_a_failsafe_disarm_the_fc_undoes_is_applied_again() -> None:
     d.run(CFG.links.fc.command_timeout + 0.1)
     disarms = [c for o in d.outs for c in o.commands if isinstance(c, Disarm)]
     assert len(disarms) >= 2 and d.s.mode == "disarmed"
+
+
+@pytest.mark.parametrize("setup", [
+    {},
+    {"fc_ok": False, "fc_age": 2.0, "servo_ok": False, "servo_age": 0.7},
+    {"voltage": 13.2, "theta": 1.0, "omega": 3.0},
+    {"remaining": 0.05, "pose": False, "tilt": False},
+    {"battery": False, "operator": Link(False, math.inf)},
+    {"operator": Link(False, 4.0)},
+])
+def test_one_flags_value_feeds_mode_checks_and_failsafes_alike(setup: dict[str, Any]) -> None:
+    d = Drive(auto=False).set(**setup)
+    d.t, d.pose_t = 2.0, 1.6
+    core, inp = d.core, d.inputs()
+    flags = Flags.of(core.cfg, core.th, d.t, inp)
+    step = _Step(core, d.t, inp, d.s, flags)
+    f, fi = step.facts(), step.fs_inputs()
+    assert step.facts() is f  # built once per state value
+    assert (f.fc, f.servo) == (flags.fc, flags.servo)
+    assert (fi.fc_ok, fi.fc_age_s, fi.fc_limit_s) == (flags.fc.ok, flags.fc.age_s,
+                                                      CFG.links.fc.timeout)
+    assert (fi.servo_ok, fi.servo_age_s, fi.servo_limit_s) == (
+        flags.servo.ok, flags.servo.age_s, CFG.links.servo.timeout)
+    assert f.pose_age_s == fi.pose_age_s == flags.pose_age_s == (
+        pytest.approx(0.4) if inp.pose is not None else None)
+    assert f.theta == fi.theta == flags.theta
+    assert f.wheel_speed == fi.wheel_speed == flags.wheel_speed == pytest.approx(
+        d.v["omega"] * CFG.vehicle.geometry.wheel_radius)
+    assert fi.operator_lost == flags.operator_lost
+    crit, low = fs.battery_problems(fi, core.th)
+    assert f.battery_problem == flags.battery_problem == (
+        "battery state unknown" if inp.battery is None else crit or low)
+    # a request's own facts are the step's with the request's bits
+    assert step.facts(forced=True) == replace(f, forced=True)
+
+
+def test_flags_say_why_no_operator_is_there() -> None:
+    d = Drive(auto=False)
+    inp = replace(d.inputs(), operator=Link(False, 4.0))
+    assert Flags.of(CFG, d.core.th, 0.0, inp).operator_lost == \
+        "operator link lost (the last operator left 4.0 s ago)"
+    inp = replace(inp, operator=Link(False, math.inf))
+    assert Flags.of(CFG, d.core.th, 0.0, inp).operator_lost == \
+        "no operator connected (no liveliness token under rqd/op/*/alive)"
+    assert Flags.of(CFG, d.core.th, 0.0, replace(inp, operator=None)).operator_lost is None

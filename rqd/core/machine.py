@@ -6,14 +6,19 @@ vehicle reported since the last step comes in as :class:`Inputs`, and the previo
 and substate, events ``{t, level, kind, message, ...}``, a reply to each request, and
 high-level commands for the dispatcher, which maps them to controllers and drivers.
 
-One step, in order:
+One step, in order (the inputs' :class:`Flags` computed once first; the mode requirements'
+facts and the failsafes' inputs are both views of them and of the state):
 1. reality: what the flight controller and the controllers report (armed, disarmed,
    altitude reached, touchdown, transition phase done, path done, wheel stopped) moves the
-   mode machine, so it never drifts from the vehicle;
+   mode machine, so it never drifts from the vehicle (per mode: :data:`WATCH`);
 2. failsafes (:mod:`rqd.core.failsafe`): the most severe newly due action is applied;
 3. requests, in arrival order: each gets a reply (arm and disarm once the flight controller
    confirms, or a timeout);
 4. commands from the resulting state.
+
+Entering a mode resets the state that belongs to other modes and does what :data:`ON_ENTER`
+says for it (take-off altitude, land, disarm, the setpoint, the hold posture, the transition
+leg, the roll reference).
 
 Commands are either *one-shot* (:class:`FlightAction`, :class:`Disarm`: act once, on the
 step they appear) or *standing* (:class:`FlightSetpoint`, :class:`RollReference`,
@@ -76,11 +81,11 @@ from rqd.core.requests import (
     VelocityRequest,
 )
 
-__all__ = ["PHASES", "Attitude", "Battery", "Command", "Core", "Disarm", "Envelope", "Event",
-           "FlightAction", "FlightSetpoint", "Inputs", "LandedState", "Link", "Output",
-           "PhaseSpec", "Pose", "ReplyTo", "RollReference", "RollStatus", "RotorsStop", "State",
-           "Tilt", "TransitionGoal", "TransitionState", "TransitionStatus", "WheelSpeed",
-           "WheelStop"]
+__all__ = ["ON_ENTER", "PHASES", "WATCH", "Attitude", "Battery", "Command", "Core", "Disarm",
+           "Envelope", "Event", "Flags", "FlightAction", "FlightSetpoint", "Inputs", "LandedState",
+           "Link", "Output", "PhaseSpec", "Pose", "ReplyTo", "RollReference", "RollStatus",
+           "RotorsStop", "State", "Tilt", "TransitionGoal", "TransitionState", "TransitionStatus",
+           "WheelSpeed", "WheelStop"]
 
 
 # --- inputs ------------------------------------------------------------------------------------
