@@ -88,14 +88,32 @@ class Metrics:
     def on_sample(self, t: float, s: dict[str, Any], truth: dict[str, Any]) -> None:
         """One state message with the ground truth of the same moment."""
         p = truth["position"]
+        x, y, z = float(p[0]), float(p[1]), float(p[2])
         mode, sub = str(s.get("mode")), str(s.get("substate"))
         ref = s.get("reference") or {}
         rp = ref.get("position") if ref.get("kind") == "path" else None
+        self._trace(t, x, y, z, rp, s, truth)
+        self.modes.append(f"{mode}/{sub}")
+        self.max_alt = max(self.max_alt, z)
+        if mode == "rolling" and sub == "tracking" and rp:
+            self._tracking(t, x, y, rp, truth.get("yaw"), s.get("heading"))
+        else:
+            self._track_since = None
+            self._seg_open = False
+        if mode == "rolling":
+            self._walls(x, y, truth.get("yaw", s.get("heading")))
+        elif mode in ("taking_off", "flying", "landing") and self._boxes:
+            self._overflight(x, y, z)
+        self._transitions(mode, sub, truth)
+        self._energy_step(t, x, y, mode, float(truth["power"]))
+
+    def _trace(self, t: float, x: float, y: float, z: float, rp: Any, s: dict[str, Any],
+               truth: dict[str, Any]) -> None:
         tr = self.trace
         tr["t"].append(t)
-        tr["x"].append(float(p[0]))
-        tr["y"].append(float(p[1]))
-        tr["z"].append(float(p[2]))
+        tr["x"].append(x)
+        tr["y"].append(y)
+        tr["z"].append(z)
         tr["ref_x"].append(float(rp[0]) if rp else math.nan)
         tr["ref_y"].append(float(rp[1]) if rp else math.nan)
         tr["theta"].append(float(truth["theta"]))
@@ -103,34 +121,27 @@ class Metrics:
         tr["roll"].append(att[0])
         tr["pitch"].append(att[1])
         tr["power"].append(float(truth["power"]))
-        self.modes.append(f"{mode}/{sub}")
-        self.max_alt = max(self.max_alt, float(p[2]))
-        # rolling tracking error
-        if mode == "rolling" and sub == "tracking" and rp:
-            if self._track_since is None:
-                self._track_since = t
-            if t - self._track_since >= SETTLE:
-                e = math.hypot(float(p[0]) - rp[0], float(p[1]) - rp[1])
-                self._err2 += e * e
-                self._errn += 1
-                self._errmax = max(self._errmax, e)
-                if not self._seg_open:
-                    self._segments.append([])
-                    self._seg_open = True
-                yaw = truth.get("yaw")
-                if yaw is None:
-                    yaw = s.get("heading")
-                self._segments[-1].append((t, float(p[0]), float(p[1]), float(rp[0]),
-                                           float(rp[1]), float(yaw) if yaw is not None
-                                           else math.nan))
-        else:
-            self._track_since = None
-            self._seg_open = False
-        if mode == "rolling":
-            self._walls(float(p[0]), float(p[1]), truth.get("yaw", s.get("heading")))
-        elif mode in ("taking_off", "flying", "landing") and self._boxes:
-            self._overflight(float(p[0]), float(p[1]), float(p[2]))
-        # transitions
+
+    def _tracking(self, t: float, x: float, y: float, rp: Any, yaw: Any, heading: Any) -> None:
+        """The rolling tracking error (true position vs the reference), after SETTLE s."""
+        if self._track_since is None:
+            self._track_since = t
+        if t - self._track_since < SETTLE:
+            return
+        e = math.hypot(x - rp[0], y - rp[1])
+        self._err2 += e * e
+        self._errn += 1
+        self._errmax = max(self._errmax, e)
+        if not self._seg_open:
+            self._segments.append([])
+            self._seg_open = True
+        if yaw is None:
+            yaw = heading
+        self._segments[-1].append((t, x, y, float(rp[0]), float(rp[1]),
+                                   float(yaw) if yaw is not None else math.nan))
+
+    def _transitions(self, mode: str, sub: str, truth: dict[str, Any]) -> None:
+        """Transitions counted, their overshoot, and the plant's events during them."""
         th = float(truth["theta"])
         if mode == "transitioning":
             d = "up" if sub.startswith("to_roll") else "down"
@@ -139,34 +150,37 @@ class Metrics:
                 self.transitions += 1
             self._overshoot = max(self._overshoot, th - HALF_PI if d == "up" else -th)
         for ev in truth.get("events", ()):
-            k = ev["kind"]
-            if k in ("lift_off", "slide") and self._dir is not None:
-                self.pivot_violations += 1
-            elif k == "tip_over" and self._dir != "down":
-                # leaving upright on purpose (lying down) is the plant's "back to the face"
-                self.tip_overs += 1
-            elif k == "collision":
-                self.collisions += 1
-            elif k == "touch_down" and self._dir == "down":
-                self.touchdown_rates.append(abs(self._theta_rate))
+            self._plant_event(ev["kind"])
         if mode != "transitioning":
             self._dir = None
         self._theta_rate = float(truth["theta_rate"])
-        # energy per mode
+
+    def _plant_event(self, k: str) -> None:
+        if k in ("lift_off", "slide") and self._dir is not None:
+            self.pivot_violations += 1
+        elif k == "tip_over" and self._dir != "down":
+            # leaving upright on purpose (lying down) is the plant's "back to the face"
+            self.tip_overs += 1
+        elif k == "collision":
+            self.collisions += 1
+        elif k == "touch_down" and self._dir == "down":
+            self.touchdown_rates.append(abs(self._theta_rate))
+
+    def _energy_step(self, t: float, x: float, y: float, mode: str, power: float) -> None:
+        """Energy [J], time [s] and distance [m] per mode, and while the pilot flies."""
         dt = 0.0 if self._last_t is None else t - self._last_t
         self._last_t = t
-        xy = (float(p[0]), float(p[1]))
-        step = math.hypot(xy[0] - self._last_xy[0], xy[1] - self._last_xy[1]) \
+        step = math.hypot(x - self._last_xy[0], y - self._last_xy[1]) \
             if self._last_xy is not None else 0.0
-        self._last_xy = xy
+        self._last_xy = (x, y)
         if mode in self._energy:
-            self._energy[mode] += float(truth["power"]) * dt
+            self._energy[mode] += power * dt
             self._time[mode] += dt
             self._dist[mode] += step
             if mode == "rolling":
                 self._roll_d += step
         if self.pilot is not None and self.pilot.phase == "fly":
-            self._energy["manual"] += float(truth["power"]) * dt
+            self._energy["manual"] += power * dt
             self._time["manual"] += dt
             self._dist["manual"] += step
 
@@ -203,7 +217,6 @@ class Metrics:
         t0 = self.ready_at if self.ready_at is not None else math.inf
         fs = [e for e in events if e.get("kind") == "failsafe" and e.get("level") != "info"
               and e.get("what") != "cleared" and float(e.get("t", 0.0)) >= t0]
-        er, tr = self._energy, self._time
         out: dict[str, Any] = {
             "steps_completed_fraction": done / n if n else 1.0,
             "failsafes": len(fs),
@@ -216,35 +229,52 @@ class Metrics:
             "collisions": self.collisions,
             "roll_rms_error_cm": 100 * math.sqrt(self._err2 / self._errn) if self._errn else None,
             "roll_max_error_cm": 100 * self._errmax if self._errn else None,
-            "rolling_power_w": er["rolling"] / tr["rolling"] if tr["rolling"] > 0 else None,
-            "rolling_j_per_m": er["rolling"] / self._roll_d if self._roll_d > 0.05 else None,
-            "flight_power_w": er["flying"] / tr["flying"] if tr["flying"] > 0 else None,
-            "flight_j_per_m": (er["flying"] / self._dist["flying"]
-                               if self._dist["flying"] > 1.0 else None),
-            "manual_flight_power_w": (er["manual"] / tr["manual"] if tr["manual"] > 0
-                                      else None),
+            **self._energy_figures(),
+        }
+        out.update(self._per_kg(out))
+        out.update(self._circles())
+        out.update(self._world_figures())
+        out.update(self._pilot_figures())
+        return out
+
+    def _energy_figures(self) -> dict[str, Any]:
+        er, tr, dist = self._energy, self._time, self._dist
+
+        def ratio(num: float, den: float, least: float = 0.0) -> float | None:
+            return num / den if den > least else None
+        return {
+            "rolling_power_w": ratio(er["rolling"], tr["rolling"]),
+            "rolling_j_per_m": ratio(er["rolling"], self._roll_d, 0.05),
+            "flight_power_w": ratio(er["flying"], tr["flying"]),
+            "flight_j_per_m": ratio(er["flying"], dist["flying"], 1.0),
+            "manual_flight_power_w": ratio(er["manual"], tr["manual"]),
             "max_altitude_m": self.max_alt,
             "rolling_seconds": tr["rolling"],
             "rolling_distance_m": self._roll_d,
             "flight_seconds": tr["flying"],
-            "flight_distance_m": self._dist["flying"],
+            "flight_distance_m": dist["flying"],
         }
-        out.update(self._per_kg(out))
-        out.update(self._circles())
-        out["min_wall_clearance_cm"] = (100 * self._min_clear if math.isfinite(self._min_clear)
-                                        else None)
-        out["overflight_clearance_m"] = self._over if math.isfinite(self._over) else None
-        out["corridor_passed"] = (float(all(st == 2 for st in self._cor_state))
-                                  if self._corridors else None)
-        if self.pilot is not None:
-            out.update(tracking_errors(self.pilot.samples))
-            out["pilot_phase"] = self.pilot.phase
-            sm = self.pilot.samples
-            self.trace["pilot_t"] = [x.t for x in sm]
-            self.trace["roll_cmd"] = [x.roll_cmd for x in sm]
-            self.trace["pitch_cmd"] = [x.pitch_cmd for x in sm]
-            self.trace["roll_fc"] = [x.roll for x in sm]
-            self.trace["pitch_fc"] = [x.pitch for x in sm]
+
+    def _world_figures(self) -> dict[str, Any]:
+        return {
+            "min_wall_clearance_cm": (100 * self._min_clear if math.isfinite(self._min_clear)
+                                      else None),
+            "overflight_clearance_m": self._over if math.isfinite(self._over) else None,
+            "corridor_passed": (float(all(st == 2 for st in self._cor_state))
+                                if self._corridors else None),
+        }
+
+    def _pilot_figures(self) -> dict[str, Any]:
+        """The scripted pilot's tracking errors (and its samples into :attr:`trace`)."""
+        if self.pilot is None:
+            return {}
+        out = {**tracking_errors(self.pilot.samples), "pilot_phase": self.pilot.phase}
+        sm = self.pilot.samples
+        self.trace["pilot_t"] = [x.t for x in sm]
+        self.trace["roll_cmd"] = [x.roll_cmd for x in sm]
+        self.trace["pitch_cmd"] = [x.pitch_cmd for x in sm]
+        self.trace["roll_fc"] = [x.roll for x in sm]
+        self.trace["pitch_fc"] = [x.pitch for x in sm]
         return out
 
     def _per_kg(self, f: dict[str, Any]) -> dict[str, Any]:
