@@ -275,9 +275,30 @@ class Pilot:
         assert obs.position is not None and self._home is not None and self._alt is not None
         n, e, d = obs.position
         vn, ve, vd = obs.velocity
+        flying = self.phase == "fly" and 0 < t < sp.duration - sp.ramp
+        k, (tn, te) = self._next_marker(t, n, e, vn, ve, flying)
+        height = sp.heights[k] if sp.heights else self._alt
+        a_up = self._vertical(height - (-d), -vd)
+        lean = self._lean(a_up)
+        a_max = G * math.tan(lean)
+        if flying and sp.orbit_radius is not None and self._orbit_since is not None:
+            an, ae = self._orbit(tn, te, n, e, vn, ve, sp.orbit_radius)
+        else:
+            an, ae = self._toward(t, tn - n, te - e, vn, ve, a_max)
+        a = math.hypot(an, ae)
+        if a > a_max:
+            an, ae = an * a_max / a, ae * a_max / a
+        roll, pitch = self._sticks(t, obs, an, ae, lean)
+        thr = 0.5 * (1 + _clip(a_up / G, sp.throttle_swing))
+        return roll, pitch, thr
+
+    def _next_marker(self, t: float, n: float, e: float, vn: float, ve: float,
+                     flying: bool) -> tuple[int, tuple[float, float]]:
+        """The marker to head for (index, north/east [m]): the next one once this one is
+        reached (and stopped on, or circled for ``orbit_seconds``)."""
+        sp = self.spec
         k = self.legs % len(sp.course)
         tn, te = self._marker(k)
-        flying = self.phase == "fly" and 0 < t < sp.duration - sp.ramp
         orbit = sp.orbit_radius
         if flying and orbit is not None and self._orbit_since is None \
                 and math.hypot(tn - n, te - e) < orbit + sp.reach:
@@ -290,30 +311,37 @@ class Pilot:
             self._orbit_since = None
             k = self.legs % len(sp.course)
             tn, te = self._marker(k)
-        height = sp.heights[k] if sp.heights else self._alt
-        a_up = self._vertical(height - (-d), -vd)
+        return k, (tn, te)
+
+    def _lean(self, a_up: float) -> float:
+        """The lean limit [rad] with climb acceleration ``a_up`` [m/s^2] wanted."""
+        sp = self.spec
         lean = min(sp.limit, self.angle_max)
         if sp.thrust_g is not None and G + a_up > 0:
             # no more lean than full thrust can carry while giving the climb wanted (a
             # pilot levels out to stop a sink), but never so little that it cannot steer
             lean = min(lean, max(LEAN_FLOOR, math.acos(min(1.0, (G + a_up) / (sp.thrust_g * G)))))
-        a_max = G * math.tan(lean)
-        if flying and orbit is not None and self._orbit_since is not None:
-            an, ae = self._orbit(tn, te, n, e, vn, ve, orbit)
-        else:
-            if 0 < t < sp.duration - sp.ramp:
-                dn, de = tn - n, te - e
-                dist = math.hypot(dn, de)
-                v_want = min(sp.speed, math.sqrt(2 * sp.brake * a_max * dist))
-                if sp.stop_speed is not None:  # stopping on the marker: settle onto it
-                    v_want = min(v_want, STOP_GAIN * dist)
-                wn, we = (v_want * dn / dist, v_want * de / dist) if dist > 1e-6 else (0.0, 0.0)
-            else:  # before and at the end: brake to a hover where it is
-                wn = we = 0.0
-            an, ae = sp.speed_gain * (wn - vn), sp.speed_gain * (we - ve)
-        a = math.hypot(an, ae)
-        if a > a_max:
-            an, ae = an * a_max / a, ae * a_max / a
+        return lean
+
+    def _toward(self, t: float, dn: float, de: float, vn: float, ve: float,
+                a_max: float) -> tuple[float, float]:
+        """Acceleration (north, east) [m/s^2] toward a marker ``dn``, ``de`` [m] away: the
+        speed a braking distance allows; before and at the end a hover where it is."""
+        sp = self.spec
+        if 0 < t < sp.duration - sp.ramp:
+            dist = math.hypot(dn, de)
+            v_want = min(sp.speed, math.sqrt(2 * sp.brake * a_max * dist))
+            if sp.stop_speed is not None:  # stopping on the marker: settle onto it
+                v_want = min(v_want, STOP_GAIN * dist)
+            wn, we = (v_want * dn / dist, v_want * de / dist) if dist > 1e-6 else (0.0, 0.0)
+        else:  # before and at the end: brake to a hover where it is
+            wn = we = 0.0
+        return sp.speed_gain * (wn - vn), sp.speed_gain * (we - ve)
+
+    def _sticks(self, t: float, obs: PilotObs, an: float, ae: float,
+                lean: float) -> tuple[float, float]:
+        """Roll and pitch [rad] for acceleration (north, east) [m/s^2], rate limited."""
+        sp = self.spec
         # the sticks act in the frame of the heading the flight controller holds (the pilot
         # leaves the yaw stick alone, so that is the heading it took over at), not of the
         # nose, which swings about it in hard flying
@@ -329,8 +357,7 @@ class Pilot:
             step = sp.stick_rate * max(0.0, t - t0)
             roll, pitch = r0 + _clip(roll - r0, step), p0 + _clip(pitch - p0, step)
         self._last_cmd = (t, roll, pitch)
-        thr = 0.5 * (1 + _clip(a_up / G, sp.throttle_swing))
-        return roll, pitch, thr
+        return roll, pitch
 
     def _marker(self, k: int) -> tuple[float, float]:
         """Course marker k (north, east) [m]: its offsets are from where the pilot took
@@ -445,7 +472,8 @@ class Pilot:
 
 
 def tracking_errors(samples: list[PilotSample]) -> dict[str, float | None]:
-    """Max and RMS |command - attitude| for roll and pitch [rad], largest command [rad]."""
+    """Max and RMS |command - attitude| for roll and pitch [rad], largest command [rad]; the
+    response's lag behind the command [s] and the largest error with the lag taken out."""
     out: dict[str, float | None] = {}
     for axis in ("roll", "pitch"):
         errs = [abs(getattr(s, f"{axis}_cmd") - getattr(s, axis)) for s in samples
@@ -453,18 +481,9 @@ def tracking_errors(samples: list[PilotSample]) -> dict[str, float | None]:
         out[f"pilot_{axis}_max_error_rad"] = max(errs) if errs else None
         out[f"pilot_{axis}_rms_error_rad"] = (math.sqrt(sum(e * e for e in errs) / len(errs))
                                               if errs else None)
-    # the response's lag behind the command (input shaping + loops + telemetry age), and the
-    # error left once it is taken out: how much of the error is delay, not shape
-    best: tuple[float, int] | None = None
     n = len(samples)
-    for k in range(min(25, n // 2)):
-        e2 = [(samples[i].roll_cmd - samples[i + k].roll) ** 2
-              + (samples[i].pitch_cmd - samples[i + k].pitch) ** 2 for i in range(n - k)]
-        e2 = [e for e in e2 if math.isfinite(e)]
-        if e2 and (best is None or sum(e2) / len(e2) < best[0]):
-            best = (sum(e2) / len(e2), k)
-    if best is not None and n > 1:
-        k = best[1]
+    k = _lag_samples(samples)
+    if k is not None and n > 1:
         dt = (samples[-1].t - samples[0].t) / (n - 1)
         out["pilot_lag_s"] = k * dt
         for axis in ("roll", "pitch"):
@@ -475,6 +494,21 @@ def tracking_errors(samples: list[PilotSample]) -> dict[str, float | None]:
     out["pilot_max_command_rad"] = max(cmds) if cmds else None
     out["pilot_seconds"] = samples[-1].t - samples[0].t if len(samples) > 1 else 0.0
     return out
+
+
+def _lag_samples(samples: list[PilotSample]) -> int | None:
+    """The response's lag behind the command in samples (input shaping + loops + telemetry
+    age): the shift (under 25) of least mean square error; None with too few samples. What
+    error is left once it is taken out tells how much of the error is delay, not shape."""
+    best: tuple[float, int] | None = None
+    n = len(samples)
+    for k in range(min(25, n // 2)):
+        e2 = [(samples[i].roll_cmd - samples[i + k].roll) ** 2
+              + (samples[i].pitch_cmd - samples[i + k].pitch) ** 2 for i in range(n - k)]
+        e2 = [e for e in e2 if math.isfinite(e)]
+        if e2 and (best is None or sum(e2) / len(e2) < best[0]):
+            best = (sum(e2) / len(e2), k)
+    return None if best is None else best[1]
 
 
 def angle_max_of(cfg: Any) -> float:
