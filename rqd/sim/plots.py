@@ -156,6 +156,21 @@ def plot_transitions(result: Any, path: Path) -> Path | None:
 
 def plot_energy(result: Any, path: Path) -> Path | None:
     """Bars: W/kg and J/(m kg), the paper's Table 1 rows beside ours (log scale)."""
+    rows = _energy_rows(result)
+    if rows is None:
+        return None
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.6))
+    colors = ["tab:gray" if r[0].startswith("paper") else
+              ("tab:green" if "rolling" in r[0] else "tab:orange") for r in rows]
+    for ax, col, unit in zip(axes, (1, 2), ("W/kg", "J/(m kg)"), strict=True):
+        _energy_bars(ax, rows, col, unit, colors)
+    fig.suptitle(f"{result.scenario}: energy, rolling vs flying (cf. paper Table 1)",
+                 fontsize=11)
+    return _save(fig, path)
+
+
+def _energy_rows(result: Any) -> list[tuple[str, Any, Any]] | None:
+    """(label, W/kg, J/(m kg)): the paper's Table 1 rows, then ours; None: none of ours."""
     f = result.figures
     paper = (getattr(result, "paper", None) or {}).get("table1") or []
     ours = [("ours: rolling", f.get("rolling_w_per_kg"), f.get("rolling_j_per_m_kg")),
@@ -167,30 +182,28 @@ def plot_energy(result: Any, path: Path) -> Path | None:
         return None
     rows: list[tuple[str, Any, Any]] = [
         (f"paper: {r['run']}", r.get("w_per_kg"), r.get("j_per_m_kg")) for r in paper]
-    rows += ours
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.6))
-    colors = ["tab:gray" if r[0].startswith("paper") else
-              ("tab:green" if "rolling" in r[0] else "tab:orange") for r in rows]
-    for ax, col, unit in zip(axes, (1, 2), ("W/kg", "J/(m kg)"), strict=True):
-        vals = [float(r[col]) if isinstance(r[col], int | float) else 0.0 for r in rows]
-        bars = ax.bar(range(len(rows)), vals, color=colors)
-        for b, v in zip(bars, vals, strict=True):
-            if v > 0:
-                ax.text(b.get_x() + b.get_width() / 2, v * 1.08, f"{v:.1f}", ha="center",
-                        fontsize=8)
-        ax.set_yscale("log")
-        ax.set_xticks(range(len(rows)))
-        ax.set_xticklabels([r[0] for r in rows], rotation=30, ha="right", fontsize=8)
-        ax.set_ylabel(unit)
-        ax.set_title(f"power per kg [{unit}]" if col == 1 else f"energy per metre [{unit}]",
-                     fontsize=10)
-        ax.grid(alpha=0.3, axis="y")
-        top = max(vals) if vals else 1.0
-        ax.set_ylim(max(min(v for v in vals if v > 0) / 3, 1e-3) if any(vals) else 0.1,
-                    top * 3)
-    fig.suptitle(f"{result.scenario}: energy, rolling vs flying (cf. paper Table 1)",
-                 fontsize=11)
-    return _save(fig, path)
+    return rows + ours
+
+
+def _energy_bars(ax: Any, rows: list[tuple[str, Any, Any]], col: int, unit: str,
+                 colors: list[str]) -> None:
+    """One panel of :func:`plot_energy`: column ``col`` of ``rows`` as labelled bars."""
+    vals = [float(r[col]) if isinstance(r[col], int | float) else 0.0 for r in rows]
+    bars = ax.bar(range(len(rows)), vals, color=colors)
+    for b, v in zip(bars, vals, strict=True):
+        if v > 0:
+            ax.text(b.get_x() + b.get_width() / 2, v * 1.08, f"{v:.1f}", ha="center",
+                    fontsize=8)
+    ax.set_yscale("log")
+    ax.set_xticks(range(len(rows)))
+    ax.set_xticklabels([r[0] for r in rows], rotation=30, ha="right", fontsize=8)
+    ax.set_ylabel(unit)
+    ax.set_title(f"power per kg [{unit}]" if col == 1 else f"energy per metre [{unit}]",
+                 fontsize=10)
+    ax.grid(alpha=0.3, axis="y")
+    top = max(vals) if vals else 1.0
+    ax.set_ylim(max(min(v for v in vals if v > 0) / 3, 1e-3) if any(vals) else 0.1,
+                top * 3)
 
 
 def write_plots(out_dir: Path, result: Any, boxes: list[Any] | None = None) -> list[Path]:
