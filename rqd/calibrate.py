@@ -216,52 +216,15 @@ def _calibrate_rotors(path: str | Path, vehicle: Vehicle, *, rotors: int,
                                "(ESC) logged together")
     params = {str(m["Name"]): float(m["Value"]) for m in data["PARM"]}
     mask = int(params.get("SERVO_BLH_3DMASK", 0))
-    rc = data["RCOU"]
-    t_rc = np.array([m["TimeUS"] for m in rc], dtype=float) * 1e-6
-    order = np.argsort(t_rc, kind="stable")
-    t_rc = t_rc[order]
-    pwm = np.array([[m.get(f"C{i + 1}", 0) for i in range(rotors)] for m in rc],
-                   dtype=np.int64)[order]
+    t_rc, pwm = _outputs(data, rotors)
     airborne_at = _airborne(data)
-    us: list[F64] = []
-    ws: list[F64] = []
-    airs: list[NDArray[np.bool_]] = []
-    total = 0
-    reversed_n = 0
-    for i in range(rotors):
-        esc = [m for m in data["ESC"] if int(m.get("Instance", -1)) == i]
-        if not esc:
-            us.append(np.zeros(0))
-            ws.append(np.zeros(0))
-            airs.append(np.zeros(0, dtype=bool))
-            continue
-        t_e = np.array([m["TimeUS"] for m in esc], dtype=float) * 1e-6
-        rpm = np.array([m["RPM"] for m in esc], dtype=float)
-        idx = np.searchsorted(t_rc, t_e, side="right") - 1
-        valid = idx >= 0
-        t_e, rpm, idx = t_e[valid], rpm[valid], idx[valid]
-        total += int(t_e.size)
-        steady_rc = _steady(t_rc, pwm[:, i].astype(float), settle, pwm_tol)
-        keep = steady_rc[idx]
-        u, rev = throttle_from_pwm(vehicle.dshot, pwm[idx, i], bool(mask >> i & 1))
-        reversed_n += int(np.sum(keep & rev & (u >= DSHOT_MIN)))
-        keep &= ~rev & (u >= DSHOT_MIN) & np.isfinite(rpm) & (rpm > 0)
-        us.append(u[keep])
-        ws.append(rpm[keep] * RPM_TO_RAD_S)
-        airs.append(airborne_at(t_e[keep]))
+    per = [_rotor_samples(data["ESC"], i, t_rc, pwm[:, i], bool(mask >> i & 1), vehicle,
+                          settle, pwm_tol, airborne_at) for i in range(rotors)]
+    us, ws, airs = [r.u for r in per], [r.w for r in per], [r.air for r in per]
     if not any(x.size for x in us):
         raise CalibrationError(f"{p}: no steady forward-spinning samples: every RCOU output "
                                f"changed within {settle} s or the rotors never ran")
-    # In the air the loops dither the outputs faster than RCOU is logged, so a logged PWM is
-    # one sample of an output whose average differs by up to one PWM step; samples on the
-    # ground (a motor sweep) do not have that bias. Fit the ground samples when they cover
-    # enough of the range, else everything.
-    ground = [~a for a in airs]
-    g_u = np.concatenate([u[g] for u, g in zip(us, ground, strict=True)])
-    use_ground = np.unique(g_u).size >= MIN_LEVELS and (
-        np.ptp(g_u) >= 0.25 * (DSHOT_MAX - DSHOT_MIN))
-    sel = ground if use_ground else [np.ones(u.size, dtype=bool) for u in us]
-    per_rotor = [int(m.sum()) for m in sel]
+    use_ground, sel = _fit_selection(us, airs)
     u_all = np.concatenate([u[m] for u, m in zip(us, sel, strict=True)])
     w_all = np.concatenate([w[m] for w, m in zip(ws, sel, strict=True)])
     try:
@@ -272,11 +235,73 @@ def _calibrate_rotors(path: str | Path, vehicle: Vehicle, *, rotors: int,
     k_f, n_h, sec_h, note = _hover_k_f(data, vehicle, rotors)
     return RotorCalibration(p1=fit.p1, p2=fit.p2, p3=fit.p3, residual_rms=fit.residual_rms,
                             r_squared=fit.r_squared, samples=fit.samples,
-                            samples_per_rotor=tuple(per_rotor), samples_total=total,
-                            reversed_samples=reversed_n, ground_only=bool(use_ground),
+                            samples_per_rotor=tuple(int(m.sum()) for m in sel),
+                            samples_total=sum(r.total for r in per),
+                            reversed_samples=sum(r.reversed for r in per),
+                            ground_only=bool(use_ground),
                             k_f=k_f, hover_samples=n_h, hover_seconds=sec_h, k_f_note=note,
                             throttle_range=(float(u_all.min()), float(u_all.max())),
                             residuals=tuple(float(x) for x in (w_all - pred)))
+
+
+def _outputs(data: dict[str, list[dict[str, float]]], rotors: int) -> tuple[F64,
+                                                                          NDArray[np.int64]]:
+    """RCOU in time order: times [s] and each rotor's output [us], (n,) and (n, rotors)."""
+    rc = data["RCOU"]
+    t_rc = np.array([m["TimeUS"] for m in rc], dtype=float) * 1e-6
+    order = np.argsort(t_rc, kind="stable")
+    pwm = np.array([[m.get(f"C{i + 1}", 0) for i in range(rotors)] for m in rc],
+                   dtype=np.int64)[order]
+    return t_rc[order], pwm
+
+
+@dataclass(frozen=True)
+class _RotorSamples:
+    """One rotor's usable samples: throttle [-], speed [rad/s], in the air; the ESC samples
+    matched to an output, and those of them spinning in reverse."""
+
+    u: F64
+    w: F64
+    air: NDArray[np.bool_]
+    total: int = 0
+    reversed: int = 0
+
+
+def _rotor_samples(esc_log: list[dict[str, float]], i: int, t_rc: F64,
+                   pwm_i: NDArray[np.int64], three_d: bool, vehicle: Vehicle, settle: float,
+                   pwm_tol: int, airborne_at: Callable[[F64], NDArray[np.bool_]]
+                   ) -> _RotorSamples:
+    """Rotor ``i``'s ESC RPM samples at a steady forward output (``three_d``: its output is
+    reversible, SERVO_BLH_3DMASK)."""
+    esc = [m for m in esc_log if int(m.get("Instance", -1)) == i]
+    if not esc:
+        return _RotorSamples(np.zeros(0), np.zeros(0), np.zeros(0, dtype=bool))
+    t_e = np.array([m["TimeUS"] for m in esc], dtype=float) * 1e-6
+    rpm = np.array([m["RPM"] for m in esc], dtype=float)
+    idx = np.searchsorted(t_rc, t_e, side="right") - 1
+    valid = idx >= 0
+    t_e, rpm, idx = t_e[valid], rpm[valid], idx[valid]
+    keep = _steady(t_rc, pwm_i.astype(float), settle, pwm_tol)[idx]
+    u, rev = throttle_from_pwm(vehicle.dshot, pwm_i[idx], three_d)
+    reversed_n = int(np.sum(keep & rev & (u >= DSHOT_MIN)))
+    keep &= ~rev & (u >= DSHOT_MIN) & np.isfinite(rpm) & (rpm > 0)
+    return _RotorSamples(u[keep], rpm[keep] * RPM_TO_RAD_S, airborne_at(t_e[keep]),
+                         int(t_e.size), reversed_n)
+
+
+def _fit_selection(us: list[F64], airs: list[NDArray[np.bool_]]
+                   ) -> tuple[bool, list[NDArray[np.bool_]]]:
+    """(ground only, per rotor the samples to fit).
+
+    In the air the loops dither the outputs faster than RCOU is logged, so a logged PWM is
+    one sample of an output whose average differs by up to one PWM step; samples on the
+    ground (a motor sweep) do not have that bias. Fit the ground samples when they cover
+    enough of the range, else everything."""
+    ground = [~a for a in airs]
+    g_u = np.concatenate([u[g] for u, g in zip(us, ground, strict=True)])
+    use_ground = bool(np.unique(g_u).size >= MIN_LEVELS and (
+        np.ptp(g_u) >= 0.25 * (DSHOT_MAX - DSHOT_MIN)))
+    return use_ground, ground if use_ground else [np.ones(u.size, dtype=bool) for u in us]
 
 
 def _airborne(data: dict[str, list[dict[str, float]]]) -> Callable[[F64], NDArray[np.bool_]]:
@@ -308,36 +333,12 @@ def _hover_k_f(data: dict[str, list[dict[str, float]]], vehicle: Vehicle,
     t_a = np.array([m["TimeUS"] for m in att], dtype=float) * 1e-6
     roll = np.radians([m["Roll"] for m in att])
     pitch = np.radians([m["Pitch"] for m in att])
-    esc = data["ESC"]
-    t_e = np.array([m["TimeUS"] for m in esc], dtype=float) * 1e-6
-    inst = np.array([m["Instance"] for m in esc], dtype=int)
-    rpm = np.array([m["RPM"] for m in esc], dtype=float)
-    # one row per ESC time stamp with all rotors
-    times = np.unique(t_e)
-    w2 = np.zeros(times.size)
-    count = np.zeros(times.size, dtype=int)
-    pos = np.searchsorted(times, t_e)
-    for k in range(rotors):
-        sel = inst == k
-        w2[pos[sel]] += (rpm[sel] * RPM_TO_RAD_S) ** 2
-        count[pos[sel]] += 1
-    full = count == rotors
+    times, w2, full = _speed_squared(data["ESC"], rotors)
     ic = np.clip(np.searchsorted(t_c, times, side="right") - 1, 0, t_c.size - 1)
     ia = np.clip(np.searchsorted(t_a, times, side="right") - 1, 0, t_a.size - 1)
     level = (np.abs(roll[ia]) < math.radians(5)) & (np.abs(pitch[ia]) < math.radians(5))
     calm = (np.abs(crt[ic]) < 0.05) & (alt[ic] > 0.3)
-    ok = full & level & calm
-    # require 1 s of continuous hover
-    good = np.zeros_like(ok)
-    start = None
-    for i in range(ok.size + 1):
-        if i < ok.size and ok[i]:
-            if start is None:
-                start = i
-            continue
-        if start is not None and times[i - 1] - times[start] >= 1.0:
-            good[start:i] = True
-        start = None
+    good = _lasting(full & level & calm, times, 1.0)  # require 1 s of continuous hover
     n = int(good.sum())
     if n == 0:
         return None, 0, 0.0, "no hover segment (1 s level, climb rate < 0.05 m/s, above " \
@@ -346,3 +347,36 @@ def _hover_k_f(data: dict[str, list[dict[str, float]]], vehicle: Vehicle,
     k_f = vehicle.weight / float(np.mean(w2[good] * tilt))
     secs = float(np.sum(np.diff(times)[good[:-1]])) if times.size > 1 else 0.0
     return k_f, n, secs, f"from {n} samples of hover, thrust = m g / 4 per rotor"
+
+
+def _speed_squared(esc: list[dict[str, float]], rotors: int) -> tuple[F64, F64,
+                                                                       NDArray[np.bool_]]:
+    """One row per ESC time stamp [s]: the sum of the rotors' squared speeds [rad^2/s^2]
+    and whether every rotor reported at that stamp."""
+    t_e = np.array([m["TimeUS"] for m in esc], dtype=float) * 1e-6
+    inst = np.array([m["Instance"] for m in esc], dtype=int)
+    rpm = np.array([m["RPM"] for m in esc], dtype=float)
+    times = np.unique(t_e)
+    w2 = np.zeros(times.size)
+    count = np.zeros(times.size, dtype=int)
+    pos = np.searchsorted(times, t_e)
+    for k in range(rotors):
+        sel = inst == k
+        w2[pos[sel]] += (rpm[sel] * RPM_TO_RAD_S) ** 2
+        count[pos[sel]] += 1
+    return times, w2, count == rotors
+
+
+def _lasting(ok: NDArray[np.bool_], times: F64, least: float) -> NDArray[np.bool_]:
+    """``ok`` only in runs of consecutive samples spanning at least ``least`` s."""
+    good = np.zeros_like(ok)
+    start = None
+    for i in range(ok.size + 1):
+        if i < ok.size and ok[i]:
+            if start is None:
+                start = i
+            continue
+        if start is not None and times[i - 1] - times[start] >= least:
+            good[start:i] = True
+        start = None
+    return good
