@@ -30,7 +30,7 @@ from rqd.core.modes import Mode, secs
 
 __all__ = ["SPECS", "Action", "Change", "Clear", "Decision", "FailsafeState", "Inputs", "Spec",
            "Thresholds", "Track", "battery_problems", "blocking", "catalogue", "initial",
-           "mark_applied", "update"]
+           "mark_applied", "pack_problems", "update"]
 
 
 class Action(IntEnum):
@@ -147,18 +147,25 @@ Condition = Callable[[Inputs, Thresholds], "str | None"]
 
 def battery_problems(i: Inputs, th: Thresholds) -> tuple[str | None, str | None]:
     """(critical, low): what is wrong with the battery now, or None for each."""
+    return pack_problems(i.voltage, i.remaining, th)
+
+
+def pack_problems(voltage: float | None, remaining: float | None,
+                  th: Thresholds) -> tuple[str | None, str | None]:
+    """(critical, low) for a pack at ``voltage`` [V] with ``remaining`` charge [0..1] (None:
+    unknown): what is wrong, or None for each."""
     crit = low = None
-    if i.voltage is not None:
-        if i.voltage < th.battery_critical_voltage:
-            crit = f"battery critical ({i.voltage:.2f} V < {th.battery_critical_voltage:.2f} V)"
-        elif i.voltage < th.battery_low_voltage:
-            low = f"battery low ({i.voltage:.2f} V < {th.battery_low_voltage:.2f} V)"
-    if i.remaining is not None and crit is None:
-        if i.remaining < th.battery_critical_remaining:
-            crit = (f"battery critical ({100 * i.remaining:.0f} % < "
+    if voltage is not None:
+        if voltage < th.battery_critical_voltage:
+            crit = f"battery critical ({voltage:.2f} V < {th.battery_critical_voltage:.2f} V)"
+        elif voltage < th.battery_low_voltage:
+            low = f"battery low ({voltage:.2f} V < {th.battery_low_voltage:.2f} V)"
+    if remaining is not None and crit is None:
+        if remaining < th.battery_critical_remaining:
+            crit = (f"battery critical ({100 * remaining:.0f} % < "
                     f"{100 * th.battery_critical_remaining:.0f} %)")
-        elif i.remaining < th.battery_low_remaining and low is None:
-            low = f"battery low ({100 * i.remaining:.0f} % < {100 * th.battery_low_remaining:.0f} %)"
+        elif remaining < th.battery_low_remaining and low is None:
+            low = f"battery low ({100 * remaining:.0f} % < {100 * th.battery_low_remaining:.0f} %)"
     return crit, low
 
 
@@ -514,8 +521,11 @@ def update(now: float, inp: Inputs, th: Thresholds, state: FailsafeState, mode: 
         watched = spec.action_for(effective, now - t.since if t.active else 0.0, th) > A.NONE
         msg = spec.condition(inp, th) if watched else None
         conds[spec.kind] = msg
-        tracks.append(_quiet(spec, t, mode, changes) if msg is None
-                      else _raised(spec, t, msg, now, th, effective, changes))
+        if msg is not None:
+            t = _raised(spec, t, msg, now, th, effective, changes)
+        elif t.pending_since is not None or t.active:  # (else nothing to do: the common case)
+            t = _quiet(spec, t, mode, changes)
+        tracks.append(t)
     # the most severe action among active failsafes; apply it if any of them rose
     best, cause, rose = _most_severe(specs, tracks, now, th, effective, changes)
     apply = best if rose and best >= Action.WARN else Action.NONE

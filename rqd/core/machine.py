@@ -250,8 +250,7 @@ class Flags:
         if i.battery is None:
             battery: str | None = "battery state unknown"
         else:
-            crit, low = fs.battery_problems(
-                fs.Inputs(voltage=i.battery.voltage, remaining=i.battery.remaining), th)
+            crit, low = fs.pack_problems(i.battery.voltage, i.battery.remaining, th)
             battery = crit or low
         return cls(fc=LinkFact(i.fc.ok, i.fc.age_s, cfg.links.fc.timeout),
                    servo=LinkFact(i.servo.ok, i.servo.age_s, cfg.links.servo.timeout),
@@ -636,10 +635,8 @@ def _label(mode: Mode, sub: Substate) -> str:
 class _Step:
     """The mutable scratchpad of one step (local to :meth:`Core.step`; never escapes)."""
 
-    def __init__(self, core: Core, now: float, inp: Inputs, state: State,
-                 flags: Flags | None = None) -> None:
-        self.core, self.now, self.inp, self.s = core, now, inp, state
-        self.flags = flags if flags is not None else Flags.of(core.cfg, core.th, now, inp)
+    def __init__(self, core: Core, now: float, inp: Inputs, state: State, flags: Flags) -> None:
+        self.core, self.now, self.inp, self.s, self.flags = core, now, inp, state, flags
         self.cmds: list[Command] = []
         self.events: list[Event] = []
         self.replies: list[ReplyTo] = []
@@ -1095,4 +1092,5 @@ class Core:
                            state: State) -> list[str]:
         """Why ``mode`` could not be entered with these inputs (for tests and status)."""
         from rqd.core.modes import unmet
-        return unmet(mode, _Step(self, now, inputs, state).facts())
+        flags = Flags.of(self.cfg, self.th, now, inputs)
+        return unmet(mode, _Step(self, now, inputs, state, flags).facts())
