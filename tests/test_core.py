@@ -587,3 +587,16 @@ def test_flags_say_why_no_operator_is_there() -> None:
     assert Flags.of(CFG, d.core.th, 0.0, inp).operator_lost == \
         "no operator connected (no liveliness token under rqd/op/*/alive)"
     assert Flags.of(CFG, d.core.th, 0.0, replace(inp, operator=None)).operator_lost is None
+
+
+def test_the_per_mode_tables_name_real_modes_and_state_fields() -> None:
+    from dataclasses import fields
+
+    from rqd.core.machine import _KEEPS, _MEMORY, ON_ENTER, WATCH
+    assert set(ON_ENTER) == set(Mode) - {Mode.LANDED}  # landing flat commands nothing new
+    assert set(WATCH) == {Mode.TAKING_OFF, Mode.LANDING, Mode.TRANSITIONING, Mode.ROLLING}
+    state_fields = {f.name for f in fields(State)}
+    assert set(_MEMORY) <= state_fields
+    assert all(keep <= set(_MEMORY) for keep in _KEEPS.values())
+    assert State().held is _MEMORY["held"]
+    assert all(getattr(State(), k) == v for k, v in _MEMORY.items())
