@@ -25,7 +25,7 @@ from rqd.pipeline.tick import TickResult
 from rqd.runtime.shell import ScriptedRequest, Shell
 from rqd.sim.rig import place
 from rqd.sim.scenario import Start
-from rqd.sim.virtual import VirtualRig, uses_mocap
+from rqd.sim.virtual import VirtualRig, uses_mocap, virtual_time
 
 Frame = tuple[int, bytes]
 
@@ -145,7 +145,7 @@ class FaultSim:
 
     def __init__(self, cfg: Config, start: Start | None = None, world: World | None = None,
                  seed: int = 7) -> None:
-        self.cfg = cfg
+        self.cfg = cfg = virtual_time(cfg)
         self.plant = Plant(cfg.vehicle, rate=cfg.fakes.plant_rate, world=world or World(),
                            seed=cfg.fakes.seed)
         place(self.plant, start or Start(posture="flat"))

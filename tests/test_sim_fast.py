@@ -97,3 +97,22 @@ def test_state_message_has_the_contract_fields(sim_config: Config) -> None:
     assert set(last["energy"]) >= {"joules", "metres", "j_per_m", "watts"}  # type: ignore[arg-type]
     assert set(last["loop"]) >= {"period_s", "late_p99_s", "missed"}  # type: ignore[arg-type]
     assert all(set(h) >= {"ok", "age_s"} for h in last["health"].values())  # type: ignore[union-attr]
+
+
+@pytest.mark.sim
+def test_virtual_time_lifts_the_solvers_wall_clock_limit(sim_config: Config) -> None:
+    """A loaded host must not cut an MPC solve short in virtual time (the same seeds give
+    the same run anywhere): the fast sim and the fault harness run with the limit lifted;
+    the daemon's config keeps its real-time guard."""
+    from fault_harness import FaultSim
+
+    from rqd.sim.fast import FastVehicle
+    from rqd.sim.scenario import load_scenario
+    from rqd.sim.virtual import VIRTUAL_SOLVE_LIMIT
+
+    assert sim_config.controllers.mpc.time_limit < VIRTUAL_SOLVE_LIMIT
+    v = FastVehicle(sim_config, load_scenario("smoke"))
+    assert v.cfg.controllers.mpc.time_limit == VIRTUAL_SOLVE_LIMIT
+    assert v.shell.tick.cfg.controllers.mpc.time_limit == VIRTUAL_SOLVE_LIMIT
+    assert FaultSim(sim_config).tick.cfg.controllers.mpc.time_limit == VIRTUAL_SOLVE_LIMIT
+    assert v.cfg.controllers.mpc.max_iter == sim_config.controllers.mpc.max_iter

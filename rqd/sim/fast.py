@@ -26,7 +26,7 @@ from rqd.sim.metrics import Metrics
 from rqd.sim.pilot import Pilot, angle_max_of
 from rqd.sim.rig import place, truth_sample
 from rqd.sim.scenario import Scenario, ScriptRunner
-from rqd.sim.virtual import VirtualRig, uses_mocap
+from rqd.sim.virtual import VirtualRig, uses_mocap, virtual_time
 
 
 @dataclass
@@ -85,6 +85,7 @@ class FastVehicle:
                  plant: Plant | None = None, live: bool = False) -> None:
         """``live``: serve the run on the config's Foxglove server (``foxglove.listen``)."""
         self.wall0 = time.perf_counter()
+        cfg = virtual_time(cfg)
         self.cfg, self.sc, self.progress = cfg, sc, progress
         self.plant = plant if plant is not None else build_plant(cfg, sc)
         rec: Recorder | None = None

@@ -18,6 +18,18 @@ from rqd.drivers.fake.servo import FakeRmdx
 from rqd.pipeline.pose_source import MocapArrival
 from rqd.sim.inproc import InProcessFc, InProcessIO, InProcessServo
 
+VIRTUAL_SOLVE_LIMIT = 1.0
+"""The MPC's per-solve wall-time limit in virtual time [s] (the schema's largest)."""
+
+
+def virtual_time(cfg: Config) -> Config:
+    """``cfg`` as a virtual-time run uses it: the MPC's per-solve wall-clock limit
+    (``controllers.mpc.time_limit``, a real-time guard) lifted, so that a loaded host cannot
+    cut a solve short and change the flight; OSQP's iteration cap still bounds every solve.
+    Same config and seeds, same run, on any machine."""
+    mpc = cfg.controllers.mpc.model_copy(update={"time_limit": VIRTUAL_SOLVE_LIMIT})
+    return cfg.model_copy(update={"controllers": cfg.controllers.model_copy(update={"mpc": mpc})})
+
 
 def uses_mocap(cfg: Config) -> bool:
     """The config's pose comes from motion capture, so the fakes must make it."""
