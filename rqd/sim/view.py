@@ -4,7 +4,7 @@ tracking error and theta plots, the mode timeline and the event log. This is a s
 a screenshot of Foxglove itself (its app could not be run offline here), drawn with
 matplotlib from the log's own channels: every line on it is decoded from the MCAP file.
 
-    python docs/render_foxglove_view.py out/sim/hybrid/log.mcap docs/foxglove-view.png [T]
+    python -m rqd.sim.view out/sim/hybrid/log.mcap configs/foxglove/view.png [T]
 
 Needs the dev and plots extras (protobuf, matplotlib).
 """
@@ -88,7 +88,7 @@ def main(log: Path, png: Path, t_at: float | None) -> None:
     fig = plt.figure(figsize=(15, 8.5), facecolor="#1e1e24")
     plt.rcParams.update({"text.color": "w", "axes.labelcolor": "w", "xtick.color": "#bbb",
                          "ytick.color": "#bbb", "axes.edgecolor": "#666"})
-    ax = fig.add_axes((0.01, 0.05, 0.57, 0.9), projection="3d", facecolor="#1e1e24")
+    ax: Any = fig.add_axes((0.01, 0.05, 0.57, 0.9), projection="3d", facecolor="#1e1e24")
     ax.set_title(f"3D: /scene in /tf frames at t = {t_at:.2f} s", color="w")
     for e in scene.get("entities", []):
         fr = e.get("frameId", "world")
@@ -99,8 +99,8 @@ def main(log: Path, png: Path, t_at: float | None) -> None:
             c = ln.get("color", {})
             rgb = (c.get("r", 0.0), c.get("g", 0.0), c.get("b", 0.0))
             if ln.get("type") == "LINE_LIST":
-                for a, b in zip(pts[::2], pts[1::2], strict=False):
-                    ax.plot(*zip(a, b, strict=True), color=rgb, lw=2)
+                for p0, p1 in zip(pts[::2], pts[1::2], strict=False):
+                    ax.plot(*zip(p0, p1, strict=True), color=rgb, lw=2)
             else:
                 ax.plot(*zip(*pts, strict=True), color=rgb, lw=2,
                         label=e["id"] if e["id"].startswith(("path", "horizon")) else None)
@@ -146,8 +146,8 @@ def main(log: Path, png: Path, t_at: float | None) -> None:
     for j in range(len(status) - 1):
         t0, d0 = status[j]
         a.axvspan(t0, status[j + 1][0], color=colors(modes.index(d0["mode"])), lw=0)
-    for k, mname in enumerate(modes):
-        a.plot([], [], color=colors(k), lw=6, label=mname)
+    for j, mname in enumerate(modes):
+        a.plot([], [], color=colors(j), lw=6, label=mname)
     a.set_yticks([])
     a.set_title("mode (/plot/status.mode)", fontsize=10)
     a.legend(fontsize=7, ncol=4, loc="upper center", bbox_to_anchor=(0.5, -0.25),
