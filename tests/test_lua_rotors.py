@@ -1,7 +1,8 @@
 """drivers/ardupilot/rqd_rotors.lua run by Lua 5.3 (lupa) against a mock of ArduPilot's bindings.
 
-The mock records what the script does with ``mavlink``, ``SRV_Channels``, ``param``, ``gcs`` and
-``arming``; ``MAVLink/mavlink_msgs`` is replaced by a module whose decode returns the table the
+The mock records what the script does with ``mavlink``, ``SRV_Channels``, ``param``, ``gcs``,
+``arming`` and ``Motors_6DoF``; firmware parameters (``param:get``) default to the vehicle's
+``drivers/ardupilot/rqd.parm``; ``MAVLink/mavlink_msgs`` is replaced by a module whose decode returns the table the
 test queued (ArduPilot's own module does the byte decoding on the flight controller).
 """
 
@@ -17,15 +18,18 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from lupa import lua53
 
+from rqd.config import load_config
 from rqd.config.vehicle import DShot
 from rqd.drivers.rotors import pwm_from_actuator
 
-SCRIPT = Path(__file__).resolve().parent.parent / "drivers" / "ardupilot" / "rqd_rotors.lua"
+ROOT = Path(__file__).resolve().parent.parent
+SCRIPT = ROOT / "drivers" / "ardupilot" / "rqd_rotors.lua"
 
 MOCK = r"""
-mock = { rx = {}, tx = {}, pwm = {}, texts = {}, armed = true, params = {},
+mock = { rx = {}, tx = {}, pwm = {}, texts = {}, armed = true, params = {}, fw = {},
          channels = { [33] = 0, [34] = 1, [35] = 2, [36] = 3 },
-         registered = {}, blocked = {}, init = nil, prefix = nil }
+         registered = {}, blocked = {}, init = nil, prefix = nil, motors = {},
+         motors_init = nil, auth = nil }
 package.preload["MAVLink/mavlink_msgs"] = function()
   local M = {}
   local ids = { COMMAND_LONG = 76, COMMAND_ACK = 77 }
@@ -64,24 +68,57 @@ function param:add_param(key, idx, name, default)
   return true
 end
 function Parameter(name) return { get = function(self) return mock.params[name] end } end
+function param:get(name) return mock.fw[name] end
+Motors_6DoF = {}
+function Motors_6DoF:add_motor(n, r, p, y, t, f, rt, rev, order)
+  mock.motors[#mock.motors + 1] = { n, r, p, y, t, f, rt, rev, order }
+end
+function Motors_6DoF:init(n)
+  mock.motors_init = n
+  return #mock.motors == n
+end
 gcs = {}
 function gcs:send_text(sev, text) mock.texts[#mock.texts + 1] = text end
 arming = {}
 function arming:is_armed() return mock.armed end
+function arming:get_aux_auth_id() return 3 end
+function arming:set_aux_auth_failed(id, text) mock.auth = text end
+function arming:set_aux_auth_passed(id) mock.auth = "passed" end
 """
 
 ACCEPTED, TEMP_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
+PARM = SCRIPT.parent / "rqd.parm"
+
+
+def parm_file() -> dict[str, float]:
+    """drivers/ardupilot/rqd.parm as {name: value} (comment lines skipped)."""
+    out: dict[str, float] = {}
+    for line in PARM.read_text().splitlines():
+        if line.strip() and not line.lstrip().startswith("#"):
+            name, value = line.split()[:2]
+            out[name] = float(value)
+    return out
+
+
+def firmware_params(band: int = 0) -> dict[str, float]:
+    """The FC's parameters with rqd.parm loaded (SERVOn_REVERSED as RQD_FWD_BAND needs)."""
+    fw = {**parm_file(), **{f"SERVO{i}_REVERSED": float(band) for i in range(1, 5)}}
+    return fw
 
 
 class Script:
     """The script loaded into a fresh Lua state with the mock bindings."""
 
-    def __init__(self, params: dict[str, float] | None = None) -> None:
+    def __init__(self, params: dict[str, float] | None = None,
+                 fw: dict[str, float | None] | None = None) -> None:
         self.lua = lua53.LuaRuntime(unpack_returned_tuples=True)
         self.lua.execute(MOCK)
         self.mock: Any = self.lua.globals().mock
         for k, v in (params or {}).items():
             self.mock.params[k] = v
+        band = int((params or {}).get("RQD_FWD_BAND", 0))
+        for k, f in {**firmware_params(band), **(fw or {})}.items():
+            self.mock.fw[k] = f
         chunk = self.lua.eval("load")(SCRIPT.read_text(), "@rqd_rotors.lua")
         assert chunk is not None, "script does not compile"
         self.update, self.period = chunk()
@@ -124,15 +161,71 @@ def test_startup_registers_command_long_and_blocks_187() -> None:
     s = Script()
     assert list(s.mock.registered.values()) == [76]
     assert list(s.mock.blocked.values()) == [187]
-    assert list(s.mock.init.values()) == [1, 10]
+    # queue depth first, then the number of message ids (one depth-1 queue dropped commands)
+    assert list(s.mock.init.values()) == [16, 1]
     assert s.period == 5
     assert s.texts() == ["rqd_rotors: ready"]
+    assert s.mock.auth == "passed"
     s.step()  # nothing queued: nothing sent
     assert s.acks() == [] and s.pwms() == []
 
 
+def test_defaults_equal_the_bundled_config() -> None:
+    cfg = load_config(ROOT / "configs" / "jetson.toml")
+    s = Script()
+    band = {"low": 0, "high": 1}[cfg.vehicle.dshot.forward_band]
+    assert s.mock.params["RQD_FWD_BAND"] == band
+    assert s.mock.params["RQD_TIMEOUT"] == round(cfg.links.rotors.actuator_timeout * 1000)
+
+
+def test_frame_is_the_vehicles_reversible_quad() -> None:
+    """The 6DoF matrix: every motor reversible, roll/pitch from where the rotor sits (paper
+    numbering: 1 front left, 2 front right, 3 back right, 4 back left), yaw from the spin
+    direction in the config, as ArduCopter's quad X factors (+-0.5)."""
+    cfg = load_config(ROOT / "configs" / "jetson.toml")
+    s = Script()
+    motors = [list(s.mock.motors[i].values()) for i in range(1, 5)]
+    assert s.mock.motors_init == 4
+    left, front = [1, -1, -1, 1], [1, 1, -1, -1]
+    for i, (n, roll, pitch, yaw, thr, fwd, right, rev, order) in enumerate(motors):
+        assert n == s.mock.params[f"RQD_FN{i + 1}"] - 33
+        assert (roll, pitch) == (0.5 * left[i], 0.5 * front[i])
+        assert yaw == 0.5 * cfg.vehicle.rotor.spin[i]  # +1: counter-clockwise
+        assert (thr, fwd, right, rev, order) == (1.0, 0.0, 0.0, True, i + 1)
+    assert sorted(n for n, *_ in motors) == [0, 1, 2, 3]
+
+
+@pytest.mark.parametrize(("fw", "params", "why"), [
+    ({"FRAME_CLASS": 1}, {}, "FRAME_CLASS is 1, needs 16"),
+    ({"MOT_PWM_TYPE": 0}, {}, "MOT_PWM_TYPE is 0, needs DShot"),
+    ({"SERVO_BLH_3DMASK": None}, {}, "no SERVO_BLH_3DMASK"),
+    ({"SERVO_BLH_3DMASK": 7}, {}, "SERVO4 (rotor 3) is not in SERVO_BLH_3DMASK"),
+    ({"SERVO2_REVERSED": 1}, {}, "SERVO2_REVERSED is 1, needs 0 for RQD_FWD_BAND 0"),
+    ({}, {"RQD_FN2": 70}, "no output for rotor 2"),
+])
+def test_refuses_to_run_unless_outputs_are_3d_dshot(fw: dict[str, float | None],
+                                                    params: dict[str, float], why: str) -> None:
+    s = Script(params, fw)
+    assert len(s.mock.motors) == 0  # the motors are never set up: ArduCopter will not arm
+    assert s.mock.init is None and len(s.mock.registered) == 0
+    assert s.texts() == ["rqd_rotors: not running: " + s.texts()[0].split(": ", 2)[2]]
+    assert why in s.texts()[0]
+    assert why in s.mock.auth  # arming refused with the reason (PreArm: ...)
+    assert s.period == 10000
+    s.send(0.5, 0.5, 0.5, 0.5)
+    s.step()  # repeats the refusal, touches nothing, answers nothing (ArduPilot: UNSUPPORTED)
+    assert s.pwms() == [] and s.acks() == [] and len(s.texts()) == 2
+
+
+def test_output_check_off_for_sitl_warns() -> None:
+    s = Script({"RQD_OUT_CHK": 0}, {"MOT_PWM_TYPE": 0, "SERVO_BLH_3DMASK": None})
+    assert s.mock.motors_init == 4
+    assert s.texts() == ["rqd_rotors: RQD_OUT_CHK = 0: output checks off (SITL only)",
+                         "rqd_rotors: ready"]
+
+
 def test_values_map_to_pwm_with_timeout_and_are_acked_to_sender() -> None:
-    s = Script()  # RQD_FWD_BAND = 1: forward below 1500
+    s = Script({"RQD_FWD_BAND": 1})  # forward below 1500
     s.send(1.0, -1.0, 0.0, 0.5, chan=2, sysid=245, compid=191)
     s.step()
     # paper rotor 1..4 -> Motor3, Motor1, Motor4, Motor2 -> channels 2, 0, 3, 1 (0-based)
@@ -167,7 +260,7 @@ _scripts = {"low": Script({"RQD_FWD_BAND": 0}), "high": Script({"RQD_FWD_BAND": 
 
 
 def test_nan_leaves_that_rotor_alone() -> None:
-    s = Script()
+    s = Script({"RQD_FWD_BAND": 1})
     s.send(math.nan, 0.2, math.nan, -0.2)
     s.step()
     assert [ch for ch, _, _ in s.pwms()] == [0, 1]
@@ -226,7 +319,8 @@ def test_disarmed_refuses_spinning_but_accepts_stop() -> None:
 
 
 def test_missing_output_fails_with_a_warning() -> None:
-    s = Script({"RQD_FN3": 70})  # no output has function 70
+    s = Script()
+    s.lua.execute("mock.channels[36] = nil")  # rotor 3's Motor4 output gone after start-up
     s.send(0.1, 0.1, 0.1, 0.1)
     s.step()
     assert s.pwms() == [] and s.acks()[0]["result"] == FAILED

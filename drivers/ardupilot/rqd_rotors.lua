@@ -1,18 +1,31 @@
 --[[
-rqd_rotors.lua: per-rotor commands for the Roller-Quadrotor (rqd) on ArduPilot.
+rqd_rotors.lua: the Roller-Quadrotor's motors on ArduCopter (rqd, drivers/ardupilot/INSTALL.md).
 
-ArduPilot has no handler for MAV_CMD_DO_SET_ACTUATOR (187). This script receives it from
-rqd (COMMAND_LONG, params 1..4 = rotors 1..4 in the paper's numbering, each in -1..1; NaN
-leaves that rotor alone; param7 = actuator set, RQD_SET), answers every one with a
-COMMAND_ACK to its sender, and drives each motor output with
-SRV_Channels:set_output_pwm_chan_timeout, so that an output falls back by itself RQD_TIMEOUT
-ms after the last command.
+1. The frame. With FRAME_CLASS = 16 (6DoF scripting) this script defines the four motors as
+   reversible (Motors_6DoF:add_motor; the matrix is the vehicle's geometry and spin directions,
+   configs/roller-quadrotor.toml). ArduCopter's mixer then writes zero thrust, i.e. the trim
+   of 1500 us, whenever it is shut down (disarmed) or at ground idle, and positive thrust above
+   1500 us in flight: on SERVO_BLH_3DMASK outputs 1500 us is DShot 3D stop, so nothing spins
+   disarmed, and an override that times out returns the output to the mixer's zero thrust.
+2. Per-rotor commands. ArduPilot has no handler for MAV_CMD_DO_SET_ACTUATOR (187). This
+   script receives it from rqd (COMMAND_LONG, params 1..4 = rotors 1..4 in the paper's
+   numbering, each in -1..1; NaN leaves that rotor alone; param7 = actuator set, RQD_SET),
+   answers every one with a COMMAND_ACK to its sender, and sets each motor output with
+   SRV_Channels:set_output_pwm_chan_timeout for RQD_TIMEOUT ms; after that the output is the
+   mixer's again (zero thrust on the ground, see 1).
+3. It refuses to run, saying why in a STATUSTEXT every RQD_WARN_S seconds and as an arming
+   refusal ("PreArm: rqd_rotors: ..."), when the frame is not 6DoF scripting, the outputs are
+   not DShot (MOT_PWM_TYPE 4..7) with every rotor in SERVO_BLH_3DMASK, or a rotor output's
+   SERVOn_REVERSED disagrees with RQD_FWD_BAND. The motors are then never set up, and
+   ArduCopter will not arm. RQD_OUT_CHK = 0 skips the output checks: for SITL only, whose
+   outputs are plain PWM that the simulated ESCs read as 3D.
 
 Actuator value a -> PWM (the inverse of drivers/rotors.py, which defines it):
   a = 0 -> 1500 us (stop on a SERVO_BLH_3DMASK output),
   PWM = 1500 + s * floor(500 |a| + 0.5), where s = +1 if a's spin direction lies above
   1500 us: forward (a > 0) is above 1500 when RQD_FWD_BAND = 0 (the low DShot band
-  48..1047 spins forward) and below when RQD_FWD_BAND = 1 (the high band 1048..2047).
+  48..1047 spins forward) and below when RQD_FWD_BAND = 1 (the high band 1048..2047; the
+  motor outputs then need SERVOn_REVERSED = 1 so that the mixer's thrust is forward too).
 
 Results: ACCEPTED (0); TEMPORARILY_REJECTED (1) for non-zero values while disarmed;
 DENIED (2) for a value out of -1..1 or infinite (nothing applied); UNSUPPORTED (3) for
@@ -35,6 +48,7 @@ local RESULT_DENIED = 2
 local RESULT_UNSUPPORTED = 3
 local RESULT_FAILED = 4
 
+local MAV_SEVERITY_CRITICAL = 2
 local MAV_SEVERITY_WARNING = 4
 local MAV_SEVERITY_INFO = 6
 
@@ -46,11 +60,24 @@ local TIMEOUT_MIN_MS = 10
 local TIMEOUT_MAX_MS = 5000
 local UPDATE_MS = 5             -- 200 Hz polling of the receive buffer
 local MAX_MSGS_PER_UPDATE = 8
+local RX_QUEUE = 16            -- receive queue depth (mavlink:init's first argument)
+local REFUSED_TEXT_MS = 10000   -- how often a refusal to run is repeated
+local FRAME_CLASS_6DOF = 16     -- ArduCopter FRAME_CLASS: 6DoF scripting
+local MOTOR1_FUNCTION = 33      -- SERVOn_FUNCTION of Motor1 (Motor n = 32 + n)
+local DSHOT_TYPES = { [4] = true, [5] = true, [6] = true, [7] = true }  -- MOT_PWM_TYPE
+
+-- the vehicle (configs/roller-quadrotor.toml): paper rotors 1 front left, 2 front right,
+-- 3 back right, 4 back left; rotors 1 and 3 spin counter-clockwise seen from above
+-- (vehicle.rotor.spin = [1, -1, 1, -1]). Matrix factors as ArduCopter's quad X (+-0.5):
+-- roll + on the left, pitch + at the front, yaw + for a counter-clockwise rotor.
+local ROTOR_ROLL = { 0.5, -0.5, -0.5, 0.5 }
+local ROTOR_PITCH = { 0.5, 0.5, -0.5, -0.5 }
+local ROTOR_YAW = { 0.5, -0.5, 0.5, -0.5 }
 
 -- parameters ----------------------------------------------------------------------------
 local PARAM_TABLE_KEY = 87
 local PARAM_TABLE_PREFIX = "RQD_"
-assert(param:add_table(PARAM_TABLE_KEY, PARAM_TABLE_PREFIX, 8), "rqd_rotors: no param table")
+assert(param:add_table(PARAM_TABLE_KEY, PARAM_TABLE_PREFIX, 9), "rqd_rotors: no param table")
 
 local function add_param(name, idx, default)
   assert(param:add_param(PARAM_TABLE_KEY, idx, name, default),
@@ -60,7 +87,7 @@ end
 
 local RQD_ENABLE = add_param("ENABLE", 1, 1)
 local RQD_TIMEOUT = add_param("TIMEOUT", 2, 250)     -- ms, = links.rotors.actuator_timeout
-local RQD_FWD_BAND = add_param("FWD_BAND", 3, 1)     -- 0 low, 1 high = vehicle.dshot.forward_band
+local RQD_FWD_BAND = add_param("FWD_BAND", 3, 0)     -- 0 low, 1 high = vehicle.dshot.forward_band
 -- output function driving each rotor (paper numbering 1 FL, 2 FR, 3 BR, 4 BL); defaults are
 -- ArduCopter Quad X motors: FL = Motor3 (35), FR = Motor1 (33), BR = Motor4 (36), BL = Motor2 (34)
 local RQD_FN = {
@@ -70,12 +97,9 @@ local RQD_FN = {
   add_param("FN4", 7, 34),
 }
 local RQD_SET = add_param("SET", 8, 0)
+local RQD_OUT_CHK = add_param("OUT_CHK", 9, 1)     -- 0: skip the 3D DShot checks (SITL only)
 
 -- MAVLink ---------------------------------------------------------------------------------
-mavlink:init(1, 10)
-mavlink:register_rx_msgid(COMMAND_LONG_ID)
--- keep ArduPilot from answering 187 itself with UNSUPPORTED (binding from 4.5 on)
-pcall(function() mavlink:block_command(MAV_CMD_DO_SET_ACTUATOR) end)
 
 local warned = {}
 local function warn_once(key, text)
@@ -203,5 +227,109 @@ local function update()
   return update, UPDATE_MS
 end
 
+-- start-up checks and the frame ----------------------------------------------------------
+local function rotor_channels()
+  local chans = {}
+  for i = 1, N_ROTORS do
+    local chan = SRV_Channels:find_channel(math.floor(RQD_FN[i]:get()))
+    if chan == nil then
+      return nil, string.format("no output for rotor %d (RQD_FN%d = %d)", i, i,
+                                math.floor(RQD_FN[i]:get()))
+    end
+    chans[i] = chan
+  end
+  return chans, nil
+end
+
+-- why the script must not run (nil: it may)
+local function refusal()
+  local frame = param:get("FRAME_CLASS")
+  if frame ~= FRAME_CLASS_6DOF then
+    return string.format("FRAME_CLASS is %s, needs %d (6DoF scripting)", tostring(frame),
+                         FRAME_CLASS_6DOF)
+  end
+  local chans, why = rotor_channels()
+  if chans == nil then
+    return why
+  end
+  if RQD_OUT_CHK:get() == 0 then
+    return nil
+  end
+  local pwm_type = param:get("MOT_PWM_TYPE")
+  if pwm_type == nil or not DSHOT_TYPES[math.floor(pwm_type)] then
+    return string.format("MOT_PWM_TYPE is %s, needs DShot (4..7)", tostring(pwm_type))
+  end
+  local mask = param:get("SERVO_BLH_3DMASK")
+  if mask == nil then
+    return "no SERVO_BLH_3DMASK: this board has no 3D DShot outputs"
+  end
+  mask = math.floor(mask)
+  local want_rev = 0
+  if RQD_FWD_BAND:get() ~= 0 then
+    want_rev = 1
+  end
+  for i = 1, N_ROTORS do
+    local bit = 1 << chans[i]
+    if mask & bit == 0 then
+      return string.format("SERVO%d (rotor %d) is not in SERVO_BLH_3DMASK (%d)", chans[i] + 1,
+                           i, mask)
+    end
+    local name = string.format("SERVO%d_REVERSED", chans[i] + 1)
+    local rev = param:get(name)
+    if rev == nil or math.floor(rev) ~= want_rev then
+      return string.format("%s is %s, needs %d for RQD_FWD_BAND %d", name, tostring(rev),
+                           want_rev, math.floor(RQD_FWD_BAND:get()))
+    end
+  end
+  return nil
+end
+
+-- define the reversible motors; nil on success, else why not
+local function setup_frame()
+  for i = 1, N_ROTORS do
+    local motor = math.floor(RQD_FN[i]:get()) - MOTOR1_FUNCTION
+    Motors_6DoF:add_motor(motor, ROTOR_ROLL[i], ROTOR_PITCH[i], ROTOR_YAW[i], 1.0, 0.0, 0.0,
+                          true, i)
+  end
+  if not Motors_6DoF:init(N_ROTORS) then
+    return string.format("6DoF frame: motors not set up (RQD_FN1..4 must be Motor1..%d)",
+                         N_ROTORS)
+  end
+  return nil
+end
+
+local auth_id = nil
+pcall(function() auth_id = arming:get_aux_auth_id() end)
+
+local function refuse(why)
+  local text = "rqd_rotors: not running: " .. why
+  if auth_id ~= nil then
+    arming:set_aux_auth_failed(auth_id, "rqd_rotors: " .. why)
+  end
+  local function repeat_text()
+    gcs:send_text(MAV_SEVERITY_CRITICAL, text)
+    return repeat_text, REFUSED_TEXT_MS
+  end
+  return repeat_text()
+end
+
+local why = refusal()
+if why == nil then
+  why = setup_frame()
+end
+if why ~= nil then
+  return refuse(why)
+end
+
+mavlink:init(RX_QUEUE, 1)
+mavlink:register_rx_msgid(COMMAND_LONG_ID)
+-- keep ArduPilot from answering 187 itself with UNSUPPORTED (binding from 4.5 on)
+pcall(function() mavlink:block_command(MAV_CMD_DO_SET_ACTUATOR) end)
+if auth_id ~= nil then
+  arming:set_aux_auth_passed(auth_id)
+end
+if RQD_OUT_CHK:get() == 0 then
+  gcs:send_text(MAV_SEVERITY_WARNING, "rqd_rotors: RQD_OUT_CHK = 0: output checks off (SITL only)")
+end
 gcs:send_text(MAV_SEVERITY_INFO, "rqd_rotors: ready")
 return update()
