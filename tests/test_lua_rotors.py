@@ -196,20 +196,20 @@ def test_frame_is_the_vehicles_reversible_quad() -> None:
 
 
 @pytest.mark.parametrize(("fw", "params", "why"), [
-    ({"FRAME_CLASS": 1}, {}, "FRAME_CLASS is 1, needs 16"),
-    ({"MOT_PWM_TYPE": 0}, {}, "MOT_PWM_TYPE is 0, needs DShot"),
+    ({"FRAME_CLASS": 1}, {}, "FRAME_CLASS 1, needs 16"),
+    ({"MOT_PWM_TYPE": 0}, {}, "MOT_PWM_TYPE 0, needs DShot"),
     ({"SERVO_BLH_3DMASK": None}, {}, "no SERVO_BLH_3DMASK"),
-    ({"SERVO_BLH_3DMASK": 7}, {}, "SERVO4 (rotor 3) is not in SERVO_BLH_3DMASK"),
-    ({"SERVO2_REVERSED": 1}, {}, "SERVO2_REVERSED is 1, needs 0 for RQD_FWD_BAND 0"),
-    ({}, {"RQD_FN2": 70}, "no output for rotor 2"),
+    ({"SERVO_BLH_3DMASK": 7}, {}, "SERVO4 not in SERVO_BLH_3DMASK"),
+    ({"SERVO2_REVERSED": 1}, {}, "SERVO2_REVERSED must be 0"),
+    ({}, {"RQD_FN2": 70}, "no output for RQD_FN2"),
 ])
 def test_refuses_to_run_unless_outputs_are_3d_dshot(fw: dict[str, float | None],
                                                     params: dict[str, float], why: str) -> None:
     s = Script(params, fw)
     assert len(s.mock.motors) == 0  # the motors are never set up: ArduCopter will not arm
     assert s.mock.init is None and len(s.mock.registered) == 0
-    assert s.texts() == ["rqd_rotors: not running: " + s.texts()[0].split(": ", 2)[2]]
-    assert why in s.texts()[0]
+    assert s.texts()[0] == "rqd_rotors off: " + s.mock.auth.split(": ", 1)[1]
+    assert why in s.texts()[0] and len(s.texts()[0]) <= 50  # one STATUSTEXT
     assert why in s.mock.auth  # arming refused with the reason (PreArm: ...)
     assert s.period == 10000
     s.send(0.5, 0.5, 0.5, 0.5)
@@ -217,11 +217,12 @@ def test_refuses_to_run_unless_outputs_are_3d_dshot(fw: dict[str, float | None],
     assert s.pwms() == [] and s.acks() == [] and len(s.texts()) == 2
 
 
-def test_output_check_off_for_sitl_warns() -> None:
-    s = Script({"RQD_OUT_CHK": 0}, {"MOT_PWM_TYPE": 0, "SERVO_BLH_3DMASK": None})
+def test_output_checks_skipped_only_in_sitl() -> None:
+    no_dshot: dict[str, float | None] = {"MOT_PWM_TYPE": 0, "SERVO_BLH_3DMASK": None}
+    assert Script(fw=no_dshot).mock.motors_init is None
+    s = Script(fw={**no_dshot, "SIM_SPEEDUP": 1.0})  # SITL's own parameter
     assert s.mock.motors_init == 4
-    assert s.texts() == ["rqd_rotors: RQD_OUT_CHK = 0: output checks off (SITL only)",
-                         "rqd_rotors: ready"]
+    assert s.texts() == ["rqd_rotors: SITL, output checks skipped", "rqd_rotors: ready"]
 
 
 def test_values_map_to_pwm_with_timeout_and_are_acked_to_sender() -> None:

@@ -17,8 +17,9 @@ rqd_rotors.lua: the Roller-Quadrotor's motors on ArduCopter (rqd, drivers/ardupi
    refusal ("PreArm: rqd_rotors: ..."), when the frame is not 6DoF scripting, the outputs are
    not DShot (MOT_PWM_TYPE 4..7) with every rotor in SERVO_BLH_3DMASK, or a rotor output's
    SERVOn_REVERSED disagrees with RQD_FWD_BAND. The motors are then never set up, and
-   ArduCopter will not arm. RQD_OUT_CHK = 0 skips the output checks: for SITL only, whose
-   outputs are plain PWM that the simulated ESCs read as 3D.
+   ArduCopter will not arm ("PreArm: Motors: Check frame class and type"). The output checks
+   are skipped in SITL only (recognised by its SIM_SPEEDUP parameter), whose outputs are plain
+   PWM that the simulated ESCs read as 3D.
 
 Actuator value a -> PWM (the inverse of drivers/rotors.py, which defines it):
   a = 0 -> 1500 us (stop on a SERVO_BLH_3DMASK output),
@@ -59,7 +60,7 @@ local VALUE_TOLERANCE = 1e-6    -- float32 rounding of +-1
 local TIMEOUT_MIN_MS = 10
 local TIMEOUT_MAX_MS = 5000
 local UPDATE_MS = 5             -- 200 Hz polling of the receive buffer
-local MAX_MSGS_PER_UPDATE = 8
+local MAX_MSGS_PER_UPDATE = 4
 local RX_QUEUE = 16            -- receive queue depth (mavlink:init's first argument)
 local REFUSED_TEXT_MS = 10000   -- how often a refusal to run is repeated
 local FRAME_CLASS_6DOF = 16     -- ArduCopter FRAME_CLASS: 6DoF scripting
@@ -77,7 +78,7 @@ local ROTOR_YAW = { 0.5, -0.5, 0.5, -0.5 }
 -- parameters ----------------------------------------------------------------------------
 local PARAM_TABLE_KEY = 87
 local PARAM_TABLE_PREFIX = "RQD_"
-assert(param:add_table(PARAM_TABLE_KEY, PARAM_TABLE_PREFIX, 9), "rqd_rotors: no param table")
+assert(param:add_table(PARAM_TABLE_KEY, PARAM_TABLE_PREFIX, 8), "rqd_rotors: no param table")
 
 local function add_param(name, idx, default)
   assert(param:add_param(PARAM_TABLE_KEY, idx, name, default),
@@ -97,7 +98,6 @@ local RQD_FN = {
   add_param("FN4", 7, 34),
 }
 local RQD_SET = add_param("SET", 8, 0)
-local RQD_OUT_CHK = add_param("OUT_CHK", 9, 1)     -- 0: skip the 3D DShot checks (SITL only)
 
 -- MAVLink ---------------------------------------------------------------------------------
 
@@ -233,35 +233,38 @@ local function rotor_channels()
   for i = 1, N_ROTORS do
     local chan = SRV_Channels:find_channel(math.floor(RQD_FN[i]:get()))
     if chan == nil then
-      return nil, string.format("no output for rotor %d (RQD_FN%d = %d)", i, i,
-                                math.floor(RQD_FN[i]:get()))
+      return nil, string.format("no output for RQD_FN%d", i)
     end
     chans[i] = chan
   end
   return chans, nil
 end
 
+-- SITL has SIM_* parameters, a flight controller never
+local function is_sitl()
+  return param:get("SIM_SPEEDUP") ~= nil
+end
+
 -- why the script must not run (nil: it may)
 local function refusal()
   local frame = param:get("FRAME_CLASS")
   if frame ~= FRAME_CLASS_6DOF then
-    return string.format("FRAME_CLASS is %s, needs %d (6DoF scripting)", tostring(frame),
-                         FRAME_CLASS_6DOF)
+    return string.format("FRAME_CLASS %s, needs %d", tostring(frame), FRAME_CLASS_6DOF)
   end
   local chans, why = rotor_channels()
   if chans == nil then
     return why
   end
-  if RQD_OUT_CHK:get() == 0 then
+  if is_sitl() then
     return nil
   end
   local pwm_type = param:get("MOT_PWM_TYPE")
   if pwm_type == nil or not DSHOT_TYPES[math.floor(pwm_type)] then
-    return string.format("MOT_PWM_TYPE is %s, needs DShot (4..7)", tostring(pwm_type))
+    return string.format("MOT_PWM_TYPE %s, needs DShot 4..7", tostring(pwm_type))
   end
   local mask = param:get("SERVO_BLH_3DMASK")
   if mask == nil then
-    return "no SERVO_BLH_3DMASK: this board has no 3D DShot outputs"
+    return "no SERVO_BLH_3DMASK (no DShot)"
   end
   mask = math.floor(mask)
   local want_rev = 0
@@ -271,14 +274,12 @@ local function refusal()
   for i = 1, N_ROTORS do
     local bit = 1 << chans[i]
     if mask & bit == 0 then
-      return string.format("SERVO%d (rotor %d) is not in SERVO_BLH_3DMASK (%d)", chans[i] + 1,
-                           i, mask)
+      return string.format("SERVO%d not in SERVO_BLH_3DMASK", chans[i] + 1)
     end
     local name = string.format("SERVO%d_REVERSED", chans[i] + 1)
     local rev = param:get(name)
     if rev == nil or math.floor(rev) ~= want_rev then
-      return string.format("%s is %s, needs %d for RQD_FWD_BAND %d", name, tostring(rev),
-                           want_rev, math.floor(RQD_FWD_BAND:get()))
+      return string.format("%s must be %d (FWD_BAND)", name, want_rev)
     end
   end
   return nil
@@ -292,8 +293,7 @@ local function setup_frame()
                           true, i)
   end
   if not Motors_6DoF:init(N_ROTORS) then
-    return string.format("6DoF frame: motors not set up (RQD_FN1..4 must be Motor1..%d)",
-                         N_ROTORS)
+    return "6DoF motors not set up (RQD_FNn: Motor1..4)"
   end
   return nil
 end
@@ -302,7 +302,7 @@ local auth_id = nil
 pcall(function() auth_id = arming:get_aux_auth_id() end)
 
 local function refuse(why)
-  local text = "rqd_rotors: not running: " .. why
+  local text = "rqd_rotors off: " .. why
   if auth_id ~= nil then
     arming:set_aux_auth_failed(auth_id, "rqd_rotors: " .. why)
   end
@@ -328,8 +328,8 @@ pcall(function() mavlink:block_command(MAV_CMD_DO_SET_ACTUATOR) end)
 if auth_id ~= nil then
   arming:set_aux_auth_passed(auth_id)
 end
-if RQD_OUT_CHK:get() == 0 then
-  gcs:send_text(MAV_SEVERITY_WARNING, "rqd_rotors: RQD_OUT_CHK = 0: output checks off (SITL only)")
+if is_sitl() then
+  gcs:send_text(MAV_SEVERITY_WARNING, "rqd_rotors: SITL, output checks skipped")
 end
 gcs:send_text(MAV_SEVERITY_INFO, "rqd_rotors: ready")
 return update()
