@@ -8,11 +8,28 @@ lands and changes mode; streams GUIDED position or velocity setpoints at
 ``cfg.setpoint_rate``; sends the rotors' MAV_CMD_DO_SET_ACTUATOR; declares the link lost and
 reconnects (drivers/base.py supervises) when nothing arrives from the FC for ``cfg.timeout``.
 
-Link liveness: every good message from the FC (its HEARTBEAT and the telemetry it streams at
-10-50 Hz) refreshes the link, so a 1.5 s timeout detects a dead link quickly although ArduPilot
-sends HEARTBEAT only at 1 Hz (heartbeats alone would make a 1.5 s timeout trip on one lost
-packet and show "degraded" half of every second). A missing HEARTBEAT alone drops the link
-after :data:`HEARTBEAT_LOSS` (3 s, MAVSDK's own rule); its age is ``telemetry.heartbeat``'s.
+Telemetry on request: ArduCopter 4.7 streams nothing unless asked (every ``MAVn_*`` rate is
+0), so the driver asks for every message it depends on (:data:`STREAMS`, one
+MAV_CMD_SET_MESSAGE_INTERVAL each) when the link comes up, and again whenever the FC's
+heartbeat flows but that telemetry does not (:data:`STREAM_GAP`; an FC that rebooted has
+forgotten the intervals).
+
+Link liveness is judged on telemetry, not heartbeats: only the streamed telemetry refreshes
+the link, so an FC that answers heartbeats but streams nothing shows degraded, then lost (and
+is reconnected). A missing HEARTBEAT alone also drops the link after :data:`HEARTBEAT_LOSS`
+(3 s, MAVSDK's own rule); its age is ``telemetry.heartbeat``'s.
+
+Preflight at connect: the firmware version (AUTOPILOT_VERSION) and the parameters rqd relies
+on (:data:`PREFLIGHT_PARAMS`, 4.5 to 4.7 names) are read; what is missing or wrong is in
+:attr:`FcDriver.preflight` by parameter name, and :meth:`FcDriver.arm` refuses with it.
+With external navigation as the EKF's position source (``EK3_SRC1_POSXY`` = 6) the driver
+sets the EKF origin (SET_GPS_GLOBAL_ORIGIN, ``cfg.ekf_origin``) each time it asks for the
+streams, so after every boot too.
+
+Arming (:meth:`FcDriver.arm`) goes through COMMAND_LONG 400 so that the FC's own answer comes
+back: from a mode ArduCopter cannot arm in (LAND, BRAKE, RTL, AUTO, ...) the driver first
+switches to GUIDED (STABILIZE when the FC has no position); a refusal raises at once with the
+ack's result and the ``PreArm:`` / ``Arm:`` texts the FC sent with it.
 
 Frames: rqd is ENU (world) and FLU (body); MAVLink is NED and FRD. The conversion lives in
 :func:`ned_to_enu`, :func:`enu_to_ned`, :func:`euler_frd_ned_to_flu_enu` and
@@ -107,6 +124,35 @@ COPTER_MODES: dict[int, str] = dict(mavutil.mode_mapping_acm)
 """ArduCopter custom_mode number -> name (STABILIZE 0, GUIDED 4, LAND 9, BRAKE 17, ...)."""
 COPTER_MODE_NUMBERS: dict[str, int] = {v: k for k, v in COPTER_MODES.items()}
 HEARTBEAT_LOSS = 3.0
+STREAMS: dict[int, float] = {
+    mavlink.MAVLINK_MSG_ID_ATTITUDE: 50.0,
+    mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 25.0,
+    mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0,
+    mavlink.MAVLINK_MSG_ID_SYS_STATUS: 2.0,
+    mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: 2.0,
+    mavlink.MAVLINK_MSG_ID_ESC_TELEMETRY_1_TO_4: 10.0,
+}
+"""Message id -> rate [Hz] the driver asks the FC for (MAV_CMD_SET_MESSAGE_INTERVAL)."""
+STREAM_GAP = 1.0
+"""Heartbeats arrive but no ATTITUDE for this long [s]: ask for the streams again."""
+MIN_FIRMWARE = (4, 5)
+"""Oldest ArduCopter (major, minor) rqd is tested against."""
+ARMABLE_MODES = frozenset({"STABILIZE", "ACRO", "ALT_HOLD", "GUIDED", "LOITER", "POSHOLD",
+                           "DRIFT", "SPORT", "FLOWHOLD", "GUIDED_NOGPS"})
+"""ArduCopter modes it arms in (LAND, BRAKE, RTL, AUTO, ... refuse: "mode not armable")."""
+EKF_SOURCE_EXTNAV = 6
+"""EK3_SRC1_POSXY value of external navigation."""
+PREFLIGHT_PARAMS: tuple[tuple[str, ...], ...] = (
+    ("MAV_GCS_SYSID", "SYSID_MYGCS"),
+    ("DISARM_DELAY",),
+    ("FRAME_CLASS",),
+    ("EK3_SRC1_POSXY",),
+)
+"""Parameters read at connect; each tuple holds one parameter's names, newest (4.7) first."""
+FRAME_CLASS_6DOF = 16
+"""FRAME_CLASS of the 6DoF scripting frame the rotor script defines (drivers/ardupilot)."""
+TEXTS_AFTER_ACK = 0.3
+"""How long [s] after a refused arm the driver waits for the FC's PreArm texts."""
 """No HEARTBEAT this long [s] also drops the link, even while other messages flow (ArduPilot
 sends it at 1 Hz; MAVSDK itself gives a system up after 3 s)."""
 VISION_IN_FLIGHT = 4
@@ -241,6 +287,12 @@ class FcTelemetry:
     """MAV_RESULT of the last COMMAND_ACK for DO_SET_ACTUATOR."""
     counts: dict[str, int] = field(default_factory=dict)
     """Messages received per kind since start."""
+    texts: list[Measurement[str]] = field(default_factory=list)
+    """The FC's latest STATUSTEXTs (at most 20)."""
+    params: dict[str, float] = field(default_factory=dict)
+    """Parameters read at connect (:data:`PREFLIGHT_PARAMS`), by the name the FC uses."""
+    firmware: tuple[int, int, int] | None = None
+    """ArduCopter version (major, minor, patch) from AUTOPILOT_VERSION."""
 
 
 # ---- decoding of mavlink_direct JSON (pure; bad input -> ValueError naming the problem) ------
@@ -330,6 +382,41 @@ def actuator_json(cfg: FlightControllerLink, values: Sequence[float]) -> str:
             raise ValueError(f"DO_SET_ACTUATOR value {i + 1}: {v} outside -1..1")
     return command_long_json(cfg, MAV_CMD_DO_SET_ACTUATOR,
                              [*(float(v) for v in values), None, None, float(ACTUATOR_SET)])
+
+
+def preflight_problems(params: dict[str, float], firmware: tuple[int, int, int] | None,
+                       complete: bool) -> list[str]:
+    """What is missing or wrong for rqd, by parameter name (empty: all good).
+
+    ``params`` as read (by the name the firmware uses), ``complete`` once every read was
+    answered or given up on.
+    """
+    out: list[str] = []
+    if firmware is None:
+        if complete:
+            out.append("firmware version unknown (no AUTOPILOT_VERSION)")
+    elif firmware[:2] < MIN_FIRMWARE:
+        out.append(f"ArduCopter {'.'.join(map(str, firmware))} is older than "
+                   f"{'.'.join(map(str, MIN_FIRMWARE))}")
+    for names in PREFLIGHT_PARAMS:
+        have = [n for n in names if n in params]
+        if not have:
+            if complete:
+                out.append(f"{' / '.join(names)}: no such parameter on the FC")
+            continue
+        name, v = have[0], params[have[0]]
+        if name == "DISARM_DELAY" and v != 0:
+            out.append(f"DISARM_DELAY is {v:g}, must be 0 (ArduCopter disarms a vehicle "
+                       "rolling on the ground after that many seconds)")
+        elif name == "FRAME_CLASS" and v != FRAME_CLASS_6DOF:
+            out.append(f"FRAME_CLASS is {v:g}, must be {FRAME_CLASS_6DOF} (6DoF scripting "
+                       "with rqd_rotors.lua: zero thrust at 1500 us)")
+    return out
+
+
+def _version(sw: int) -> tuple[int, int, int]:
+    """AUTOPILOT_VERSION.flight_sw_version -> (major, minor, patch)."""
+    return (sw >> 24) & 0xFF, (sw >> 16) & 0xFF, (sw >> 8) & 0xFF
 
 
 # ---- errors ----------------------------------------------------------------------------------
@@ -426,6 +513,14 @@ class FcDriver(Driver):
         self._connected_at = 0.0
         self._hop: SigningHop | None = None
         """MAVLink signing between MAVSDK and the FC (``cfg.signing``), else None."""
+        self._setup_task: asyncio.Task[None] | None = None
+        self._streams_asked_at: float | None = None
+        self._preflight_complete = False
+        self.preflight: list[str] = []
+        """What the preflight check found missing or wrong (empty: nothing, or not read yet;
+        see :attr:`preflight_complete`)."""
+        self.stream_requests = 0
+        """Times the driver asked the FC for its streams (connects and re-requests)."""
 
     # ---- lifecycle ------------------------------------------------------------------------
     async def start(self) -> None:
@@ -550,7 +645,8 @@ class FcDriver(Driver):
         subs: list[tuple[Any, Callable[[Any], None]]] = []  # (handle, unsubscribe)
         direct_handlers: tuple[tuple[str, Callable[[Any], object]], ...] = (
             ("HEARTBEAT", self._on_heartbeat), ("ESC_TELEMETRY_1_TO_4", self._on_esc),
-            ("COMMAND_ACK", self._on_ack))
+            ("COMMAND_ACK", self._on_ack), ("STATUSTEXT", self._on_text),
+            ("PARAM_VALUE", self._on_param), ("AUTOPILOT_VERSION", self._on_version))
         for name, handler in direct_handlers:
             h = direct.subscribe_message(name, hand(handler))
             subs.append((h, direct.unsubscribe_message))
@@ -586,6 +682,8 @@ class FcDriver(Driver):
             hb_age = now - since
             if hb_age > hb_limit:
                 raise DriverError(f"fc: no HEARTBEAT for {hb_age:.2f} s (limit {hb_limit:g} s)")
+            if self._streams_due(now):
+                self._start_setup()
             if self._setpoint is not None:
                 self._push_setpoint(self._setpoint)
             nxt += period
@@ -594,7 +692,95 @@ class FcDriver(Driver):
                 nxt = now + period
             await asyncio.sleep(min(nxt - now, self.timeout / 4))
 
+    # ---- streams, preflight, EKF origin ------------------------------------------------------
+    def _streams_due(self, now: float) -> bool:
+        """Ask for the streams: never asked this session, or heartbeats flow while the
+        attitude stream does not (an FC that rebooted forgot the intervals)."""
+        task = self._setup_task
+        if task is not None and not task.done():
+            return False
+        asked = self._streams_asked_at
+        if asked is None:
+            return True
+        att = self.telemetry.attitude
+        hb = self.telemetry.heartbeat
+        last = asked if att is None else max(att.stamp, asked)
+        hb_fresh = hb is not None and now - hb.stamp < HEARTBEAT_LOSS
+        return hb_fresh and now - last > STREAM_GAP
+
+    def _start_setup(self) -> None:
+        self._streams_asked_at = self.clock()
+        self._setup_task = asyncio.get_running_loop().create_task(
+            self._setup(self._session), name="fc-setup")
+
+    async def _setup(self, session: int) -> None:
+        """Ask for the streams; once per connection read version and parameters; set the
+        EKF origin when the position source is external navigation. Failures are counted
+        link errors (the next gap asks again)."""
+        try:
+            self.stream_requests += 1
+            for mid, rate in STREAMS.items():
+                await self.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                                        [float(mid), 1e6 / rate], f"stream {mid}")
+            if not self._preflight_complete:
+                await self._read_preflight(session)
+            if self.telemetry.params.get("EK3_SRC1_POSXY") == EKF_SOURCE_EXTNAV:
+                self._send_direct("SET_GPS_GLOBAL_ORIGIN", self._origin_json())
+        except (DriverError, ValueError) as e:
+            if session == self._session:
+                self._count_error(f"setup: {e}")
+
+    async def _read_preflight(self, session: int) -> None:
+        tel = self.telemetry
+        with contextlib.suppress(DriverError):
+            await self.command_long(mavlink.MAV_CMD_REQUEST_MESSAGE,
+                                    [float(mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)],
+                                    "request AUTOPILOT_VERSION")
+        names = [n for group in PREFLIGHT_PARAMS for n in group]
+        for _ in range(3):
+            for n in names:
+                if n not in tel.params:
+                    self._send_direct("PARAM_REQUEST_READ", json.dumps(
+                        {"target_system": self.cfg.target_system,
+                         "target_component": self.cfg.target_component,
+                         "param_id": n, "param_index": -1}))
+            await asyncio.sleep(0.5)
+            if session != self._session:
+                return
+            if all(any(n in tel.params for n in g) for g in PREFLIGHT_PARAMS) \
+                    and tel.firmware is not None:
+                break
+        self._preflight_complete = True
+        self.preflight = preflight_problems(tel.params, tel.firmware, True)
+
+    @property
+    def preflight_complete(self) -> bool:
+        """The preflight check has run on this connection."""
+        return self._preflight_complete
+
+    def _origin_json(self) -> str:
+        lat, lon, alt = self.cfg.ekf_origin
+        return json.dumps({"target_system": self.cfg.target_system,
+                           "latitude": round(lat * 1e7), "longitude": round(lon * 1e7),
+                           "altitude": round(alt * 1000), "time_usec": 0})
+
+    def _send_direct(self, name: str, fields_json: str) -> None:
+        """Fire-and-forget one message through mavlink_direct (the sending thread)."""
+        from mavsdk.plugins.mavlink_direct import MavlinkMessage
+
+        direct, tx = self._direct, self._tx
+        if direct is None or tx is None:
+            return
+        msg = MavlinkMessage(name, self.cfg.system_id, self.cfg.component_id,
+                             self.cfg.target_system, self.cfg.target_component, fields_json)
+        tx.submit(direct.send_message, msg).add_done_callback(self._tx_done)
+
     async def _close(self) -> None:
+        task, self._setup_task = self._setup_task, None
+        if task is not None:
+            task.cancel()
+        self._streams_asked_at = None
+        self._preflight_complete = False
         with self._build_lock:
             self._session += 1  # late callbacks and builds of the old session are ignored
             built, self._built = self._built, None
@@ -656,7 +842,36 @@ class FcDriver(Driver):
             return False
         self.telemetry.heartbeat = Measurement(parse_heartbeat(msg.fields_json), self.clock())
         self._count("heartbeat")
-        return True
+        return False  # the link is judged on telemetry (the module docstring)
+
+    def _on_text(self, msg: Any) -> bool:
+        if not self._from_fc(msg):
+            return False
+        text = _fields(msg.fields_json, "STATUSTEXT").get("text")
+        if not isinstance(text, str):
+            raise ValueError(f"STATUSTEXT.text: expected a string, got {text!r}")
+        texts = self.telemetry.texts
+        texts.append(Measurement(text.rstrip("\x00"), self.clock()))
+        del texts[:-20]
+        self._count("text")
+        return False
+
+    def _on_param(self, msg: Any) -> bool:
+        if not self._from_fc(msg):
+            return False
+        d = _fields(msg.fields_json, "PARAM_VALUE")
+        name = d.get("param_id")
+        if not isinstance(name, str):
+            raise ValueError(f"PARAM_VALUE.param_id: expected a string, got {name!r}")
+        self.telemetry.params[name.rstrip("\x00")] = _num(d, "param_value", "PARAM_VALUE")
+        return False
+
+    def _on_version(self, msg: Any) -> bool:
+        if not self._from_fc(msg):
+            return False
+        d = _fields(msg.fields_json, "AUTOPILOT_VERSION")
+        self.telemetry.firmware = _version(int(_num(d, "flight_sw_version", "AUTOPILOT_VERSION")))
+        return False
 
     def _on_esc(self, msg: Any) -> bool:
         if not self._from_fc(msg):
@@ -747,9 +962,33 @@ class FcDriver(Driver):
         raise FcCommandError(what, result.name)
 
     async def arm(self) -> None:
-        """Arm (MAV_CMD_COMPONENT_ARM_DISARM 1); raises if refused or unanswered."""
+        """Arm from an armable mode; raises at once with the FC's reason if it refuses.
+
+        Refused before asking when the preflight check found a problem. From LAND, BRAKE,
+        RTL, AUTO, ... it first switches to GUIDED (STABILIZE without a position). The FC's
+        refusal: FcCommandError naming the ack's result and its ``PreArm:`` / ``Arm:`` texts.
+        """
         self._require("arm")
-        await self._action_call("arm", self._action.arm_async)
+        if self.preflight:
+            raise FcCommandError("arm", "preflight: " + "; ".join(self.preflight))
+        if self.armed:
+            return
+        mode = self.mode
+        if mode is not None and mode not in ARMABLE_MODES:
+            await self.set_mode("GUIDED" if self._has_position() else "STABILIZE")
+        since = self.clock()
+        result = await self.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, [1.0], "arm")
+        if result == MAV_RESULT_ACCEPTED:
+            return
+        await asyncio.sleep(TEXTS_AFTER_ACK)  # the texts may trail the ack
+        why = [t.value for t in self.telemetry.texts
+               if t.stamp >= since - TEXTS_AFTER_ACK and t.value.startswith(("PreArm", "Arm"))]
+        raise FcCommandError("arm", MAV_RESULT_NAMES.get(result, str(result))
+                             + (": " + "; ".join(dict.fromkeys(why)) if why else ""))
+
+    def _has_position(self) -> bool:
+        pv = self.telemetry.position_velocity
+        return pv is not None and pv.age(self.clock()) < self.timeout
 
     async def disarm(self) -> None:
         """Disarm (ArduPilot refuses in flight)."""

@@ -23,9 +23,12 @@ The resolution is that of the PWM: 500 steps per spin direction.
 
 Driver part: :class:`RotorDriver` keeps the latest command and sends it at
 ``cfg.links.rotors.rate`` through the flight controller driver (fire-and-forget COMMAND_LONG,
-see drivers/fc.py); a command older than ``actuator_timeout`` is not refreshed, so the rotors
-stop by the flight controller's own timeout when the core stops commanding. The rotor link's
-health is the age of the last accepted COMMAND_ACK for 187 (the script answers every one).
+see drivers/fc.py), only while the FC is armed; a command older than ``actuator_timeout`` is
+not refreshed. Either way the rotors come to zero thrust by the flight controller itself: the
+script's override expires after ``RQD_TIMEOUT`` and the output returns to ArduCopter's 6DoF
+mixer, whose shut-down and ground-idle output is 1500 us, a 3D DShot stop
+(drivers/ardupilot/INSTALL.md). The rotor link's health is the age of the last accepted
+COMMAND_ACK for 187 (the script answers every one).
 """
 
 from __future__ import annotations
@@ -309,6 +312,11 @@ class ActuatorSink(Protocol):
         """Clock time [s] of the last 187 handed to MAVSDK, None if none yet."""
         ...
 
+    @property
+    def armed(self) -> bool | None:
+        """The FC's armed state (None before its first heartbeat)."""
+        ...
+
 
 class RotorDriver:
     """Streams the latest rotor command to the flight controller at ``cfg.rate``.
@@ -345,19 +353,24 @@ class RotorDriver:
         return self._sent
 
     def tick(self) -> bool:
-        """Send the latest command if it is fresher than actuator_timeout; True if sent."""
+        """Send the latest command if it is fresher than actuator_timeout and the FC is
+        armed; True if sent. Nothing goes out while disarmed: the FC's mixer holds zero
+        thrust then (drivers/ardupilot/INSTALL.md), and no command could change that."""
         m = self._latest
         if m is None or m.age(self.clock()) > self.cfg.actuator_timeout:
+            return False
+        if self.sink.armed is not True:
             return False
         self.sink.send_actuators([float(x) for x in m.value.actuator])
         self._sent += 1
         return True
 
     def stop_rotors(self) -> None:
-        """Command all rotors to stop now (and keep streaming the stop)."""
+        """Command all rotors to stop now (and keep streaming the stop while armed)."""
         self._latest = Measurement(stop_command(self.vehicle), self.clock())
-        self.sink.send_actuators([0.0] * N_ROTORS)
-        self._sent += 1
+        if self.sink.armed is True:
+            self.sink.send_actuators([0.0] * N_ROTORS)
+            self._sent += 1
 
     async def start(self) -> None:
         """Start the stream task."""

@@ -149,6 +149,7 @@ class Sink:
         self.ack: Measurement[int] | None = None
         self.sent_at: float | None = None
         self.now = 0.0
+        self.armed: bool | None = True
 
     def send_actuators(self, values: Sequence[float]) -> None:
         self.sent.append(list(values))
@@ -172,6 +173,21 @@ def test_driver_sends_fresh_commands_only(sim_config: Config) -> None:
     assert not drv.tick()  # stale: let the flight controller's timeout stop the rotors
     drv.stop_rotors()
     assert sink.sent[-1] == [0.0, 0.0, 0.0, 0.0]
+
+
+@pytest.mark.parametrize("armed", [False, None])
+def test_driver_sends_nothing_while_disarmed(sim_config: Config, armed: bool | None) -> None:
+    """Disarmed (or before the FC's first heartbeat) no rotor command goes out, not even a
+    stop: the FC's mixer holds zero thrust by itself (INSTALL.md)."""
+    sink = Sink()
+    sink.armed = armed
+    drv = RotorDriver(sim_config.vehicle, sim_config.links.rotors, sink, lambda: sink.now)
+    drv.command([1.0, 1.0, 1.0, 1.0])
+    assert not drv.tick()
+    drv.stop_rotors()
+    assert sink.sent == [] and drv.sent == 0
+    sink.armed = True
+    assert drv.tick() and len(sink.sent) == 1
 
 
 def test_driver_health_from_acks(sim_config: Config) -> None:

@@ -46,6 +46,20 @@ class FlightControllerLink(Model):
                                    description="Deadline on opening the link and discovering "
                                                "the FC [s]")
     signing: MavlinkSigning | None = Field(None, description="MAVLink 2 signing (None: off)")
+    ekf_origin: tuple[float, float, float] = Field(
+        (0.0, 0.0, 0.0),
+        description="EKF origin the driver sets (SET_GPS_GLOBAL_ORIGIN) when the FC's position "
+                    "source is external navigation (EK3_SRC1_POSXY = 6): latitude [deg], "
+                    "longitude [deg], altitude [m above sea level]")
+
+    @field_validator("ekf_origin")
+    @classmethod
+    def _origin(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        lat, lon, alt = v
+        if not (-90 <= lat <= 90 and -180 <= lon <= 180 and -1000 <= alt <= 10000):
+            raise ValueError(f"ekf_origin: latitude -90..90, longitude -180..180, altitude "
+                             f"-1000..10000 m, got {v}")
+        return v
 
     @field_validator("url")
     @classmethod
