@@ -325,7 +325,7 @@ def test_pilot_gives_up_when_the_mode_never_changes() -> None:
 def test_fake_fc_takes_manual_control_only_from_its_gcs(sim_config: Config) -> None:
     plant = Plant(sim_config.vehicle, rate=sim_config.fakes.plant_rate)
     fc = FakeFC(sim_config, plant, now=0.0)
-    gcs = int(fc.params["SYSID_MYGCS"])
+    gcs = int(fc.params["MAV_GCS_SYSID"])
     msg = mav.MAVLink_manual_control_message(1, 100, 200, 600, 0, 0)
     fc.handle(msg, 0.1, src=(gcs - 1, 190))
     assert fc.manual_time is None
@@ -355,7 +355,7 @@ def test_exp1_realtime_pilot_over_udp(tmp_path: Path) -> None:
 def test_exp1_pilot_is_the_fcs_ground_station() -> None:
     sc = load_scenario("exp1")
     cfg, _ = scenario_config(None, sc.config_overrides)
-    assert cfg.fakes.fc_params["SYSID_MYGCS"] == 255
+    assert cfg.fakes.fc_params["MAV_GCS_SYSID"] == 255
     assert cfg.links.fc.system_id != 255  # rqd keeps its own id
 
 

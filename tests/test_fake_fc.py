@@ -35,7 +35,17 @@ from rqd.controllers.frames import (
     quat_from_euler,
 )
 from rqd.controllers.mixer import mix, unmix
-from rqd.drivers.fake.fc import PARAMS, ROTORS, FakeFC, Landed, Mode, _thrust_heading_error
+from rqd.drivers.fake.fc import (
+    PARAMS,
+    ROTORS,
+    STREAMS,
+    UNASKED,
+    FakeFC,
+    vehicle_parm,
+    Landed,
+    Mode,
+    _thrust_heading_error,
+)
 from rqd.drivers.fake.fc_link import (
     Codec,
     FastRunner,
@@ -69,6 +79,14 @@ class Rig:
         self._next_hb = 0.0
         self.run = FastRunner(self.plant, self.fc, [self.link], extra_ticks=[self._hb])
         self.seen: list[Any] = []
+        self.ask_streams()
+
+    def ask_streams(self) -> None:
+        """What rqd's FC driver asks for (ArduCopter 4.7 and this fake stream nothing else)."""
+        for mid, interval in STREAMS.items():
+            if interval is not None and mid not in UNASKED:
+                self.cmd(mav.MAV_CMD_SET_MESSAGE_INTERVAL, float(mid), interval * 1e6)
+        self.seen.clear()
 
     def _hb(self, now: float) -> None:
         if self.auto_heartbeat and now >= self._next_hb:
@@ -152,7 +170,8 @@ async def test_mavsdk_takeoff_hold_land_disarm() -> None:
     from mavsdk.asyncio.plugins.offboard import OffboardAsync, PositionNedYaw, VelocityNedYaw
     from mavsdk.asyncio.plugins.telemetry import LandedState, TelemetryAsync
 
-    cfg = config()
+    # an unmodified MAVSDK asks for no streams: the MAVn_* rates must be set (as on 4.7)
+    cfg = config(MAV1_EXT_STAT=2, MAV1_POSITION=25, MAV1_EXTRA1=10, MAV1_EXTRA3=2)
     plant = make_plant(cfg)
     fc = FakeFC(cfg, plant)
     srv = FcUdpServer(fc)
@@ -239,6 +258,8 @@ def test_stabilize_manual_control_tracks_roll_pitch() -> None:
         with RealTimeRunner(plant, fc, [srv]) as runner:
             gcs.mav.heartbeat_send(6, 8, 0, 0, 4)
             assert gcs.wait_heartbeat(timeout=3) is not None
+            gcs.mav.command_long_send(1, 1, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                      mav.MAVLINK_MSG_ID_ATTITUDE, 20_000, 0, 0, 0, 0, 0)
             gcs.mav.manual_control_send(1, 0, 0, 0, 0, 0)
             time.sleep(0.05)
             gcs.mav.command_long_send(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
@@ -483,7 +504,10 @@ def test_commands_idempotent_and_acked_to_sender() -> None:
     assert rig.cmd(400, 1) == 0
     assert rig.cmd(176, 1, 4) == 0
     assert rig.cmd(22, 0, 0, 0, 0, 0, 0, 1.0) == 0
-    assert rig.cmd(22, 0, 0, 0, 0, 0, 0, 1.0) == 0  # MAVSDK resends every 0.5 s
+    # a resent take-off once off the ground fails, as ArduCopter's (MAVSDK resends only
+    # while no ack came)
+    rig.run.run_for(0.5)
+    assert rig.cmd(22, 0, 0, 0, 0, 0, 0, 1.0) == mav.MAV_RESULT_FAILED
     ack = rig.take("COMMAND_ACK")[-1]
     assert (ack.target_system, ack.target_component) == (245, 190)
     assert rig.cmd(176, 1, 99) == mav.MAV_RESULT_FAILED  # unknown mode
@@ -544,7 +568,7 @@ def test_parameter_protocol() -> None:
     assert len(vals) == len(PARAMS) and vals[0].param_count == len(PARAMS)
     names = {v.param_id for v in vals}
     for want in ("FS_GCS_ENABLE", "FS_GCS_TIMEOUT", "BATT_LOW_VOLT", "BATT_CRT_VOLT",
-                 "BATT_FS_LOW_ACT", "BATT_FS_CRT_ACT", "GUID_TIMEOUT", "SYSID_MYGCS",
+                 "BATT_FS_LOW_ACT", "BATT_FS_CRT_ACT", "GUID_TIMEOUT", "MAV_GCS_SYSID",
                  "SERVO_BLH_3DMASK"):
         assert want in names
     rig.seen.clear()
@@ -594,28 +618,43 @@ def test_do_set_actuator_spins_rotors_and_they_stop_after_timeout() -> None:
     assert rig.plant.on_ground()
 
 
-def test_disarm_delay_unless_rotors_overridden() -> None:
-    rig = Rig(config(DISARM_DELAY=2))
+def test_disarm_delay_even_while_rolling_on_the_rotors() -> None:
+    """ArduCopter's default DISARM_DELAY (10 s) disarms a vehicle armed on the ground, rotor
+    overrides (rolling) included; rqd.parm (and sim.toml) set 0."""
+    rig = Rig()
+    assert rig.fc.params["DISARM_DELAY"] == 10
     assert rig.cmd(400, 1) == 0
-    rig.run.run_for(1.5)
-    assert rig.fc.armed
-    for _ in range(100):  # rolling on the rotors: DO_SET_ACTUATOR keeps it armed
+    for _ in range(200):  # rolling on the rotors for 8 s: no exemption
         rig.cmd(187, 0.1, 0.1, 0.1, 0.1, 0, 0, 0)
         rig.run.run_for(0.04)
     assert rig.fc.armed
-    rig.run.run_for(2.5)
+    for _ in range(75):
+        rig.cmd(187, 0.1, 0.1, 0.1, 0.1, 0, 0, 0)
+        rig.run.run_for(0.04)
     assert not rig.fc.armed
     assert any("auto disarm" in e for e in rig.fc.events)
-    rig2 = Rig()  # default DISARM_DELAY 0: stays armed on the ground
+    rig2 = Rig(config(DISARM_DELAY=0))  # as rqd.parm: stays armed on the ground
     assert rig2.cmd(400, 1) == 0
     rig2.run.run_for(12.0)
     assert rig2.fc.armed
 
 
+def test_sim_config_repeats_the_vehicle_parameters() -> None:
+    """configs/sim.toml's fakes.fc_params agree with drivers/ardupilot/rqd.parm on every
+    name the fake has, and the fake has no parameter ArduPilot lacks."""
+    parm = vehicle_parm()
+    sim = load_config("configs/sim.toml").fakes.fc_params
+    shared = sorted(n for n in parm if n in PARAMS)
+    assert {"DISARM_DELAY", "FRAME_CLASS", "MAV_GCS_SYSID"} <= set(shared)
+    effective = {n: sim.get(n, PARAMS[n].default) for n in shared}
+    assert effective == {n: parm[n] for n in shared}
+    assert "ATC_ACCEL_FF" not in PARAMS and "SYSID_MYGCS" not in PARAMS
+
+
 # --- failsafes --------------------------------------------------------------------------------
 
 def test_gcs_heartbeat_loss_lands_in_flight() -> None:
-    rig = Rig(config(FS_GCS_ENABLE=5, FS_GCS_TIMEOUT=2.0, SYSID_MYGCS=245))
+    rig = Rig(config(FS_GCS_ENABLE=5, FS_GCS_TIMEOUT=2.0, MAV_GCS_SYSID=245))
     rig.auto_heartbeat = True
     rig.takeoff(1.0)
     rig.run.run_for(3.0)
@@ -634,12 +673,12 @@ def test_gcs_heartbeat_loss_lands_in_flight() -> None:
 
 
 def test_gcs_heartbeat_loss_on_ground_disarms_and_rtl_action() -> None:
-    rig = Rig(config(FS_GCS_ENABLE=1, FS_GCS_TIMEOUT=1.0, SYSID_MYGCS=245))
+    rig = Rig(config(FS_GCS_ENABLE=1, FS_GCS_TIMEOUT=1.0, MAV_GCS_SYSID=245))
     rig.heartbeat()
     assert rig.cmd(400, 1) == 0
     rig.run.run_for(1.5)
     assert not rig.fc.armed
-    rig2 = Rig(config(FS_GCS_ENABLE=1, FS_GCS_TIMEOUT=1.0, SYSID_MYGCS=245, RTL_ALT=200))
+    rig2 = Rig(config(FS_GCS_ENABLE=1, FS_GCS_TIMEOUT=1.0, MAV_GCS_SYSID=245, RTL_ALT=200))
     rig2.auto_heartbeat = True
     rig2.takeoff(1.0)
     rig2.auto_heartbeat = False
@@ -650,7 +689,7 @@ def test_gcs_heartbeat_loss_on_ground_disarms_and_rtl_action() -> None:
 
 
 def test_heartbeats_from_other_systems_do_not_count() -> None:
-    rig = Rig(config(FS_GCS_ENABLE=5, FS_GCS_TIMEOUT=1.0), sysid=245)  # SYSID_MYGCS 255
+    rig = Rig(config(FS_GCS_ENABLE=5, FS_GCS_TIMEOUT=1.0), sysid=245)  # MAV_GCS_SYSID 255
     rig.heartbeat()
     rig.takeoff(1.0)
     rig.run.run_for(1.5)

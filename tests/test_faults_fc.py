@@ -109,7 +109,7 @@ def test_link_drop_and_reconnect_repeatedly(sim_config: Config) -> None:
 
 
 def test_fc_gcs_failsafe_fires_when_only_rqd_heartbeats_stop(sim_config: Config) -> None:
-    """rqd's heartbeats are the FC's GCS heartbeats (SYSID_MYGCS): when only they are lost,
+    """rqd's heartbeats are the FC's GCS heartbeats (MAV_GCS_SYSID): when only they are lost,
     the FC lands on its own while its telemetry still flows. rqd follows the FC down (the
     touchdown and disarm are reported)."""
     cfg = with_config(sim_config, fakes__fc_params={"FS_GCS_ENABLE": 4, "FS_GCS_TIMEOUT": 2.0})

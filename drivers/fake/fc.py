@@ -24,7 +24,7 @@ ATC_ACCEL_*_MAX) and rate feed-forward, kinematic target shaping plus position P
 priority as ArduCopter's: roll and pitch first (the collective moves to make room: attitude
 over thrust), then the collective, then yaw, inside the thrust that DShot's top speed gives;
 in the air the rotors idle at MOT_SPIN_MIN even at zero throttle. Failsafes: GCS heartbeat
-loss (FS_GCS_*; only heartbeats from SYSID_MYGCS count), battery low / critical (BATT_*),
+loss (FS_GCS_*; only heartbeats from MAV_GCS_SYSID count), battery low / critical (BATT_*),
 pilot input loss in STABILIZE / ALT_HOLD (lands).
 
 Direct rotor control (MAV_CMD_DO_SET_ACTUATOR, 187), mirroring rqd's Lua script on a real
@@ -51,6 +51,7 @@ conversions, applied once when sensing and once when commanding torque.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import IntEnum
@@ -98,7 +99,7 @@ ROTORS = 4
 REBOOT_SECONDS = 1.5
 LAND_DETECT_SECONDS = 1.0
 RC_OVERRIDE_TIME = 3.0  # s without MANUAL_CONTROL -> pilot input lost (ArduPilot's default)
-FW_VERSION = (4 << 24) | (5 << 16) | (7 << 8) | 255  # ArduCopter 4.5.7 official
+FW_VERSION = (4 << 24) | (7 << 16) | (0 << 8) | 0  # ArduCopter 4.7.0-dev (as ../shared/sitl)
 FORCE_MAGIC = 21196.0
 EARTH_RADIUS = 6378137.0
 
@@ -132,7 +133,8 @@ class Mode(IntEnum):
 
 SUPPORTED = {Mode.STABILIZE, Mode.ALT_HOLD, Mode.GUIDED, Mode.LOITER, Mode.RTL, Mode.LAND,
              Mode.POSHOLD, Mode.BRAKE}
-ARMABLE = {Mode.STABILIZE, Mode.ALT_HOLD, Mode.GUIDED, Mode.LOITER, Mode.POSHOLD, Mode.BRAKE}
+ARMABLE = {Mode.STABILIZE, Mode.ALT_HOLD, Mode.GUIDED, Mode.LOITER, Mode.POSHOLD}
+"""Modes ArduCopter arms in (LAND, BRAKE, RTL: "Arm: <MODE> mode not armable")."""
 MANUAL = {Mode.STABILIZE, Mode.ALT_HOLD}
 POSITION_MODES = {Mode.GUIDED, Mode.LOITER, Mode.RTL, Mode.POSHOLD, Mode.BRAKE}
 """Modes that need the EKF's horizontal position."""
@@ -160,14 +162,29 @@ class ParamSpec:
 _I8, _I16, _I32, _F = (R.MAV_PARAM_TYPE_INT8, R.MAV_PARAM_TYPE_INT16, R.MAV_PARAM_TYPE_INT32,
                        R.MAV_PARAM_TYPE_REAL32)
 
+STREAM_GROUPS: dict[str, tuple[int, ...]] = {
+    "MAV1_EXT_STAT": (R.MAVLINK_MSG_ID_SYS_STATUS, R.MAVLINK_MSG_ID_EXTENDED_SYS_STATE),
+    "MAV1_POSITION": (R.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, R.MAVLINK_MSG_ID_LOCAL_POSITION_NED),
+    "MAV1_EXTRA1": (R.MAVLINK_MSG_ID_ATTITUDE,),
+    "MAV1_EXTRA3": (R.MAVLINK_MSG_ID_SYSTEM_TIME, R.MAVLINK_MSG_ID_BATTERY_STATUS,
+                    R.MAVLINK_MSG_ID_ESC_TELEMETRY_1_TO_4),
+}
+"""ArduPilot's stream-rate groups [Hz] (4.7 names; 0 by default) and the messages of each
+that this fake sends; applied at boot, as the firmware applies them."""
+
 PARAMS: dict[str, ParamSpec] = {
-    "SYSID_THISMAV": ParamSpec(1, _I16, "own system id (fixed at 1 here)"),
-    "SYSID_MYGCS": ParamSpec(255, _I16, "GCS system id: its heartbeats and MANUAL_CONTROL"),
+    "MAV_SYSID": ParamSpec(1, _I16, "own system id (fixed at 1 here)"),
+    "MAV_GCS_SYSID": ParamSpec(255, _I16, "GCS system id: its heartbeats and MANUAL_CONTROL"),
+    **{g: ParamSpec(0, _I16, "stream rate group [Hz] (0: nothing unless asked)")
+       for g in STREAM_GROUPS},
     "SCHED_LOOP_RATE": ParamSpec(400, _I16, "rate of the flight loops and motor outputs [Hz] "
                                             "(capped at the plant rate)"),
     "ARMING_CHECK": ParamSpec(1, _I32, "pre-arm checks: 0 off, else on"),
-    "DISARM_DELAY": ParamSpec(0, _I8, "auto-disarm after landed [s] (0 off; ArduPilot "
-                                      "default 10: set 0 on the vehicle so it can roll armed)"),
+    "DISARM_DELAY": ParamSpec(10, _I8, "auto-disarm after landed [s] (0 off; ArduCopter's "
+                                       "default 10: rqd.parm sets 0 so the vehicle can roll "
+                                       "armed)"),
+    "FRAME_CLASS": ParamSpec(1, _I8, "frame: 1 quad, 16 6DoF scripting (rqd.parm: the rotor "
+                                     "script's reversible motors; the fake's mixer is that)"),
     "FS_GCS_ENABLE": ParamSpec(0, _I8, "GCS failsafe: 0 off, 1/2/3/6 RTL, 4/5 land, 7 brake "
                                        "then land"),
     "FS_GCS_TIMEOUT": ParamSpec(5.0, _F, "GCS heartbeat loss timeout [s]"),
@@ -192,8 +209,6 @@ PARAMS: dict[str, ParamSpec] = {
     "ANGLE_MAX": ParamSpec(3000, _I16, "maximum lean angle [cdeg]"),
     "ATC_INPUT_TC": ParamSpec(0.05, _F, "pilot/guided attitude input time constant [s] "
                                        "(ArduPilot default 0.15; crisper here)"),
-    "ATC_ACCEL_FF": ParamSpec(1.0, _F, "angular-acceleration feed-forward gain on the "
-                                       "target rate's change (0 off) [-]"),
     "ATC_RATE_R_MAX": ParamSpec(0.0, _F, "largest roll rate the attitude loop asks for "
                                          "[deg/s] (0: 344, i.e. 6 rad/s)"),
     "ATC_RATE_P_MAX": ParamSpec(0.0, _F, "largest pitch rate [deg/s] (0: 344)"),
@@ -244,7 +259,7 @@ PARAMS: dict[str, ParamSpec] = {
                                        "1 land, 3 land even in STABILIZE, 2 ALT_HOLD"),
 }
 
-# message id -> default stream interval [s] (None: not streamed unless requested)
+# message id -> interval [s] when asked with interval 0 (its default; None: not a stream)
 STREAMS: dict[int, float | None] = {
     R.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
     R.MAVLINK_MSG_ID_SYS_STATUS: 0.5,
@@ -259,12 +274,20 @@ STREAMS: dict[int, float | None] = {
     R.MAVLINK_MSG_ID_HOME_POSITION: None,
     R.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: None,
 }
+UNASKED = {R.MAVLINK_MSG_ID_HEARTBEAT}
+"""Streamed without a request: ArduCopter 4.7's MAVn_* rates are all 0, so everything else
+waits for MAV_CMD_SET_MESSAGE_INTERVAL."""
+VEHICLE_PARM = Path(__file__).resolve().parents[1] / "ardupilot" / "rqd.parm"
+"""The vehicle's parameter file; ``configs/sim.toml``'s ``fakes.fc_params`` repeats the values
+of the names this fake has (tests/test_fake_fc.py checks), as SITL gets it as --defaults."""
 # ArduCopter's failsafe action numbers (no SmartRTL or mission here: those fall back to RTL/LAND)
 FS_GCS_ACTIONS = {1: "rtl", 2: "rtl", 3: "rtl", 4: "land", 5: "land", 6: "rtl", 7: "land"}
 BATT_FS_ACTIONS = {0: "warn", 1: "land", 2: "rtl", 3: "rtl", 4: "land", 5: "disarm", 6: "rtl",
                    7: "land"}
 THRUST_TABLE_STEP = 0.001  # N, resolution of the thrust -> DShot table (one DShot step ~5 mN)
 ACCEL_FF_FILTER = 0.02  # s, low-pass of the angular-acceleration feed-forward
+ACCEL_FF_GAIN = 1.0  # angular-acceleration feed-forward on the target rate's change (the
+# fake's own loop; ArduPilot has no such parameter)
 LOG_INTERVAL = 1 / 50  # RCOU, ESC, ATT, CTUN in the DataFlash log [s]
 LOG_BAT_INTERVAL = 1 / 10
 RATE_MAX = 6.0  # rad/s, largest body rate the attitude loop asks for (ATC_RATE_*_MAX = 0)
@@ -517,7 +540,13 @@ class FakeFC:
         self._next_loop = -math.inf
         self._next_due: dict[int, float] = {}
         self._earliest_due = -math.inf
-        self.intervals: dict[int, float | None] = dict(STREAMS)
+        self.intervals: dict[int, float | None] = {
+            mid: iv if mid in UNASKED else None for mid, iv in STREAMS.items()}
+        for group, mids in STREAM_GROUPS.items():
+            rate = self._p(group)
+            if rate > 0:
+                for mid in mids:
+                    self.intervals[mid] = 1.0 / rate
         self._pending: list[Msg] = []
         self.gcs_last_seen: float | None = None
         self.failsafe_gcs = False
@@ -555,6 +584,8 @@ class FakeFC:
         self.vision: Msg | None = None
         self.vision_count = 0
         self.extnav = ExternalNav()
+        self.origin_set = False
+        """SET_GPS_GLOBAL_ORIGIN received since boot."""
         self.failsafe_ekf = False
         if self.uses_extnav():  # the local frame is the vision frame
             self.origin_enu = (0.0, 0.0, 0.0)
@@ -932,7 +963,7 @@ class FakeFC:
             k = min(1.0, dt / ACCEL_FF_FILTER)
             self._accel_ff[i] += (raw - self._accel_ff[i]) * k
             alpha = kp[i] * e + self._rate_i[i] + kd[i] * de + \
-                self._p("ATC_ACCEL_FF") * self._accel_ff[i]
+                ACCEL_FF_GAIN * self._accel_ff[i]
             tau.append(self._j[i] * alpha)
         # gyroscopic compensation w x J w
         jw = (self._j[0] * w[0], self._j[1] * w[1], self._j[2] * w[2])
@@ -1067,9 +1098,10 @@ class FakeFC:
                 self.landed = False
                 self._land_timer = 0.0
                 self._idle_timer = 0.0
-            # auto-disarm: landed, throttle down (or an automatic mode), no rotor override
+            # auto-disarm: landed, throttle down (or an automatic mode); rotor overrides
+            # give no exemption (ArduCopter's motors.cpp knows nothing of them)
             delay = self._p("DISARM_DELAY")
-            idle = not self.actuator_active and self._takeoff_alt is None and (
+            idle = self._takeoff_alt is None and (
                 self.mode not in MANUAL or self._pilot()[3] < 0.05)
             self._idle_timer = self._idle_timer + dt if idle else 0.0
             if delay > 0 and self._idle_timer >= delay:
@@ -1182,10 +1214,10 @@ class FakeFC:
             return []
         out = []
         s = self.sense()
-        if self.mode not in ARMABLE:
-            out.append(f"Mode not armable: {self.mode.name}")
         amax = math.radians(self._p("ANGLE_MAX") / 100)
-        if max(abs(s.euler[0]), abs(s.euler[1])) > amax:
+        # ArduCopter: the angle between body z and vertical, acos(cos(roll) cos(pitch))
+        tilt = math.acos(_clip(math.cos(s.euler[0]) * math.cos(s.euler[1]), -1.0, 1.0))
+        if tilt > amax:
             out.append("Leaning")
         if self.failsafe_batt:
             out.append("Battery failsafe")
@@ -1204,6 +1236,10 @@ class FakeFC:
     def _arm(self, now: float, force: bool) -> int:
         if self.armed:
             return RES_ACCEPTED
+        if self.mode not in ARMABLE:  # an arm check, made even when forced (ArduCopter's)
+            self._statustext(now, f"Arm: {self.mode.name} mode not armable",
+                             R.MAV_SEVERITY_CRITICAL)
+            return RES_FAILED
         if not force:
             fails = self.prearm_failures(now)
             if fails:
@@ -1280,7 +1316,7 @@ class FakeFC:
         return target in (0, SYSID)
 
     def _on_heartbeat(self, msg: Msg, now: float, sysid: int, compid: int) -> list[Msg]:
-        if sysid == int(self._p("SYSID_MYGCS")):
+        if sysid == int(self._p("MAV_GCS_SYSID")):
             self.gcs_last_seen = now
         return []
 
@@ -1360,7 +1396,7 @@ class FakeFC:
         if self.mode != Mode.GUIDED or not self.armed:
             return RES_FAILED
         if not self.landed:
-            return RES_FAILED if self._takeoff_alt is None else RES_ACCEPTED
+            return RES_FAILED  # ArduCopter: a take-off once airborne fails, resent or not
         if not _finite(alt) or alt <= 0:
             return RES_DENIED
         if self._takeoff_alt is not None:
@@ -1410,7 +1446,7 @@ class FakeFC:
         return []
 
     def _on_manual_control(self, msg: Msg, now: float, sysid: int, compid: int) -> list[Msg]:
-        if not self._for_me(msg.target) or sysid != int(self._p("SYSID_MYGCS")):
+        if not self._for_me(msg.target) or sysid != int(self._p("MAV_GCS_SYSID")):
             return []
         vals = (float(msg.x), float(msg.y), float(msg.z), float(msg.r))
         if not all(_finite(v) for v in vals):
@@ -1499,7 +1535,7 @@ class FakeFC:
         value = float(msg.param_value)
         if PARAMS[name].ptype != _F:
             value = float(round(value))
-        if name == "SYSID_THISMAV":
+        if name == "MAV_SYSID":
             value = float(SYSID)
         self.params[name] = value
         if self.log is not None:
@@ -1516,6 +1552,11 @@ class FakeFC:
         self.vision_count += 1
         if int(self._p("VISO_TYPE")) > 0 and msg.get_type() == "VISION_POSITION_ESTIMATE":
             self.extnav.receive(msg, now, self._p("VISO_DELAY_MS") / 1000.0)
+        return []
+
+    def _on_origin(self, msg: Msg, now: float, sysid: int, compid: int) -> list[Msg]:
+        if self._for_me(msg.target_system):
+            self.origin_set = True
         return []
 
     # --- external navigation (drivers/fake/extnav.py) -------------------------------------
@@ -1554,6 +1595,7 @@ class FakeFC:
         "TIMESYNC": _on_timesync,
         "VISION_POSITION_ESTIMATE": _on_vision,
         "ODOMETRY": _on_vision,
+        "SET_GPS_GLOBAL_ORIGIN": _on_origin,
     }
 
     # --- messages out --------------------------------------------------------------------------
@@ -1756,6 +1798,20 @@ class FakeFC:
         """Close the DataFlash log (if any)."""
         if self.log is not None:
             self.log.close()
+
+
+def vehicle_parm(path: Path = VEHICLE_PARM) -> dict[str, float]:
+    """A .parm file as {name: value}: ``NAME VALUE`` lines, ``#`` comment lines skipped."""
+    out: dict[str, float] = {}
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        parts = line.replace(",", " ").split()
+        try:
+            out[parts[0]] = float(parts[1])
+        except (IndexError, ValueError):
+            raise ValueError(f"{path}:{n}: expected NAME VALUE, got {line!r}") from None
+    return out
 
 
 def _param_name(raw: bytes | str) -> str:

@@ -21,7 +21,15 @@ from rqd.controllers.estimator import MocapSample
 from rqd.core.machine import FlightAction, FlightSetpoint
 from rqd.drivers.fake.fc import FakeFC
 from rqd.drivers.fake.mocap import vision_message
-from rqd.drivers.fc import euler_frd_ned_to_flu_enu, ned_to_enu, quaternion_from_euler, yaw_enu_to_ned
+from rqd.drivers.fc import (
+    ARMABLE_MODES,
+    STREAM_GAP,
+    STREAMS,
+    euler_frd_ned_to_flu_enu,
+    ned_to_enu,
+    quaternion_from_euler,
+    yaw_enu_to_ned,
+)
 from rqd.drivers.rotors import rotor_command
 from rqd.drivers.servo import fault_names, make_backend
 from rqd.pipeline.ports import (
@@ -41,7 +49,7 @@ LANDED = {0: "unknown", 1: "on_ground", 2: "in_air", 3: "taking_off", 4: "landin
 COPTER_MODES = {0: "STABILIZE", 2: "ALT_HOLD", 4: "GUIDED", 5: "LOITER", 6: "RTL", 9: "LAND",
                 16: "POSHOLD", 17: "BRAKE"}
 GUIDED = 4
-BRAKE = 17
+STABILIZE = 0
 
 
 def _health(age: float, timeout: float) -> LinkHealth:
@@ -71,6 +79,7 @@ class InProcessFc:
         self.acks: dict[int, int] = {}
         self.statustext: list[str] = []
         self._next_hb = -math.inf
+        self._next_streams = -math.inf
         self._next_sp = -math.inf
         self.rotor_dshot: tuple[int, int, int, int] | None = None
         self.sent = 0
@@ -90,7 +99,17 @@ class InProcessFc:
         self._send(mav.MAVLink_command_long_message(1, 1, command, 0, *p), now)
 
     def heartbeat(self, now: float) -> None:
-        """rqd's companion heartbeat, at 1 Hz."""
+        """rqd's companion heartbeat, at 1 Hz; the FC driver's stream requests (and EKF
+        origin with external navigation) at first and whenever the attitude stops."""
+        if (self.attitude is None or now - self.attitude.t > STREAM_GAP) \
+                and now >= self._next_streams:
+            self._next_streams = now + STREAM_GAP
+            for mid, rate in STREAMS.items():
+                self._command(now, mav.MAV_CMD_SET_MESSAGE_INTERVAL, float(mid), 1e6 / rate)
+            if self.fc.uses_extnav():
+                lat, lon, alt = self.link.ekf_origin
+                self._send(mav.MAVLink_set_gps_global_origin_message(
+                    1, round(lat * 1e7), round(lon * 1e7), round(alt * 1000), 0), now)
         if now >= self._next_hb:
             self._next_hb = now + 1.0
             self._send(mav.MAVLink_heartbeat_message(mav.MAV_TYPE_ONBOARD_CONTROLLER,
@@ -100,8 +119,10 @@ class InProcessFc:
     def action(self, a: FlightAction, now: float) -> None:
         """Arm, disarm, take off or land, as the MAVSDK driver sends them."""
         if a.kind == "arm":
-            if self.mode in ("AUTO", "RTL", "LAND"):  # MAVSDK switches to BRAKE first
-                self._command(now, mav.MAV_CMD_DO_SET_MODE, 1.0, float(BRAKE))
+            if self.mode and self.mode not in ARMABLE_MODES:  # as FcDriver.arm
+                mode = GUIDED if self.pose is not None and now - self.pose.t < \
+                    self.link.timeout else STABILIZE
+                self._command(now, mav.MAV_CMD_DO_SET_MODE, 1.0, float(mode))
             self._command(now, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
         elif a.kind == "disarm":
             self._command(now, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0.0)
@@ -134,7 +155,10 @@ class InProcessFc:
         self._send(vision_message(sample, max(0, int(now * 1e6))), now)
 
     def rotors(self, thrusts: tuple[float, float, float, float], now: float) -> None:
-        """MAV_CMD_DO_SET_ACTUATOR through the rotor chain (every control tick)."""
+        """MAV_CMD_DO_SET_ACTUATOR through the rotor chain (every control tick), only while
+        armed (as RotorDriver)."""
+        if not self.armed:
+            return
         rc = rotor_command(self.cfg.vehicle, np.asarray(thrusts))
         d = rc.dshot3d
         self.rotor_dshot = (int(d[0]), int(d[1]), int(d[2]), int(d[3]))
@@ -281,13 +305,13 @@ class InProcessServo:
 
 class InProcessPilot:
     """The scripted RC pilot (:class:`rqd.sim.pilot.Pilot`) as a ground station with system id
-    SYSID_MYGCS, its MAVLink messages handed to the fake FC in-process. The FC's replies and
+    MAV_GCS_SYSID, its MAVLink messages handed to the fake FC in-process. The FC's replies and
     pending messages (which a UDP transport sends to every peer) go to rqd's adapter too."""
 
     def __init__(self, pilot: Any, fc: InProcessFc) -> None:
         self.pilot = pilot
         self.fc = fc
-        self.src = (int(fc.fc.params.get("SYSID_MYGCS", 255)), 190)
+        self.src = (int(fc.fc.params.get("MAV_GCS_SYSID", 255)), 190)
         self._next = -math.inf
         self._next_hb = -math.inf
 

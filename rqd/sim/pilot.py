@@ -2,7 +2,7 @@
 
 A scenario step ``verb = "pilot"`` with a ``[steps.pilot]`` table (:class:`PilotSpec`) is not a
 request to rqd: it is the human with the RC transmitter. The pilot (a ground station with
-MAVLink system id ``SYSID_MYGCS``, 255 by default) sends hover throttle, flips the flight
+MAVLink system id ``MAV_GCS_SYSID``, 255 by default) sends hover throttle, flips the flight
 controller into STABILIZE, flies a roll and pitch waveform for ``duration`` seconds (sums of
 sines under a smooth envelope, plus a weak position hold as a human pilot keeps the vehicle
 over the same spot, all clipped to ``limit``) while holding its altitude with the throttle,
@@ -533,7 +533,7 @@ def mav_messages(mav: Any, out: PilotOutput) -> list[Any]:
 class MavlinkPilot:
     """The pilot as a ground station over UDP (pymavlink), in a thread, in real time.
 
-    Connects ``udpout`` to the fake FC's port with system id ``sysid`` (the FC's SYSID_MYGCS),
+    Connects ``udpout`` to the fake FC's port with system id ``sysid`` (the FC's MAV_GCS_SYSID),
     sends a GCS heartbeat at 1 Hz and the pilot's output at ``spec.rate``; every socket call
     is non-blocking. :meth:`start` it, poll :attr:`finished`, :meth:`stop` it always.
     """

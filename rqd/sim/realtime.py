@@ -203,7 +203,7 @@ class Drive:
                 step = runner.poll(t_sim, s)
                 if step is not None and step.pilot is not None:
                     # the RC pilot: a ground station on the fake FC's UDP port, system id 255
-                    sysid = int(self.cfg.fakes.fc_params.get("SYSID_MYGCS", 255))
+                    sysid = int(self.cfg.fakes.fc_params.get("MAV_GCS_SYSID", 255))
                     pilot = MavlinkPilot(step.pilot, self.fc_port, angle_max_of(self.cfg),
                                          sysid=sysid)
                     metrics.pilot = pilot.pilot
