@@ -348,11 +348,14 @@ def test_malformed_and_corrupt_messages_do_not_kill_the_script() -> None:
     assert len(s.pwms()) == 4
 
 
-def test_burst_is_drained_eight_per_update() -> None:
+def test_burst_is_drained_four_per_update() -> None:
+    """At most four a run (more exceeded ArduPilot's instruction limit in SITL and stopped
+    the script); 200 runs a second still drain 800 commands a second."""
     s = Script()
     for k in range(10):
         s.send(k / 10, 0.0, 0.0, 0.0)
     s.step()
-    assert len(s.acks()) == 8
+    assert len(s.acks()) == 4
+    s.step()
     s.step()
     assert len(s.acks()) == 10

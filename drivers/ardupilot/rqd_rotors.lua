@@ -279,7 +279,7 @@ local function refusal()
     local name = string.format("SERVO%d_REVERSED", chans[i] + 1)
     local rev = param:get(name)
     if rev == nil or math.floor(rev) ~= want_rev then
-      return string.format("%s must be %d (FWD_BAND)", name, want_rev)
+      return string.format("%s must be %d", name, want_rev)
     end
   end
   return nil
