@@ -90,7 +90,7 @@ import math
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -520,6 +520,8 @@ class FcDriver(Driver):
         """What the preflight check found missing or wrong (empty: nothing, or not read yet;
         see :attr:`preflight_complete`)."""
         self.stream_requests = 0
+        self.last_refusal: Measurement[str] | None = None
+        """The FC's (or the preflight check's) latest refusal to arm, and when."""
         """Times the driver asked the FC for its streams (connects and re-requests)."""
 
     # ---- lifecycle ------------------------------------------------------------------------
@@ -970,7 +972,7 @@ class FcDriver(Driver):
         """
         self._require("arm")
         if self.preflight:
-            raise FcCommandError("arm", "preflight: " + "; ".join(self.preflight))
+            self._refused("preflight: " + "; ".join(self.preflight))
         if self.armed:
             return
         mode = self.mode
@@ -983,8 +985,12 @@ class FcDriver(Driver):
         await asyncio.sleep(TEXTS_AFTER_ACK)  # the texts may trail the ack
         why = [t.value for t in self.telemetry.texts
                if t.stamp >= since - TEXTS_AFTER_ACK and t.value.startswith(("PreArm", "Arm"))]
-        raise FcCommandError("arm", MAV_RESULT_NAMES.get(result, str(result))
-                             + (": " + "; ".join(dict.fromkeys(why)) if why else ""))
+        self._refused(MAV_RESULT_NAMES.get(result, str(result))
+                      + (": " + "; ".join(dict.fromkeys(why)) if why else ""))
+
+    def _refused(self, why: str) -> NoReturn:
+        self.last_refusal = Measurement(why, self.clock())
+        raise FcCommandError("arm", why)
 
     def _has_position(self) -> bool:
         pv = self.telemetry.position_velocity

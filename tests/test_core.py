@@ -90,6 +90,7 @@ class Drive:
             battery=Battery(t, v["voltage"], v["remaining"]) if v["battery"] else None,
             collision=v["collision"], servo_faults=v.get("servo_faults", ()),
             fc_mode=v.get("fc_mode", ""), requests=envs, operator=v.get("operator"),
+            fc_refusal=v.get("fc_refusal", ""), fc_refused_at=v.get("fc_refused_at", -math.inf),
             transition=v["transition"], roll=v["roll"])
 
     def envelope(self, verb: str, payload: Any = None) -> Envelope:
@@ -331,6 +332,24 @@ def test_arm_reply_waits_for_the_flight_controller_and_times_out() -> None:
     assert len(replies) == 1 and replies[0].reply.error is not None
     assert replies[0].reply.error.code == "timeout"
     assert "did not arm within 2.5 s" in replies[0].reply.error.message
+
+
+def test_arm_refused_by_the_flight_controller_replies_at_once_with_its_reason() -> None:
+    d = Drive(auto=False)
+    d.set(fc_refusal="FAILED: PreArm: Leaning", fc_refused_at=-5.0)  # an older refusal
+    env = d.envelope("arm")
+    out = d.step(env)
+    assert FlightAction("arm") in out.commands and not out.replies
+    d.run(0.1)
+    assert not [r for o in d.outs for r in o.replies]  # the old refusal is not this one
+    d.set(fc_refusal="FAILED: PreArm: Leaning", fc_refused_at=d.t)
+    d.step()
+    replies = [r for o in d.outs for r in o.replies]
+    assert len(replies) == 1 and replies[0].reply.error is not None
+    assert replies[0].reply.error.code == "refused"
+    assert replies[0].reply.error.message == (
+        "the flight controller refused to arm: FAILED: PreArm: Leaning")
+    assert d.t < CFG.links.fc.command_timeout  # not a timeout
 
 
 def test_arm_upright_enters_rolling_holding() -> None:

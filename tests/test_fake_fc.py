@@ -41,10 +41,10 @@ from rqd.drivers.fake.fc import (
     STREAMS,
     UNASKED,
     FakeFC,
-    vehicle_parm,
     Landed,
     Mode,
     _thrust_heading_error,
+    vehicle_parm,
 )
 from rqd.drivers.fake.fc_link import (
     Codec,

@@ -7,6 +7,7 @@ import json
 import math
 import time
 from collections.abc import AsyncIterator, Callable, Iterator
+from typing import Any
 
 import numpy as np
 import pytest
@@ -29,6 +30,7 @@ from rqd.drivers.fc import (
     parse_ack,
     parse_esc,
     parse_heartbeat,
+    preflight_problems,
     quaternion_from_euler,
     wrap_pi,
     yaw_enu_to_ned,
@@ -330,6 +332,96 @@ async def test_against_the_fake_fc_on_the_plant(sim_config: Config) -> None:
         await d.stop()
         runner.stop()
         server.close()
+
+
+def test_preflight_problems_by_parameter_name() -> None:
+    good = {"MAV_GCS_SYSID": 245.0, "DISARM_DELAY": 0.0, "FRAME_CLASS": 16.0,
+            "EK3_SRC1_POSXY": 3.0}
+    assert preflight_problems(good, (4, 7, 0), True) == []
+    old = {**{k: v for k, v in good.items() if k != "MAV_GCS_SYSID"}, "SYSID_MYGCS": 245.0}
+    assert preflight_problems(old, (4, 5, 7), True) == []  # 4.5 names are fine
+    bad = preflight_problems({**good, "DISARM_DELAY": 10.0, "FRAME_CLASS": 1.0}, (4, 7, 0), True)
+    assert [b.split(" ")[0] for b in bad] == ["DISARM_DELAY", "FRAME_CLASS"]
+    assert "MAV_GCS_SYSID / SYSID_MYGCS: no such parameter" in preflight_problems(
+        {k: v for k, v in good.items() if k != "MAV_GCS_SYSID"}, (4, 7, 0), True)[0]
+    assert "older than 4.5" in preflight_problems(good, (4, 3, 0), True)[0]
+    assert preflight_problems({}, None, False) == []  # not read yet: nothing to say
+
+
+async def _driver_on_fake(sim_config: Config, **fc_params: float) -> tuple[Any, Any, Any, Any]:
+    fake_fc = pytest.importorskip("rqd.drivers.fake.fc")
+    fc_link = pytest.importorskip("rqd.drivers.fake.fc_link")
+    plant_mod = pytest.importorskip("rqd.drivers.fake.plant")
+    cfg = without_extnav(sim_config)
+    cfg = cfg.model_copy(update={"fakes": cfg.fakes.model_copy(update={
+        "fc_params": {**cfg.fakes.fc_params, **fc_params}})})
+    plant = plant_mod.Plant(sim_config.vehicle)
+    fake = fake_fc.FakeFC(cfg, plant, now=plant.t)
+    server = fc_link.FcUdpServer(fake)
+    runner = fc_link.RealTimeRunner(plant, fake, [server]).start()
+    d = FcDriver(sim_config.links.fc.model_copy(update={"url": server.url}), time.monotonic)
+    await d.start()
+    return d, fake, runner, server
+
+
+@pytest.mark.realtime
+@pytest.mark.slow
+async def test_streams_preflight_and_arming_against_the_strict_fake(sim_config: Config) -> None:
+    """The fake streams only what is asked (as ArduCopter 4.7): the driver asks at connect
+    and again after a reboot; it arms from LAND by switching mode first; the FC's refusal
+    comes back at once with its PreArm text."""
+    d, fake, runner, server = await _driver_on_fake(sim_config, BATT_ARM_VOLT=30.0)
+    try:
+        await d.wait_state(LinkState.OK, timeout=5.0)
+        await until(lambda: d.telemetry.attitude is not None
+                    and d.telemetry.position_velocity is not None, 3.0, "the asked streams")
+        await until(lambda: d.preflight_complete, 5.0, "the preflight check")
+        assert d.preflight == [] and d.telemetry.firmware == (4, 7, 0)
+        assert d.telemetry.params["FRAME_CLASS"] == 16
+        t0 = time.monotonic()
+        with pytest.raises(FcCommandError, match="FAILED: PreArm: Battery below minimum"):
+            await d.arm()
+        assert time.monotonic() - t0 < 1.5  # the FC's answer, not a timeout
+        assert d.last_refusal is not None and "PreArm: Battery" in d.last_refusal.value
+        fake.params["BATT_ARM_VOLT"] = 0.0
+        fake.mode = fake_mode("LAND")
+        await until(lambda: d.mode == "LAND", 3.0, "LAND in the heartbeat")
+        await d.arm()  # LAND is not armable: the driver switches to GUIDED first
+        await until(lambda: d.armed is True, 3.0, "armed")
+        assert d.mode == "GUIDED"
+        await d.disarm()
+        await until(lambda: d.armed is False, 3.0, "disarmed")
+        asked = d.stream_requests
+        fake.reboot(fake.plant.t)  # forgets the intervals
+        await until(lambda: d.stream_requests > asked, 6.0, "streams asked again")
+        await until(lambda: d.telemetry.attitude is not None
+                    and d.telemetry.attitude.age(time.monotonic()) < 0.2, 3.0, "attitude back")
+    finally:
+        await d.stop()
+        runner.stop()
+        server.close()
+
+
+@pytest.mark.realtime
+@pytest.mark.slow
+async def test_preflight_refuses_arming_by_parameter_name(sim_config: Config) -> None:
+    d, fake, runner, server = await _driver_on_fake(sim_config, DISARM_DELAY=10.0)
+    try:
+        await d.wait_state(LinkState.OK, timeout=5.0)
+        await until(lambda: d.preflight_complete, 5.0, "the preflight check")
+        assert [p.split(" ")[0] for p in d.preflight] == ["DISARM_DELAY"]
+        with pytest.raises(FcCommandError, match="preflight: DISARM_DELAY is 10, must be 0"):
+            await d.arm()
+        assert not fake.armed
+    finally:
+        await d.stop()
+        runner.stop()
+        server.close()
+
+
+def fake_mode(name: str) -> Any:
+    from rqd.drivers.fake.fc import Mode
+    return Mode[name]
 
 
 @pytest.mark.realtime

@@ -2,8 +2,8 @@
 
 The mock records what the script does with ``mavlink``, ``SRV_Channels``, ``param``, ``gcs``,
 ``arming`` and ``Motors_6DoF``; firmware parameters (``param:get``) default to the vehicle's
-``drivers/ardupilot/rqd.parm``; ``MAVLink/mavlink_msgs`` is replaced by a module whose decode returns the table the
-test queued (ArduPilot's own module does the byte decoding on the flight controller).
+``drivers/ardupilot/rqd.parm``; ``MAVLink/mavlink_msgs`` is replaced by a module whose decode
+returns the table the test queued (ArduPilot's own module does the byte decoding on the flight controller).
 """
 
 from __future__ import annotations

@@ -216,6 +216,12 @@ class Inputs:
     when operators are not watched (``failsafe.operator_required`` off)."""
     fc_mode: str = ""
     """The flight controller's own flight mode (ArduCopter name, e.g. GUIDED, LAND)."""
+    fc_preflight: tuple[str, ...] = ()
+    """What the FC's preflight check found missing or wrong (the FC then refuses to arm)."""
+    fc_refusal: str = ""
+    """The FC's reason for its latest refusal to arm."""
+    fc_refused_at: float = -math.inf
+    """When it refused [s]."""
     requests: tuple[Envelope, ...] = ()
     transition: TransitionStatus = TransitionStatus()
     roll: RollStatus = RollStatus()
@@ -993,7 +999,8 @@ class _Step:
                                "way_out": spec.way_out})
         return {"mode": s.mode.value, "substate": s.substate.value, "since": s.since,
                 "failsafes": active,
-                "health": {"fc": {"ok": self.inp.fc.ok, "age_s": self.inp.fc.age_s},
+                "health": {"fc": {"ok": self.inp.fc.ok, "age_s": self.inp.fc.age_s,
+                                  "preflight": list(self.inp.fc_preflight)},
                            "servo": {"ok": self.inp.servo.ok, "age_s": self.inp.servo.age_s}}}
 
     # -- 4. pending replies and commands ------------------------------------------------------
@@ -1006,6 +1013,10 @@ class _Step:
                                                                substate=self.s.substate.value))
             elif not p.want_armed and i.fc.ok and not i.armed:
                 self.reply(p.request_id, p.verb, Reply.success(mode=self.s.mode.value))
+            elif p.want_armed and not i.armed and i.fc_refusal \
+                    and i.fc_refused_at >= p.deadline - c.links.fc.command_timeout:
+                self.reply(p.request_id, p.verb, Reply.failure(
+                    ErrorCode.REFUSED, f"the flight controller refused to arm: {i.fc_refusal}"))
             elif self.now > p.deadline:
                 what = "arm" if p.want_armed else "disarm"
                 why = ""

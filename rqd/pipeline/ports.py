@@ -92,6 +92,12 @@ class Snapshot:
     rotors: LinkHealth = LinkHealth()
     armed: bool = False
     fc_mode: str = ""
+    fc_preflight: tuple[str, ...] = ()
+    """What the FC driver's preflight check found missing or wrong, by parameter name."""
+    fc_refusal: str = ""
+    """The FC's reason for its latest refusal to arm (ack result and PreArm texts)."""
+    fc_refused_at: float = -math.inf
+    """When that refusal came [s]."""
     landed: str = "unknown"
     """EXTENDED_SYS_STATE: unknown, on_ground, in_air, taking_off, landing."""
     pose: PoseSample | None = None

@@ -160,6 +160,8 @@ class Tick:
             servo_faults=snap.wheel.faults if snap.wheel is not None else (),
             operator=operator,
             fc_mode=snap.fc_mode,
+            fc_preflight=snap.fc_preflight, fc_refusal=snap.fc_refusal,
+            fc_refused_at=snap.fc_refused_at,
             requests=tuple(requests),
             transition=prev.transition if prev is not None else TransitionStatus(),
             roll=prev.roll if prev is not None else RollStatus(),
@@ -268,6 +270,7 @@ def _health_fields(snap: Snapshot, res: TickResult | None) -> dict[str, Any]:
     health: dict[str, Any] = {name: {"ok": h.ok, "state": h.state, "age_s": _num(h.age_s)}
                               for name, h in (("fc", snap.fc), ("servo", snap.servo),
                                               ("rotors", snap.rotors))}
+    health["fc"]["preflight"] = list(snap.fc_preflight)
     h = res.fused.health if res is not None else None
     if h is not None:
         health["estimator"] = {

@@ -112,12 +112,16 @@ class DriverIO:
                 st.temperature.value if st.temperature is not None else math.nan,
                 errs, fault_names(self.cfg.links.servo.protocol, errs))
         hb = tel.heartbeat
+        refusal = self.fc.last_refusal
         landed = tel.landed.value.value if tel.landed is not None else "unknown"
         esc = tel.esc.value.rpm if tel.esc is not None else None
         return Snapshot(t=now, fc=_health(fh.state, fh.age), servo=_health(sh.state, sh.age),
                         rotors=_health(rh.state, rh.age),
                         armed=bool(hb.value.armed) if hb is not None else False,
                         fc_mode=hb.value.mode if hb is not None else "", landed=landed,
+                        fc_preflight=tuple(self.fc.preflight),
+                        fc_refusal=refusal.value if refusal is not None else "",
+                        fc_refused_at=refusal.stamp if refusal is not None else -math.inf,
                         pose=pose, attitude=att, wheel=wheel, battery=bat, esc_rpm=esc)
 
     def _background(self, kind: str, make: Callable[[], Any]) -> None:

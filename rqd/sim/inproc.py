@@ -80,6 +80,8 @@ class InProcessFc:
         self.statustext: list[str] = []
         self._next_hb = -math.inf
         self._next_streams = -math.inf
+        self.refusal: tuple[str, float] = ("", -math.inf)
+        """The FC's latest refusal to arm (as FcDriver.last_refusal) and when."""
         self._next_sp = -math.inf
         self.rotor_dshot: tuple[int, int, int, int] | None = None
         self.sent = 0
@@ -123,7 +125,15 @@ class InProcessFc:
                 mode = GUIDED if self.pose is not None and now - self.pose.t < \
                     self.link.timeout else STABILIZE
                 self._command(now, mav.MAV_CMD_DO_SET_MODE, 1.0, float(mode))
+            n_texts = len(self.statustext)
+            self.acks.pop(mav.MAV_CMD_COMPONENT_ARM_DISARM, None)
             self._command(now, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+            result = self.acks.get(mav.MAV_CMD_COMPONENT_ARM_DISARM)
+            if result not in (None, mav.MAV_RESULT_ACCEPTED):
+                why = [t for t in self.statustext[n_texts:] if t.startswith(("PreArm", "Arm"))]
+                name = mav.enums["MAV_RESULT"][result].name if result in \
+                    mav.enums["MAV_RESULT"] else str(result)
+                self.refusal = (name + (": " + "; ".join(why) if why else ""), now)
         elif a.kind == "disarm":
             self._command(now, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0.0)
         elif a.kind == "takeoff":
@@ -339,7 +349,8 @@ def snapshot(now: float, fc: InProcessFc, servo: InProcessServo) -> Snapshot:
     return Snapshot(t=now, fc=fc.health(now), servo=servo.health(now),
                     rotors=fc.health(now), armed=fc.armed, fc_mode=fc.mode, landed=fc.landed,
                     pose=fc.pose, attitude=fc.attitude, wheel=servo.sample(now),
-                    battery=fc.battery, esc_rpm=fc.esc)
+                    battery=fc.battery, esc_rpm=fc.esc, fc_refusal=fc.refusal[0],
+                    fc_refused_at=fc.refusal[1])
 
 
 def apply(act: Actuation, heading: float, now: float, fc: InProcessFc,
