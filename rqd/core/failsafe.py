@@ -306,8 +306,10 @@ SPECS: tuple[Spec, ...] = (
           M.TRANSITIONING: A.HOLD, M.ROLLING: A.HOLD},
          Clear.WHEN_CLEARED,
          "In the air the flight controller's own failsafe acts and rqd stops sending setpoints. "
-         "On the ground the wheel stops and the rotors stop by their actuator timeout. Clears "
-         "when the link is back; then stop, roll, goto or land leave the hold."),
+         "On the ground the wheel stops and the rotors come to zero thrust by the flight "
+         "controller itself (the rotor script's override expires into the 6DoF mixer's "
+         "1500 us idle). Clears when the link is back; then stop, roll, goto or land leave "
+         "the hold."),
     Spec("servo_link_lost", _servo_lost,
          {**_GROUND_WARN, M.TRANSITIONING: A.HOLD, M.ROLLING: A.HOLD},
          Clear.WHEN_CLEARED,
