@@ -238,6 +238,7 @@ async def _drive(cfg: Config, url: str, key_file: Path, connect_timeout: float =
     d = FcDriver(link, time.monotonic)
     await d.start()
     out: dict[str, Any] = {}
+    hop = None
     try:
         try:
             out["state"] = await d.wait_state(LinkState.OK, timeout=connect_timeout + 2.0)
@@ -254,8 +255,13 @@ async def _drive(cfg: Config, url: str, key_file: Path, connect_timeout: float =
         out["stats"] = d.signing_stats
         out["health"] = d.health()
         out["counts"] = dict(d.telemetry.counts)
+        hop = d._hop
     finally:
         await d.stop()
+    if out.get("stats") is not None and hop is not None:
+        # final counts once nothing more can be sent (the driver's own fire-and-forget
+        # requests may still be on their way when the figures above were read)
+        out["stats"] = hop.stats.as_dict()
     return d, out
 
 
