@@ -336,19 +336,19 @@ def test_arm_reply_waits_for_the_flight_controller_and_times_out() -> None:
 
 def test_arm_refused_by_the_flight_controller_replies_at_once_with_its_reason() -> None:
     d = Drive(auto=False)
-    d.set(fc_refusal="FAILED: PreArm: Leaning", fc_refused_at=-5.0)  # an older refusal
+    d.set(fc_refusal="MAV_RESULT_FAILED: Arm: Leaning", fc_refused_at=-5.0)  # an older refusal
     env = d.envelope("arm")
     out = d.step(env)
     assert FlightAction("arm") in out.commands and not out.replies
     d.run(0.1)
     assert not [r for o in d.outs for r in o.replies]  # the old refusal is not this one
-    d.set(fc_refusal="FAILED: PreArm: Leaning", fc_refused_at=d.t)
+    d.set(fc_refusal="MAV_RESULT_FAILED: Arm: Leaning", fc_refused_at=d.t)
     d.step()
     replies = [r for o in d.outs for r in o.replies]
     assert len(replies) == 1 and replies[0].reply.error is not None
     assert replies[0].reply.error.code == "refused"
     assert replies[0].reply.error.message == (
-        "the flight controller refused to arm: FAILED: PreArm: Leaning")
+        "the flight controller refused to arm: MAV_RESULT_FAILED: Arm: Leaning")
     assert d.t < CFG.links.fc.command_timeout  # not a timeout
 
 

@@ -379,10 +379,10 @@ async def test_streams_preflight_and_arming_against_the_strict_fake(sim_config: 
         assert d.preflight == [] and d.telemetry.firmware == (4, 7, 0)
         assert d.telemetry.params["FRAME_CLASS"] == 16
         t0 = time.monotonic()
-        with pytest.raises(FcCommandError, match="FAILED: PreArm: Battery below minimum"):
+        with pytest.raises(FcCommandError, match="FAILED: Arm: Battery below minimum"):
             await d.arm()
         assert time.monotonic() - t0 < 1.5  # the FC's answer, not a timeout
-        assert d.last_refusal is not None and "PreArm: Battery" in d.last_refusal.value
+        assert d.last_refusal is not None and "Arm: Battery" in d.last_refusal.value
         fake.params["BATT_ARM_VOLT"] = 0.0
         fake.mode = fake_mode("LAND")
         await until(lambda: d.mode == "LAND", 3.0, "LAND in the heartbeat")

@@ -22,9 +22,16 @@ from rqd.sim.scenario import load_scenario
 
 
 def _modes(trace_modes: list[str]) -> list[str]:
+    """The sequence of top-level modes. A landing the FC ends with its own disarm may pass
+    through "landed" for as long as its landed state (2 Hz) arrives before its heartbeat
+    (1 Hz): which comes first depends on when the streams were asked for, so that step is
+    left out."""
     out: list[str] = []
     for m in trace_modes:
         top = m.split("/")[0]
+        if out and top == "disarmed" and out[-1] == "landed" and len(out) > 1 \
+                and out[-2] == "landing":
+            out.pop()
         if not out or out[-1] != top:
             out.append(top)
     return out

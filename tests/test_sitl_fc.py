@@ -16,7 +16,7 @@ from typing import Any
 
 import pytest
 from pymavlink import mavutil
-from sitl_fc import PARM, Sitl, run_sitl
+from sitl_fc import PARM, ROOT, Sitl, run_sitl
 
 pytestmark = [pytest.mark.sitl, pytest.mark.slow]
 
@@ -174,3 +174,98 @@ def test_rqd_parm_names_exist_and_values_take(sitl: Sitl) -> None:
         assert "SYSID_MYGCS" not in old
     finally:
         link.close()
+
+
+# ---- rqd's FC driver against the firmware ----------------------------------------------------
+
+def _driver_cfg(port: int) -> Any:
+    from rqd.config import load_config
+
+    cfg = load_config(ROOT / "configs" / "sim.toml").links.fc
+    return cfg.model_copy(update={"url": f"tcpout://127.0.0.1:{port}", "connect_timeout": 10.0})
+
+
+async def _until(pred: Callable[[], bool], timeout: float, what: str) -> None:
+    import asyncio
+
+    end = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > end:
+            raise AssertionError(f"{what}: not within {timeout} s")
+        await asyncio.sleep(0.05)
+
+
+async def test_driver_gets_telemetry_preflight_and_the_fcs_reasons(sitl: Sitl) -> None:
+    """FcDriver on 4.7 SITL: it asks for its streams (nothing comes unasked) and gets them,
+    reads version and parameters (rqd.parm's pass), an early arm is refused at once with the
+    FC's PreArm reason, and from LAND (not armable) it switches mode and arms."""
+    import asyncio
+
+    from rqd.drivers.base import LinkState
+    from rqd.drivers.fc import FcCommandError, FcDriver
+
+    d = FcDriver(_driver_cfg(sitl.port), time.monotonic)
+    await d.start()
+    try:
+        await d.wait_state(LinkState.OK, timeout=20.0)
+        tel = d.telemetry
+        await _until(lambda: tel.attitude is not None and tel.battery is not None
+                     and tel.landed is not None, 10.0, "the asked streams")
+        await _until(lambda: d.preflight_complete, 10.0, "the preflight check")
+        assert d.preflight == [], d.preflight
+        assert tel.firmware is not None and tel.firmware[:2] == (4, 7)
+        assert tel.params["MAV_GCS_SYSID"] == 245 and tel.params["DISARM_DELAY"] == 0
+        # arming before the EKF and pre-arm checks are ready: the FC's reason, not a timeout
+        t0 = time.monotonic()
+        refusals: list[str] = []
+        armed = False
+        while time.monotonic() - t0 < 60.0:
+            t1 = time.monotonic()
+            try:
+                await d.arm()
+                armed = True
+                break
+            except FcCommandError as e:
+                assert time.monotonic() - t1 < 3.0, "a refusal must not wait for a timeout"
+                refusals.append(e.result)
+                await asyncio.sleep(2.0)
+        assert armed, refusals[-3:]
+        if refusals:  # e.g. "MAV_RESULT_FAILED: Arm: Accels inconsistent; Arm: EKF attitude
+            # is bad" (on an arm command ArduCopter prefixes its checks with "Arm:")
+            assert all("MAV_RESULT_FAILED: Arm: " in r for r in refusals), refusals
+        await _until(lambda: d.armed is True, 5.0, "armed in the heartbeat")
+        await d.disarm()
+        await _until(lambda: d.armed is False, 5.0, "disarmed")
+        # LAND is not armable: the FC says so, the driver switches to GUIDED and arms
+        await d.set_mode("LAND")
+        await _until(lambda: d.mode == "LAND", 5.0, "LAND")
+        result = await d.command_long(400, [1.0], "raw arm")
+        assert result != 0
+        await asyncio.sleep(0.5)
+        assert any("LAND mode not armable" in t.value for t in tel.texts), \
+            [t.value for t in tel.texts]
+        await d.arm()
+        await _until(lambda: d.armed is True, 5.0, "armed after the mode change")
+        assert d.mode in ("GUIDED", "STABILIZE")
+        await d.disarm()
+    finally:
+        await d.stop()
+
+
+async def test_preflight_names_a_wrong_parameter(tmp_path: Path) -> None:
+    """DISARM_DELAY left at ArduCopter's 10 s: the preflight check names it, arming is
+    refused with it before the FC is even asked."""
+    from rqd.drivers.base import LinkState
+    from rqd.drivers.fc import FcCommandError, FcDriver
+
+    with run_sitl(tmp_path, extra_defaults="DISARM_DELAY 10\n") as s:
+        d = FcDriver(_driver_cfg(s.port), time.monotonic)
+        await d.start()
+        try:
+            await d.wait_state(LinkState.OK, timeout=20.0)
+            await _until(lambda: d.preflight_complete, 15.0, "the preflight check")
+            assert [p.split(" ")[0] for p in d.preflight] == ["DISARM_DELAY"], d.preflight
+            with pytest.raises(FcCommandError, match="preflight: DISARM_DELAY is 10"):
+                await d.arm()
+        finally:
+            await d.stop()

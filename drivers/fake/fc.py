@@ -1243,8 +1243,8 @@ class FakeFC:
         if not force:
             fails = self.prearm_failures(now)
             if fails:
-                for f in fails:
-                    self._statustext(now, f"PreArm: {f}", R.MAV_SEVERITY_CRITICAL)
+                for f in fails:  # on an arm command ArduCopter prefixes them "Arm:"
+                    self._statustext(now, f"Arm: {f}", R.MAV_SEVERITY_CRITICAL)
                 return RES_FAILED
         self.armed = True
         self.landed = True
