@@ -520,6 +520,7 @@ class FcDriver(Driver):
         """What the preflight check found missing or wrong (empty: nothing, or not read yet;
         see :attr:`preflight_complete`)."""
         self.stream_requests = 0
+        self._origin_sent_for = -1
         self.last_refusal: Measurement[str] | None = None
         """The FC's (or the preflight check's) latest refusal to arm, and when."""
         """Times the driver asked the FC for its streams (connects and re-requests)."""
@@ -721,16 +722,37 @@ class FcDriver(Driver):
         link errors (the next gap asks again)."""
         try:
             self.stream_requests += 1
+            first = not self._preflight_complete
+            if first:  # answered while the streams are asked for
+                self._request_params()
             for mid, rate in STREAMS.items():
                 await self.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
                                         [float(mid), 1e6 / rate], f"stream {mid}")
-            if not self._preflight_complete:
+                self._origin_if_extnav()
+            if first:
                 await self._read_preflight(session)
-            if self.telemetry.params.get("EK3_SRC1_POSXY") == EKF_SOURCE_EXTNAV:
-                self._send_direct("SET_GPS_GLOBAL_ORIGIN", self._origin_json())
+            self._origin_if_extnav()
         except (DriverError, ValueError) as e:
             if session == self._session:
                 self._count_error(f"setup: {e}")
+
+    def _request_params(self) -> None:
+        """PARAM_REQUEST_READ for every preflight parameter not read yet (fire-and-forget)."""
+        for group in PREFLIGHT_PARAMS:
+            for n in group:
+                if n not in self.telemetry.params:
+                    self._send_direct("PARAM_REQUEST_READ", json.dumps(
+                        {"target_system": self.cfg.target_system,
+                         "target_component": self.cfg.target_component,
+                         "param_id": n, "param_index": -1}))
+
+    def _origin_if_extnav(self) -> None:
+        """SET_GPS_GLOBAL_ORIGIN once this boot's EK3_SRC1_POSXY says external navigation
+        (sent again at every stream request: an FC that rebooted has no origin)."""
+        if self.telemetry.params.get("EK3_SRC1_POSXY") == EKF_SOURCE_EXTNAV \
+                and self._origin_sent_for != self.stream_requests:
+            self._origin_sent_for = self.stream_requests
+            self._send_direct("SET_GPS_GLOBAL_ORIGIN", self._origin_json())
 
     async def _read_preflight(self, session: int) -> None:
         tel = self.telemetry
@@ -738,14 +760,8 @@ class FcDriver(Driver):
             await self.command_long(mavlink.MAV_CMD_REQUEST_MESSAGE,
                                     [float(mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)],
                                     "request AUTOPILOT_VERSION")
-        names = [n for group in PREFLIGHT_PARAMS for n in group]
         for _ in range(3):
-            for n in names:
-                if n not in tel.params:
-                    self._send_direct("PARAM_REQUEST_READ", json.dumps(
-                        {"target_system": self.cfg.target_system,
-                         "target_component": self.cfg.target_component,
-                         "param_id": n, "param_index": -1}))
+            self._request_params()
             await asyncio.sleep(0.5)
             if session != self._session:
                 return

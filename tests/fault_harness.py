@@ -441,9 +441,11 @@ class LiveRig:
         return s
 
     def ready(self) -> dict[str, Any]:
-        """Links up, battery known; events from here on must all reach the client."""
+        """Links up, battery and theta known (the FC streams once the driver asked, and
+        its position with external navigation once it has the origin); events from here on
+        must all reach the client."""
         s = self.until(lambda s: s["health"]["fc"]["ok"] and s["health"]["servo"]["ok"]
-                       and s.get("battery") is not None, 30)
+                       and s.get("battery") is not None and s.get("theta") is not None, 30)
         self.mark = len(self.published)
         return s
 

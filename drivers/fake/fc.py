@@ -1566,8 +1566,10 @@ class FakeFC:
             int(self._p("EK3_SRC1_POSXY")) == SOURCE_EXTNAV
 
     def position_ok(self, now: float) -> bool:
-        """The EKF has a horizontal position (always, unless it comes from vision)."""
-        return not self.uses_extnav() or self.extnav.valid(now)
+        """The EKF has a horizontal position: always from the plant, and from vision only
+        with an EKF origin (SET_GPS_GLOBAL_ORIGIN since boot: without one ArduCopter's EKF3
+        has no absolute position, so no LOCAL_POSITION_NED and no GUIDED)."""
+        return not self.uses_extnav() or (self.origin_set and self.extnav.valid(now))
 
     def _navigate(self, now: float, s: State) -> None:
         """Replace the sensed position by the external-navigation estimate (kept as last
