@@ -925,3 +925,33 @@ def test_a_starved_plant_thread_skips_ahead_and_says_how_far_behind() -> None:
         t, behind = runner.last_stall
         assert t == pytest.approx(t_frozen, abs=0.01) and behind >= 0.25
         assert runner.longest_stall >= behind
+
+
+def test_crash_check_disarms_as_arducopter() -> None:
+    """crash_check.cpp: armed in the air, leaning past 15 deg with the thrust vector more than
+    30 deg off its target, slow and not accelerating, for 2 s: "Crash: Disarming"."""
+    from rqd.drivers.fake.fc import State
+
+    def still(roll: float) -> State:
+        return State(pos=(0.0, 0.0, -1.0), vel=(0.0, 0.0, 0.0), q=(1.0, 0.0, 0.0, 0.0),
+                     euler=(roll, 0.0, 0.0), rates=(0.0, 0.0, 0.0), on_ground=True,
+                     voltage=16.0, current=0.0, mah=0.0)
+
+    for landed, lean, error, crashes in ((False, 0.5, 0.8, True), (True, 0.5, 0.8, False),
+                                         (False, 0.2, 0.8, False), (False, 0.5, 0.4, False)):
+        rig = Rig()
+        fc = rig.fc
+        assert rig.cmd(400, 1) == 0
+        fc.landed, fc._thrust_error = landed, error
+        t = 0.0
+        while t < 1.9:
+            fc._crash_check(t, still(lean), 0.01)
+            t += 0.01
+        assert fc.armed
+        for _ in range(20):
+            fc._crash_check(t, still(lean), 0.01)
+            t += 0.01
+        assert fc.armed is not crashes, (landed, lean, error)
+        if crashes:
+            assert any(e.startswith("Crash: Disarming: AngErr=46>30, Accel=0.0<3.0")
+                       for e in fc.events), fc.events

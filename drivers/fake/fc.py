@@ -255,6 +255,7 @@ PARAMS: dict[str, ParamSpec] = {
                                        "6 external navigation"),
     "EK3_SRC1_YAW": ParamSpec(1, _I8, "yaw source: 1 compass, 6 external navigation (the "
                                       "fake's attitude is the plant's either way)"),
+    "FS_CRASH_CHECK": ParamSpec(1, _I8, "crash check: 0 off, 1 disarm"),
     "FS_EKF_ACTION": ParamSpec(1, _I8, "EKF failsafe (position lost in a position mode): "
                                        "1 land, 3 land even in STABILIZE, 2 ALT_HOLD"),
 }
@@ -293,6 +294,13 @@ LOG_BAT_INTERVAL = 1 / 10
 RATE_MAX = 6.0  # rad/s, largest body rate the attitude loop asks for (ATC_RATE_*_MAX = 0)
 YAW_FF_MAX = 1.0  # rad/s, most body yaw rate fed forward for a pitch change while rolled
 THRUST_ERROR_ANGLE = math.radians(30)  # tilt error past which the heading waits (ArduCopter's)
+# ArduCopter's crash check (crash_check.cpp)
+CRASH_TRIGGER_SECONDS = 2.0
+CRASH_ANGLE_ERROR = math.radians(30.0)
+CRASH_LEAN_MIN = math.radians(15.0)
+CRASH_SPEED_MAX = 10.0  # m/s
+CRASH_ACCEL_MAX = 3.0  # m/s^2, of the 1 Hz-filtered acceleration
+CRASH_ACCEL_FILTER_HZ = 1.0
 
 
 # --- frames -------------------------------------------------------------------------------
@@ -576,6 +584,11 @@ class FakeFC:
         self._yaw_target = 0.0
         self._att_target = [0.0, 0.0, 0.0]
         self._des_euler: Vec3 = (0.0, 0.0, 0.0)
+        self._thrust_error = 0.0
+        """Angle between the target and the actual thrust vector [rad]."""
+        self._crash_time = 0.0
+        self._crash_v: Vec3 | None = None
+        self._crash_acc = [0.0, 0.0, 0.0]
         self._thrust_out = 0.0
         self.silent_until = -math.inf
         self._last_log = -math.inf
@@ -661,6 +674,7 @@ class FakeFC:
             self._failsafes(now, s)
             if dt > 0:
                 self._land_detector(now, s, dt)
+                self._crash_check(now, s, dt)
                 thrust, torque = self._flight(now, s, dt)
             else:
                 thrust, torque = 0.0, (0.0, 0.0, 0.0)
@@ -933,6 +947,9 @@ class FakeFC:
         vector's tilt (roll/pitch) and the heading about it (yaw, given up while the tilt is
         far off), + rate PID -> body FRD torque [N m]. ff: body rate feed-forward [rad/s]."""
         self._des_euler = euler_from_quat(qd)
+        zd, z = _rotate(qd, (0.0, 0.0, 1.0)), _rotate(s.q, (0.0, 0.0, 1.0))
+        self._thrust_error = math.acos(_clip(sum(a * b for a, b in zip(zd, z, strict=True)),
+                                             -1.0, 1.0))
         err = _thrust_heading_error(s.q, qd)
         kang = (self._p("ATC_ANG_RLL_P"), self._p("ATC_ANG_PIT_P"), self._p("ATC_ANG_YAW_P"))
         acc = (self._p("ATC_ACCEL_R_MAX"), self._p("ATC_ACCEL_P_MAX"), self._p("ATC_ACCEL_Y_MAX"))
@@ -1125,6 +1142,33 @@ class FakeFC:
             self.landed_state = Landed.TAKEOFF
         else:
             self.landed_state = Landed.IN_AIR
+
+    # --- crash check (ArduCopter's crash_check.cpp) ------------------------------------------
+    def _crash_check(self, now: float, s: State, dt: float) -> None:
+        """Disarm when, armed in the air (not ACRO/FLIP), the vehicle leans past 15 deg, its
+        thrust vector is more than 30 deg off the target, it moves slower than 10 m/s and its
+        1 Hz-filtered acceleration is under 3 m/s^2, for 2 s together."""
+        v = s.vel
+        prev, self._crash_v = self._crash_v, v
+        if prev is not None:
+            k = 1.0 - math.exp(-2 * math.pi * CRASH_ACCEL_FILTER_HZ * dt)
+            acc = [(v[i] - prev[i]) / dt for i in range(3)]
+            self._crash_acc = [a0 + k * (a - a0) for a0, a in zip(self._crash_acc, acc,
+                                                                   strict=True)]
+        lean = math.acos(_clip(math.cos(s.euler[0]) * math.cos(s.euler[1]), -1.0, 1.0))
+        crashing = (self.armed and not self.landed and int(self._p("FS_CRASH_CHECK")) != 0
+                    and self.mode not in (Mode.ACRO, Mode.FLIP)
+                    and math.sqrt(sum(a * a for a in self._crash_acc)) < CRASH_ACCEL_MAX
+                    and lean > CRASH_LEAN_MIN and self._thrust_error > CRASH_ANGLE_ERROR
+                    and math.sqrt(sum(x * x for x in v)) < CRASH_SPEED_MAX)
+        self._crash_time = self._crash_time + dt if crashing else 0.0
+        if self._crash_time >= CRASH_TRIGGER_SECONDS:
+            acc_n = math.sqrt(sum(a * a for a in self._crash_acc))
+            self._statustext(now, f"Crash: Disarming: AngErr={math.degrees(self._thrust_error):.0f}"
+                                  f">{math.degrees(CRASH_ANGLE_ERROR):.0f}, Accel={acc_n:.1f}"
+                                  f"<{CRASH_ACCEL_MAX:.1f}", R.MAV_SEVERITY_EMERGENCY)
+            self._disarm(now, "crash")
+            self._crash_time = 0.0
 
     # --- failsafes ---------------------------------------------------------------------------
     def _should_disarm_on_failsafe(self) -> bool:
