@@ -22,6 +22,8 @@ pytestmark = [pytest.mark.sitl, pytest.mark.slow]
 
 HARDWARE_ONLY = {"SERVO_BLH_3DMASK", "SERVO_BLH_AUTO"}
 """rqd.parm names SITL lacks: it has no BLHeli / DShot outputs (../shared/sitl/README.md)."""
+FAKE_ONLY = {"SERVO_BLH_3DMASK", "SERVO_BLH_POLES"}
+"""Fake FC parameters SITL lacks only because it has no BLHeli / DShot outputs."""
 STOP_PWM = 1500
 SERVO_OUTPUT_RAW = 36
 
@@ -269,3 +271,29 @@ async def test_preflight_names_a_wrong_parameter(tmp_path: Path) -> None:
                 await d.arm()
         finally:
             await d.stop()
+
+
+def test_every_fake_fc_parameter_exists_in_the_firmware(sitl: Sitl) -> None:
+    """The fake FC carries no parameter ArduCopter 4.7 lacks (names as the firmware's)."""
+    from rqd.drivers.fake.fc import PARAMS
+
+    link = Link(sitl)
+    try:
+        got: set[str] = set()
+
+        def keep(m: Any) -> None:
+            if m.get_type() == "PARAM_VALUE":
+                got.add(m.param_id)
+
+        for _ in range(4):  # ten at a time: the firmware's queue of requests is short
+            todo = sorted(PARAMS.keys() - got)
+            for k in range(0, len(todo), 10):
+                for name in todo[k:k + 10]:
+                    link.m.mav.param_request_read_send(1, 1, name.encode(), -1)
+                link.pump(0.7, keep)
+            if PARAMS.keys() <= got:
+                break
+        missing = sorted(PARAMS.keys() - got - FAKE_ONLY)
+        assert not missing, f"the fake FC has parameters ArduCopter 4.7 lacks: {missing}"
+    finally:
+        link.close()
