@@ -52,9 +52,17 @@ LOCAL_POSITION_NED             telemetry.position_         MAVSDK decodes
 EXTENDED_SYS_STATE             telemetry.landed_state      MAVSDK decodes
 BATTERY_STATUS / SYS_STATUS    telemetry.battery           MAVSDK decodes
 ESC_TELEMETRY_1_TO_4           mavlink_direct subscribe    MAVSDK's telemetry has no ESC data
-arm / disarm (400)             action.arm/disarm_async     MAVSDK retries, acks, ArduPilot quirks
+arm (400)                      mavlink_direct send_command the ack's own MAV_RESULT (MAVSDK's
+                                                           arm hides it and sets BRAKE, which
+                                                           ArduCopter cannot arm in)
+disarm (400)                   action.disarm_async         MAVSDK retries, acks, ArduPilot quirks
 take-off (176 GUIDED, 22)      action.takeoff_async        same; altitude via set_takeoff_alt.
 land (21)                      action.land_async           same
+SET_MESSAGE_INTERVAL (511)     mavlink_direct send_command 4.7 streams nothing unasked
+PARAM_REQUEST_READ,            mavlink_direct send_message the preflight check; the EKF origin
+SET_GPS_GLOBAL_ORIGIN                                      with external navigation
+STATUSTEXT, PARAM_VALUE,       mavlink_direct subscribe    the FC's reasons, parameters, version
+AUTOPILOT_VERSION
 mode change (176)              mavlink_direct send_command MAVSDK has no generic ArduCopter
                                                            set-mode; send_command returns the ack
 SET_POSITION_TARGET_LOCAL_NED  offboard.set_position_ned / MAVSDK keeps its own 20 Hz stream;
