@@ -77,13 +77,14 @@ class Sitl:
 
 @contextlib.contextmanager
 def run_sitl(tmp: Path, *, speedup: float = 3.0, extra_defaults: str = "",
-             with_script: bool = True) -> Iterator[Sitl]:
+             with_script: bool = True, with_modules: bool = True) -> Iterator[Sitl]:
     """Start SITL in ``tmp`` and yield it; kill its process group on the way out."""
     binary = sitl_binary()
     scripts = tmp / "scripts"
     (scripts / "modules").mkdir(parents=True)
     if with_script:
         shutil.copy(SCRIPT, scripts / SCRIPT.name)
+    if with_script and with_modules:
         shutil.copytree(binary.parent / "scripts" / "modules" / "MAVLink",
                         scripts / "modules" / "MAVLink")
     defaults = [str(binary.parent / "defaults" / "copter.parm"), str(PARM)]

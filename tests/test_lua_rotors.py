@@ -217,6 +217,24 @@ def test_refuses_to_run_unless_outputs_are_3d_dshot(fw: dict[str, float | None],
     assert s.pwms() == [] and s.acks() == [] and len(s.texts()) == 2
 
 
+def test_without_the_mavlink_modules_the_frame_is_still_set_up() -> None:
+    """The zero-thrust frame does not hang on the MAVLink modules: without them the motors
+    are set up (the FC arms, flies, idles at zero thrust) and only rqd's commands are off."""
+    lua = lua53.LuaRuntime(unpack_returned_tuples=True)
+    lua.execute(MOCK)
+    lua.execute('package.preload["MAVLink/mavlink_msgs"] = nil')
+    mock: Any = lua.globals().mock
+    for k, f in firmware_params().items():
+        mock.fw[k] = f
+    chunk = lua.eval("load")(SCRIPT.read_text(), "@rqd_rotors.lua")
+    update, period = chunk()
+    assert mock.motors_init == 4 and mock.auth == "passed"
+    assert mock.init is None and period == 10000
+    update()
+    texts = [mock.texts[i] for i in range(1, len(mock.texts) + 1)]
+    assert texts == ["rqd_rotors: no MAVLink modules: commands off"] * 2
+
+
 def test_output_checks_skipped_only_in_sitl() -> None:
     no_dshot: dict[str, float | None] = {"MOT_PWM_TYPE": 0, "SERVO_BLH_3DMASK": None}
     assert Script(fw=no_dshot).mock.motors_init is None

@@ -139,6 +139,23 @@ def test_no_script_no_outputs_and_no_arming(tmp_path: Path) -> None:
             link.close()
 
 
+def test_script_without_mavlink_modules_still_sets_up_the_frame(tmp_path: Path) -> None:
+    """The MAVLink Lua modules missing: the motors are set up all the same (zero thrust at
+    1500 us), only rqd's per-rotor commands are off, and the FC says so."""
+    with run_sitl(tmp_path, with_modules=False) as s:
+        link = Link(s)
+        try:
+            link.command(511, SERVO_OUTPUT_RAW, 100_000)
+            link.wait("the warning", lambda m: m.get_type() == "STATUSTEXT"
+                      and "no MAVLink modules" in m.text, 30.0)
+            seen: list[tuple[int, int, int, int]] = []
+            link.pump(1.0, lambda m: seen.append(_outputs(m))
+                      if m.get_type() == "SERVO_OUTPUT_RAW" else None)
+            assert seen and set(seen) == {(STOP_PWM,) * 4}, seen[:5]
+        finally:
+            link.close()
+
+
 def _parm() -> dict[str, float]:
     out: dict[str, float] = {}
     for line in PARM.read_text().splitlines():

@@ -36,7 +36,12 @@ configured. COMMAND_LONGs with other commands are left to ArduPilot (no ack from
 Needs the MAVLink modules of ArduPilot's AP_Scripting (see INSTALL.md).
 --]]
 
-local mavlink_msgs = require("MAVLink/mavlink_msgs")
+-- the frame (the safety) does not depend on these modules: without them the motors are still
+-- set up, and only the per-rotor commands are off (ArduPilot then answers 187 UNSUPPORTED)
+local have_msgs, mavlink_msgs = pcall(require, "MAVLink/mavlink_msgs")
+if not have_msgs then
+  mavlink_msgs = { get_msgid = function(_) return -1 end }
+end
 
 local COMMAND_LONG_ID = mavlink_msgs.get_msgid("COMMAND_LONG")
 local msg_map = {}
@@ -321,13 +326,21 @@ if why ~= nil then
   return refuse(why)
 end
 
+if auth_id ~= nil then
+  arming:set_aux_auth_passed(auth_id)
+end
+if not have_msgs then
+  local function no_modules()
+    gcs:send_text(MAV_SEVERITY_WARNING, "rqd_rotors: no MAVLink modules: commands off")
+    return no_modules, REFUSED_TEXT_MS
+  end
+  return no_modules()
+end
+
 mavlink:init(RX_QUEUE, 1)
 mavlink:register_rx_msgid(COMMAND_LONG_ID)
 -- keep ArduPilot from answering 187 itself with UNSUPPORTED (binding from 4.5 on)
 pcall(function() mavlink:block_command(MAV_CMD_DO_SET_ACTUATOR) end)
-if auth_id ~= nil then
-  arming:set_aux_auth_passed(auth_id)
-end
 if is_sitl() then
   gcs:send_text(MAV_SEVERITY_WARNING, "rqd_rotors: SITL, output checks skipped")
 end
