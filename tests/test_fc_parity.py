@@ -217,6 +217,7 @@ def sitl_quad(tmp_path: Path) -> Iterator[SitlPort]:
 
 @pytest.mark.sitl
 @pytest.mark.slow
+@pytest.mark.realtime
 @pytest.mark.parametrize("name", ["streams", "arming", "override"])
 def test_firmware_answers_as_expected(name: str, sitl_6dof: SitlPort) -> None:
     assert EXCHANGES[name](sitl_6dof) == EXPECTED[name]
@@ -224,5 +225,6 @@ def test_firmware_answers_as_expected(name: str, sitl_6dof: SitlPort) -> None:
 
 @pytest.mark.sitl
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_firmware_takeoff_resend_and_mode_after_land(sitl_quad: SitlPort) -> None:
     assert takeoff(sitl_quad) == EXPECTED["takeoff"]

@@ -18,7 +18,7 @@ import pytest
 from pymavlink import mavutil
 from sitl_fc import PARM, ROOT, Sitl, run_sitl
 
-pytestmark = [pytest.mark.sitl, pytest.mark.slow]
+pytestmark = [pytest.mark.sitl, pytest.mark.slow, pytest.mark.realtime]
 
 HARDWARE_ONLY = {"SERVO_BLH_3DMASK", "SERVO_BLH_AUTO"}
 """rqd.parm names SITL lacks: it has no BLHeli / DShot outputs (../shared/sitl/README.md)."""
