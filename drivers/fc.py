@@ -117,7 +117,6 @@ from rqd.drivers.base import (
     deadline,
 )
 from rqd.drivers.mavlink_signing import SigningHop, signing_of
-from rqd.runtime.secrets import SecretFileError
 
 F64 = NDArray[np.float64]
 
@@ -487,10 +486,15 @@ class FcDriver(Driver):
     """
 
     def __init__(self, cfg: FlightControllerLink, clock: Clock, *,
-                 backoff: Backoff | None = None, lockout_after: int = 10) -> None:
+                 backoff: Backoff | None = None, lockout_after: int = 10,
+                 signing_key: bytes | None = None) -> None:
         super().__init__("fc", clock, timeout=cfg.timeout, connect_timeout=cfg.connect_timeout,
                          backoff=backoff, lockout_after=lockout_after)
+        if cfg.signing is not None and signing_key is None:
+            raise DriverError("fc: links.fc.signing is set but no signing key was given (the "
+                              "runtime reads links.fc.signing.key_file)")
         self.cfg = cfg
+        self._signing_key = signing_key
         self.telemetry = FcTelemetry()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._pool: concurrent.futures.ThreadPoolExecutor | None = None
@@ -572,7 +576,8 @@ class FcDriver(Driver):
         def build() -> Any:
             hop = None
             if cfg.signing is not None:  # MAVSDK cannot sign: it talks raw:// to the hop
-                hop = SigningHop(cfg.url, signing_of(cfg.signing),
+                assert self._signing_key is not None
+                hop = SigningHop(cfg.url, signing_of(cfg.signing, self._signing_key),
                                  on_problem=lambda text: self._signing_problem(session, text))
                 hop.open()
             conf = Configuration.create_manual(cfg.system_id, cfg.component_id, True)
@@ -604,8 +609,6 @@ class FcDriver(Driver):
                 self._built = None
         except (MavsdkConnectionError, OSError) as e:
             raise DriverError(f"fc: cannot open {cfg.url}: {e}") from None
-        except SecretFileError as e:
-            raise DriverError(f"fc: signing: {e}") from None
         # leave a margin inside the base's connect deadline so our own error names the cause
         wait = max(0.05, self.connect_timeout - (loop.time() - t0) - 0.1)
         found: asyncio.Future[Any] = loop.create_future()

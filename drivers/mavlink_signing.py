@@ -44,8 +44,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from rqd.config.links import FlightControllerLink, MavlinkSigning
-from rqd.runtime.secrets import SecretFileError, read_secret
+from rqd.config.links import MavlinkSigning
 
 # ---- protocol constants ----------------------------------------------------------------------
 STX_V1 = 0xFE
@@ -88,23 +87,23 @@ def timestamp_at(wall: float) -> int:
     return max(0, int((wall - EPOCH_2015) * TICKS_PER_S))
 
 
-def load_key(path: str | os.PathLike[str]) -> bytes:
-    """The 32-byte secret key in ``path`` (a secret file: mode 0600, the service user's).
+def parse_key(raw: bytes, source: str) -> bytes:
+    """The 32-byte secret key in a key file's bytes (``source`` names it in errors).
 
     The file holds either the key as 64 hexadecimal digits, or a passphrase whose SHA-256 is
-    the key (how MAVProxy's and Mission Planner's ``signing setup`` make one from a phrase).
+    the key (how MAVProxy's and Mission Planner's ``signing setup`` make one from a phrase),
+    or the raw 32 bytes. Reading the file (its mode and owner) is the runtime's
+    (:func:`rqd.runtime.secrets.read_signing_key`): this driver never opens a secret file.
     """
-    what = "links.fc.signing.key_file"
-    raw = read_secret(path, what)
     try:
         text = raw.decode("utf-8").strip()
     except UnicodeDecodeError:
         if len(raw) == KEY_LEN:
             return raw
-        raise SecretFileError(f"{what}: {path} is neither 64 hex digits, a passphrase nor a "
-                              f"raw {KEY_LEN}-byte key") from None
+        raise ValueError(f"{source} is neither 64 hex digits, a passphrase nor a raw "
+                         f"{KEY_LEN}-byte key") from None
     if not text:
-        raise SecretFileError(f"{what}: secret file {path} is empty")
+        raise ValueError(f"{source} is empty")
     if len(text) == 2 * KEY_LEN:
         with contextlib.suppress(ValueError):
             return bytes.fromhex(text)
@@ -313,16 +312,9 @@ class Signing:
         return True
 
 
-def signing_of(s: MavlinkSigning, wall: Callable[[], float] = time.time) -> Signing:
-    """The :class:`Signing` of a ``links.fc.signing`` section; raises
-    :class:`rqd.runtime.secrets.SecretFileError` naming a bad key file."""
-    return Signing(load_key(s.key_file), s.link_id, wall)
-
-
-def signing_from_config(cfg: FlightControllerLink,
-                        wall: Callable[[], float] = time.time) -> Signing | None:
-    """The :class:`Signing` of a ``links.fc`` section, None when ``signing`` is not set."""
-    return None if cfg.signing is None else signing_of(cfg.signing, wall)
+def signing_of(s: MavlinkSigning, key: bytes, wall: Callable[[], float] = time.time) -> Signing:
+    """The :class:`Signing` of a ``links.fc.signing`` section with its key (32 bytes)."""
+    return Signing(key, s.link_id, wall)
 
 
 # ---- the hop between MAVSDK and the FC -------------------------------------------------------

@@ -30,11 +30,10 @@ from rqd.drivers.mavlink_signing import (
     Framer,
     Signing,
     SigningHop,
-    load_key,
     strip_signature,
     timestamp_at,
 )
-from rqd.runtime.secrets import SecretFileError
+from rqd.runtime.secrets import SecretFileError, read_signing_key
 
 KEY = hashlib.sha256(b"rqd test key").digest()
 OTHER = hashlib.sha256(b"not the key").digest()
@@ -175,16 +174,16 @@ def test_key_files(tmp_path: Path) -> None:
     hexkey = tmp_path / "hex.key"
     hexkey.write_text(KEY.hex() + "\n")
     os.chmod(hexkey, 0o600)
-    assert load_key(hexkey) == KEY
+    assert read_signing_key(hexkey) == KEY
     phrase = tmp_path / "phrase.key"
     phrase.write_text("correct horse battery staple\n")
     os.chmod(phrase, 0o600)
-    assert load_key(phrase) == hashlib.sha256(b"correct horse battery staple").digest()
+    assert read_signing_key(phrase) == hashlib.sha256(b"correct horse battery staple").digest()
     os.chmod(phrase, 0o640)
     with pytest.raises(SecretFileError, match=f"key_file: secret file {phrase} .*chmod 600"):
-        load_key(phrase)
+        read_signing_key(phrase)
     with pytest.raises(SecretFileError, match="does not exist"):
-        load_key(tmp_path / "none.key")
+        read_signing_key(tmp_path / "none.key")
 
 
 def test_config_fields() -> None:
@@ -235,7 +234,7 @@ async def _drive(cfg: Config, url: str, key_file: Path, connect_timeout: float =
     link = cfg.links.fc.model_copy(update={
         "url": url, "connect_timeout": connect_timeout,
         "signing": MavlinkSigning(key_file=key_file, link_id=1)})
-    d = FcDriver(link, time.monotonic)
+    d = FcDriver(link, time.monotonic, signing_key=read_signing_key(key_file))
     await d.start()
     out: dict[str, Any] = {}
     hop = None
@@ -338,12 +337,17 @@ async def test_signed_serial_link(tmp_path: Path) -> None:
     assert pty.codec.signing is not None and pty.codec.signing.stats.accepted >= 4
 
 
-@pytest.mark.realtime
-async def test_a_missing_key_file_is_named(tmp_path: Path) -> None:
+def test_a_missing_key_file_is_named(tmp_path: Path) -> None:
+    """The runtime reads the key (the driver never opens a secret file): a missing one is
+    named before any driver starts, and a driver given none refuses to sign blind."""
+    from rqd.drivers.base import DriverError
+    from rqd.runtime.hardware import DriverIO
+
     cfg = _signed_config(tmp_path / "absent.key")
-    _, out = await _drive(cfg, "udpout://127.0.0.1:9", tmp_path / "absent.key",
-                          connect_timeout=0.5, arm=False)
-    assert "absent.key does not exist" in (out["health"].last_error or ""), out
+    with pytest.raises(SecretFileError, match="absent.key does not exist"):
+        DriverIO(cfg, time.monotonic)
+    with pytest.raises(DriverError, match="no signing key was given"):
+        FcDriver(cfg.links.fc, time.monotonic)
 
 
 def test_udpin_answers_only_a_peer_whose_frames_verified() -> None:

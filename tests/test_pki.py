@@ -19,7 +19,6 @@ from pki_support import make_pki
 from rqd.cli import main as rqd_main
 from rqd.config import bundled_config_dir, load_config
 from rqd.config.zenoh import Tls, Zenoh
-from rqd.drivers.mavlink_signing import load_key
 from rqd.net.pki import (
     CertificateWatch,
     PkiError,
@@ -30,6 +29,7 @@ from rqd.net.pki import (
     mavlink_key,
     tls_certificates,
 )
+from rqd.runtime.secrets import read_signing_key
 
 
 def _mode(p: Path) -> int:
@@ -134,7 +134,7 @@ def test_expiry_is_a_health_item_and_an_event(tmp_path: Path) -> None:
 def test_mavlink_key_is_a_signing_key(tmp_path: Path) -> None:
     p = mavlink_key(tmp_path)
     assert _mode(p) == 0o600
-    key = load_key(p)
+    key = read_signing_key(p)
     assert len(key) == 32 and key.hex() == p.read_text().strip()
     with pytest.raises(PkiError, match="exists already"):
         mavlink_key(tmp_path)

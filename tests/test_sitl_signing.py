@@ -22,7 +22,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from zenoh_util import free_port
 
 from rqd.cli import main as rqd_main
-from rqd.drivers.mavlink_signing import Signing, SigningHop, load_key
+from rqd.drivers.mavlink_signing import Signing, SigningHop
+from rqd.runtime.secrets import read_signing_key
 
 pytestmark = [pytest.mark.sitl, pytest.mark.slow, pytest.mark.realtime]
 
@@ -125,7 +126,7 @@ def test_the_firmware_accepts_only_what_rqds_hop_signs(tmp_path: Path,
                                                        capsys: pytest.CaptureFixture[str]) -> None:
     assert rqd_main(["pki", "mavlink-key", str(tmp_path / "keys")]) == 0
     key_file = tmp_path / "keys" / "mavlink-signing.key"
-    key = load_key(key_file)
+    key = read_signing_key(key_file)
     udp = _free_udp_port()
     hop = SigningHop(f"udpin://127.0.0.1:{udp}", Signing(key))
     hop.open()

@@ -31,6 +31,7 @@ import time
 import tty
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Literal, Protocol
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
@@ -39,7 +40,7 @@ from rqd.config import Config
 from rqd.drivers.fake.dataflash import DataFlashWriter, run_log_path
 from rqd.drivers.fake.fc import COMPID, SYSID, FakeFC
 from rqd.drivers.fake.ports import PlantPort
-from rqd.drivers.mavlink_signing import Signing, signing_from_config
+from rqd.drivers.mavlink_signing import Signing, parse_key, signing_of
 
 Msg = Any
 MAX_PEERS = 16
@@ -153,7 +154,11 @@ def _signing(fc: FakeFC, signing: Signing | Literal["config"] | None) -> Signing
     """The signing of a transport: given, or (``"config"``) the one ``links.fc.signing`` of
     the fake's config sets up, with the key file rqd uses (the FC holds the same key)."""
     if signing == "config":
-        return signing_from_config(fc.cfg.links.fc)
+        s = fc.cfg.links.fc.signing
+        if s is None:
+            return None
+        path = Path(s.key_file)
+        return signing_of(s, parse_key(path.read_bytes(), f"links.fc.signing.key_file: {path}"))
     return signing
 
 

@@ -139,10 +139,10 @@ def mavlink(args: argparse.Namespace) -> int:
 
 def mavlink_setup(args: argparse.Namespace) -> int:
     """Send SETUP_SIGNING and confirm the FC signs with the key."""
-    from rqd.drivers.mavlink_signing import load_key, setup_signing_on_fc
-    from rqd.runtime.secrets import SecretFileError
+    from rqd.drivers.mavlink_signing import setup_signing_on_fc
+    from rqd.runtime.secrets import SecretFileError, read_signing_key
     try:
-        key = load_key(args.key_file)
+        key = read_signing_key(args.key_file)
         sysid, compid = setup_signing_on_fc(args.connect, key, baud=args.baud,
                                             timeout=args.timeout)
     except (SecretFileError, TimeoutError, OSError) as e:

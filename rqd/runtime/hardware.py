@@ -31,6 +31,7 @@ from rqd.pipeline.ports import (
     Snapshot,
     WheelSample,
 )
+from rqd.runtime.secrets import read_signing_key
 
 log = logging.getLogger(__name__)
 
@@ -45,7 +46,9 @@ class DriverIO:
     def __init__(self, cfg: Config, clock: Callable[[], float]) -> None:
         self.cfg = cfg
         self.clock = clock
-        self.fc = FcDriver(cfg.links.fc, clock)
+        key = (read_signing_key(cfg.links.fc.signing.key_file)
+               if cfg.links.fc.signing is not None else None)
+        self.fc = FcDriver(cfg.links.fc, clock, signing_key=key)
         self.servo = ServoDriver(cfg.links.servo, cfg.vehicle.wheel, clock)
         self.rotors = RotorDriver(cfg.vehicle, cfg.links.rotors, self.fc, clock)
         self._wheel_mode = "off"

@@ -81,12 +81,24 @@ def read_secret_text(path: str | os.PathLike[str], what: str) -> str:
     return text
 
 
+def read_signing_key(path: str | os.PathLike[str]) -> bytes:
+    """The MAVLink signing key in the secret file ``path`` (``links.fc.signing.key_file``):
+    64 hex digits, a passphrase or 32 raw bytes (:func:`rqd.drivers.mavlink_signing.parse_key`)."""
+    from rqd.drivers.mavlink_signing import parse_key
+
+    what = "links.fc.signing.key_file"
+    try:
+        return parse_key(read_secret(path, what), f"{what}: {path}")
+    except ValueError as e:
+        raise SecretFileError(str(e)) from None
+
+
 def check_config_secrets(cfg: Config) -> None:
     """Check every secret file ``cfg`` names (Zenoh password and dictionary, TLS private keys,
     the MAVLink signing key) before anything starts: :class:`SecretFileError` names the first
     bad one. ``rqd run`` calls it right after loading the config."""
-    from rqd.drivers.mavlink_signing import signing_from_config
     from rqd.net.session import config_dict
 
     config_dict(cfg.zenoh)
-    signing_from_config(cfg.links.fc)
+    if cfg.links.fc.signing is not None:
+        read_signing_key(cfg.links.fc.signing.key_file)
