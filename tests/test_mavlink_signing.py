@@ -344,7 +344,7 @@ def test_a_missing_key_file_is_named(tmp_path: Path) -> None:
     from rqd.runtime.hardware import DriverIO
 
     cfg = _signed_config(tmp_path / "absent.key")
-    with pytest.raises(SecretFileError, match="absent.key does not exist"):
+    with pytest.raises(SecretFileError, match=r"absent\.key does not exist"):
         DriverIO(cfg, time.monotonic)
     with pytest.raises(DriverError, match="no signing key was given"):
         FcDriver(cfg.links.fc, time.monotonic)
