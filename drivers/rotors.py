@@ -49,16 +49,14 @@ from rqd.config.vehicle import DShot, Rotor, Vehicle
 from rqd.controllers import dshot as ds
 from rqd.controllers import rotor as rm
 from rqd.drivers.base import Clock, Health, LinkState, Measurement
+from rqd.drivers.pwm import PWM_3D_STOP, PWM_SPAN, dshot3d_from_pwm, dshot_value
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
 
 N_ROTORS = 4
-PWM_NEUTRAL = 1500
+PWM_NEUTRAL = PWM_3D_STOP
 """PWM [us] ArduPilot treats as stop on a 3D output."""
-PWM_SPAN = 500
-"""PWM offset [us] from neutral to full throttle in either direction: the actuator steps."""
-PWM_MIN, PWM_MAX = 1000, 2000
 MAV_RESULT_ACCEPTED = 0
 
 log = logging.getLogger("rqd.drivers.rotors")
@@ -69,21 +67,6 @@ log = logging.getLogger("rqd.drivers.rotors")
 def _forward_side(cfg: DShot) -> int:
     """+1 if forward spin is above 1500 us (forward band low), -1 if below (band high)."""
     return 1 if cfg.forward_band == "low" else -1
-
-
-def dshot3d_from_pwm(pwm: ArrayLike) -> I64:
-    """DShot 3D value that ArduPilot sends for a PWM [us] on a SERVO_BLH_3DMASK output.
-
-    0 for PWM 0 (no output) and for 1500; above 1500 the low band (1501 -> 50, 2000 -> 1047),
-    below 1500 the high band (1499 -> 1049, 1000 -> 2047). PWM is clamped to 1000..2000.
-    """
-    p = np.asarray(pwm, dtype=np.int64)
-    pc = np.clip(p, PWM_MIN, PWM_MAX)
-    value = np.minimum(2 * (pc - PWM_MIN), 1999)
-    value = np.where(value < 1000, 1999 - value, np.where(value > 1000, value - 1000, 0))
-    value = np.where(value != 0, value + ds.DSHOT_MIN, 0)
-    out: I64 = np.where(p == 0, 0, value).astype(np.int64)
-    return out
 
 
 def pwm_from_actuator(cfg: DShot, a: ArrayLike) -> I64:
@@ -273,9 +256,7 @@ def _rotor_chain(k: _ChainConstants, f: float
     # dshot3d_from_actuator = dshot3d_from_pwm(pwm_from_actuator)
     side = k.fwd_side * (1 if a > 0 else -1 if a < 0 else 0)
     pwm = PWM_NEUTRAL + side * math.floor(abs(a) * PWM_SPAN + 0.5)
-    val = min(2 * (min(max(pwm, PWM_MIN), PWM_MAX) - PWM_MIN), 1999)
-    val = 1999 - val if val < 1000 else (val - 1000 if val > 1000 else 0)
-    v_sent = 0 if pwm == 0 or val == 0 else val + ds.DSHOT_MIN
+    v_sent = dshot_value(pwm, reversible=True)
     # _speed_from_3d (ds.from_3d, ds.speed_from_dshot)
     omega = 0.0
     if v_sent >= ds.DSHOT_MIN:

@@ -23,58 +23,20 @@ from numpy.typing import ArrayLike, NDArray
 
 from rqd.config.vehicle import DShot, Vehicle
 from rqd.controllers.dshot import (
-    BAND_HIGH,
-    BAND_LOW,
     DSHOT_MAX,
     DSHOT_MIN,
     fit_dshot,
     from_3d,
 )
-from rqd.drivers.rotors import dshot3d_from_pwm
+from rqd.drivers.pwm import dshot_from_pwm
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
 
-PWM_MIN = 1000  # normal outputs: at or below -> DShot 0 (stop)
-PWM_3D_STOP = 1500  # 3D outputs (SERVO_BLH_3DMASK): stop; above: low band, below: high
 RPM_TO_RAD_S = 2.0 * math.pi / 60.0
 DATAFLASH_MAGIC = bytes([0xA3, 0x95, 0x80])
 AIRBORNE_ALT = 0.1  # m above home (CTUN.Alt): above it a sample counts as in the air
 MIN_LEVELS = 3
-
-
-# --- ArduPilot PWM <-> DShot ---------------------------------------------------------------
-
-def dshot_from_pwm(pwm: ArrayLike, reversible: ArrayLike = False) -> I64:
-    """DShot value ArduPilot sends for a PWM output [us].
-
-    Normal outputs: 0 if pwm <= 1000 else min(2 (pwm - 1000), 1999) + 48. Outputs in
-    SERVO_BLH_3DMASK (``reversible``): ArduPilot's 3D rule, kept in one place,
-    :func:`rqd.drivers.rotors.dshot3d_from_pwm`: 1500 stops, above 1500 the low band
-    (1501 -> 50 .. 2000 -> 1047), below 1500 the high band (1499 -> 1049 .. 1000 -> 2047).
-    Which band spins forward is the ESC's setting (``DShot.forward_band``).
-    """
-    p = np.asarray(pwm, dtype=np.int64)
-    rev = np.broadcast_to(np.asarray(reversible, dtype=bool), p.shape)
-    normal = np.where(p <= PWM_MIN, 0, np.minimum(2 * (p - PWM_MIN), 1999) + DSHOT_MIN)
-    return np.where(rev, dshot3d_from_pwm(p), normal).astype(np.int64)
-
-
-def pwm_from_dshot(value: ArrayLike, reversible: ArrayLike = False) -> I64:
-    """The PWM [us] whose DShot value (:func:`dshot_from_pwm`) is nearest ``value``, inside
-    the band ``value`` is in (one PWM step is two DShot steps); stop for values below 48."""
-    d = np.asarray(value, dtype=np.int64)
-    rev = np.broadcast_to(np.asarray(reversible, dtype=bool), d.shape)
-    dn = np.clip(d, DSHOT_MIN, DSHOT_MAX)
-    normal = np.where(d < DSHOT_MIN, PWM_MIN, np.maximum(PWM_MIN + (dn - DSHOT_MIN + 1) // 2,
-                                                         PWM_MIN + 1))
-    # low band v = 2 (pwm - 1000) - 1000 + 48 above 1500; high band v = 2047 - 2 (pwm - 1000)
-    low = np.clip((np.clip(d, BAND_LOW[0], BAND_LOW[1]) + 952 + 1) // 2 + PWM_MIN,
-                  PWM_3D_STOP + 1, 2000)
-    high = np.clip(PWM_MIN + (DSHOT_MAX - np.clip(d, BAND_HIGH[0], BAND_HIGH[1]) + 1) // 2,
-                   PWM_MIN, PWM_3D_STOP - 1)
-    three_d = np.where(d >= BAND_HIGH[0], high, np.where(d >= DSHOT_MIN, low, PWM_3D_STOP))
-    return np.where(rev, three_d, normal).astype(np.int64)
 
 
 def throttle_from_pwm(cfg: DShot, pwm: ArrayLike, reversible: ArrayLike) -> tuple[F64, NDArray[

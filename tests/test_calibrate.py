@@ -15,19 +15,14 @@ from hypothesis import given
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from rqd.calibrate import (
-    CalibrationError,
-    calibrate_rotors,
-    dshot_from_pwm,
-    pwm_from_dshot,
-    throttle_from_pwm,
-)
+from rqd.calibrate import CalibrationError, calibrate_rotors, throttle_from_pwm
 from rqd.cli import calibrate as cli_calibrate
 from rqd.config import Config, load_config, parse_config
 from rqd.controllers.dshot import speed_from_dshot
 from rqd.drivers.fake.dataflash import DataFlashWriter
 from rqd.drivers.fake.fc import FakeFC
 from rqd.drivers.fake.fc_link import FastRunner, InProcessLink
+from rqd.drivers.pwm import dshot_from_pwm, pwm_from_dshot
 
 # the "true" vehicle the fake flies: coefficients unlike the defaults, p3 not zero
 TRUE_P = (-2.6e-4, 2.05, 120.0)

@@ -17,16 +17,17 @@ widths = st.integers(min_value=0, max_value=3000)
 
 def test_the_3d_mapping_at_its_landmarks() -> None:
     v = [dshot_value(p, reversible=True, armed=True) for p in (1500, 1501, 2000, 1499, 1000)]
-    assert v == [0, 49, 1046, 1048, 2046]
+    # ArduPilot's offset is DSHOT_ZERO_THROTTLE = 48 (AP_HAL/RCOutput.h)
+    assert v == [0, 50, 1047, 1049, 2047]
     # out of range widths clamp to 1000..2000; no pulse sends nothing
-    assert dshot_value(2500, reversible=True, armed=True) == 1046
-    assert dshot_value(900, reversible=True, armed=True) == 2046
+    assert dshot_value(2500, reversible=True, armed=True) == 1047
+    assert dshot_value(900, reversible=True, armed=True) == 2047
     assert dshot_value(0, reversible=True, armed=True) == 0
 
 
 def test_normal_mode_landmarks() -> None:
     v = [dshot_value(p, reversible=False, armed=True) for p in (1000, 1001, 1500, 2000)]
-    assert v == [0, 49, 1047, 2046]
+    assert v == [0, 50, 1048, 2047]
 
 
 @given(widths, st.booleans())
@@ -90,7 +91,7 @@ def test_mixer_idle_of_1000_us_on_a_3d_output_is_full_reverse() -> None:
 
 def test_1500_on_a_normal_dshot_output_is_half_throttle() -> None:
     w = speed_command(LOW, dshot_value(1500, reversible=False, armed=True), reversible=False)
-    assert w == pytest.approx(float(dshot.speed_from_dshot(LOW.dshot, 1047)))
+    assert w == pytest.approx(float(dshot.speed_from_dshot(LOW.dshot, 1048)))
     assert w > 0.4 * float(dshot.speed_max(LOW.dshot))
 
 

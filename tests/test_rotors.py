@@ -15,12 +15,11 @@ from rqd.config.vehicle import Vehicle
 from rqd.controllers import dshot as ds
 from rqd.controllers import rotor as rm
 from rqd.drivers.base import LinkState, Measurement
+from rqd.drivers.pwm import PWM_SPAN, dshot3d_from_pwm
 from rqd.drivers.rotors import (
-    PWM_SPAN,
     RotorDriver,
     actuator_from_dshot3d,
     dshot3d_from_actuator,
-    dshot3d_from_pwm,
     pwm_from_actuator,
     rotor_command,
     rotor_command_vector,

@@ -1,19 +1,10 @@
 """What the vehicle's ESCs do with each flight-controller output: PWM -> DShot -> rotor speed.
 
 The flight controller's mixer and scripts set each output as a pulse width [us]; on a DShot
-output ArduPilot's ChibiOS HAL (``libraries/AP_HAL_ChibiOS/RCOutput.cpp``, the DShot send)
-turns that width into a DShot value the ESC reads:
-
-* the width is clamped to 1000..2000 us and becomes ``v = min(2 (pwm - 1000), 1999)``;
-* on a reversible output (a bit of ``SERVO_BLH_3DMASK``, DShot 3D) 1500 us is the stop:
-  ``v < 1000`` becomes ``1999 - v`` (1499 -> 1001 ... 1000 -> 1999), ``v > 1000`` becomes
-  ``v - 1000`` (1501 -> 2 ... 2000 -> 999) and ``v = 1000`` becomes 0;
-* a non-zero value is offset by 47 into DShot's throttle range 48..2047 (0 = stop);
-* a width of 0 (no pulse) sends nothing and the HAL sends DShot 0 while disarmed, whatever
-  the width.
-
-So on a 3D output 1501..2000 us is the low band (DShot 49..1046) and 1499..1000 us the high
-band (1048..2046), each from slow to fast; which band spins forward is the ESC's direction
+output ArduPilot's HAL turns that width into the DShot value the ESC reads, by the rule of
+:mod:`rqd.drivers.pwm` (the one codec), and sends DShot 0 while disarmed, whatever the width.
+On a 3D output 1501..2000 us is the low band (DShot 50..1047) and 1499..1000 us the high
+band (1049..2047), each from slow to fast; which band spins forward is the ESC's direction
 setting (``vehicle.dshot.forward_band``). The ESC then runs the rotor at Eq. 2's speed for the
 throttle (``rqd.controllers.dshot``: a 3D band spans the whole of Eq. 2 with half the
 resolution). Two ESC properties on top: a dead band at the bottom of each 3D band (throttle
@@ -31,14 +22,7 @@ from dataclasses import dataclass
 
 from rqd.config.vehicle import DShot
 from rqd.controllers import dshot
-
-PWM_MIN = 1000
-"""[us] the HAL clamps an output to 1000..2000 us before the DShot conversion."""
-PWM_MAX = 2000
-PWM_STOP_3D = 1500
-"""[us] the stop of a reversible (3D) output."""
-DSHOT_ZERO_THROTTLE = 47
-"""ArduPilot's offset from its 0..1999 scale to DShot's throttle range (48..2047)."""
+from rqd.drivers import pwm as pwm_rule
 
 
 def dshot_value(pwm: int, *, reversible: bool, armed: bool) -> int:
@@ -51,18 +35,7 @@ def dshot_value(pwm: int, *, reversible: bool, armed: bool) -> int:
         raise TypeError(f"pwm must be an int width in us, got {pwm!r}")
     if pwm < 0 or pwm > 65535:
         raise ValueError(f"pwm must be a 16-bit width in us (0..65535), got {pwm}")
-    if pwm == 0 or not armed:
-        return 0
-    p = min(max(pwm, PWM_MIN), PWM_MAX)
-    v = min(2 * (p - PWM_MIN), 1999)
-    if reversible:
-        if v < 1000:
-            v = 1999 - v
-        elif v > 1000:
-            v -= 1000
-        else:
-            v = 0
-    return v + DSHOT_ZERO_THROTTLE if v != 0 else 0
+    return pwm_rule.dshot_value(pwm, reversible=reversible) if armed else 0
 
 
 @dataclass(frozen=True)

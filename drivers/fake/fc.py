@@ -39,7 +39,7 @@ every motor while disarmed).
 
 Motor outputs: rotor i of the paper is output i (SERVOi_FUNCTION = motor i; a real vehicle
 maps its outputs to this order). Each output is a PWM value decoded as ArduPilot does
-(:func:`rqd.calibrate.dshot_from_pwm`, 3D on the SERVO_BLH_3DMASK outputs) and the plant is
+(:func:`rqd.drivers.pwm.dshot_from_pwm`, 3D on the SERVO_BLH_3DMASK outputs) and the plant is
 commanded the Eq. 2 speed of that DShot value, so logs carry what a real flight log would.
 ESC RPM is mechanical rev/min (ArduPilot divides eRPM by SERVO_BLH_POLES / 2).
 
@@ -59,7 +59,6 @@ from typing import Any, ClassVar
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from rqd.calibrate import dshot_from_pwm, pwm_from_dshot
 from rqd.config import Config
 from rqd.controllers.dshot import (
     DSHOT_MAX,
@@ -91,6 +90,7 @@ from rqd.drivers.fake.fc_params import VEHICLE_PARM as VEHICLE_PARM
 from rqd.drivers.fake.fc_params import ParamSpec as ParamSpec
 from rqd.drivers.fake.fc_params import vehicle_parm as vehicle_parm
 from rqd.drivers.fake.ports import PlantPort
+from rqd.drivers.pwm import dshot_from_pwm, pwm_from_dshot
 from rqd.drivers.rotors import pwm_from_actuator
 
 Msg = Any  # a pymavlink MAVLink_message

@@ -59,6 +59,7 @@ from rqd.config import Config
 from rqd.config.vehicle import Vehicle
 from rqd.controllers import mixer
 from rqd.controllers.frames import qconj, quat_enu_flu_to_ned_frd, rotate
+from rqd.drivers import pwm as pwm_rule
 from rqd.drivers.fake.esc import Esc, EscSetup, dshot_value
 from rqd.drivers.fake.plant import Plant
 
@@ -597,9 +598,7 @@ def pwm_dshot(setup: BridgeSetup, reversible: bool, pwm: int, armed: bool) -> in
     1000..2000 us as throttle onto the same scale (no 3D, no disarmed zero)."""
     if setup.dshot:
         return dshot_value(pwm, reversible=reversible, armed=armed)
-    if pwm <= 1000:
-        return 0
-    return min(2 * (min(pwm, 2000) - 1000), 1999) + 47
+    return pwm_rule.dshot_value(pwm, reversible=False)
 
 
 class JsonBridge:
