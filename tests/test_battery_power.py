@@ -63,16 +63,16 @@ def test_copper_share_grows_with_load(vehicle: Vehicle) -> None:
     hover = vehicle.weight / 4
     share = [pm.rotor_copper_w(_speed(vehicle, f)) / pm.rotor_power(f, _speed(vehicle, f))
              for f in (hover, 2 * hover, vehicle.rotor.thrust_max)]
-    assert share[0] < share[1] < share[2] and share[2] > 0.18
-    # at full thrust the motor current is the 65 A ESC class
-    assert 50.0 < pm.rotor_current(_speed(vehicle, vehicle.rotor.thrust_max)) < 65.0
+    assert share[0] < share[1] < share[2] and share[2] > 0.15
+    # at full thrust (8.2 N, DShot's top speed) the motor draws about 4 A per newton
+    assert 30.0 < pm.rotor_current(_speed(vehicle, vehicle.rotor.thrust_max)) < 36.0
     # twice the weight costs more than 2^1.5 times hover (momentum theory alone)
     plain = _no_copper(vehicle)
     assert hover_power(vehicle, 2.0) / hover_power(vehicle) > \
         hover_power(plain, 2.0) / hover_power(plain)
 
 
-@given(st.floats(0.1, 14.0), st.floats(0.05, 1.0))
+@given(st.floats(0.1, 7.0), st.floats(0.05, 1.0))  # up to the 8.2 N the rotor makes
 def test_rotor_power_rises_and_is_convex_in_thrust(f: float, df: float) -> None:
     v = Vehicle()
     v = v.model_copy(update={"power": v.power.model_copy(update={"rotor_resistance": 0.055})})

@@ -35,7 +35,10 @@ def test_reversed_spin_is_weaker_and_negative(vehicle: Vehicle) -> None:
 @given(st.lists(st.floats(-6.0, 15.0, **finite), min_size=4, max_size=4))
 def test_thrust_speed_round_trip(vehicle: Vehicle, f: list[float]) -> None:
     d = rotor.speed_for_thrust(vehicle.rotor, f)
-    assert not d.saturated[np.asarray(f) >= -vehicle.rotor.thrust_rev_max].any()
+    fa = np.asarray(f)
+    inside = (fa >= -vehicle.rotor.thrust_rev_max) & (fa <= vehicle.rotor.thrust_max)
+    assert not d.saturated[inside].any()
+    assert d.saturated[~inside].all()
     back = rotor.thrust(vehicle.rotor, d.omega)
     np.testing.assert_allclose(back, d.thrust, atol=1e-9)
 

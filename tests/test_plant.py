@@ -194,7 +194,7 @@ def test_pendulum_energy_conserved_without_resistances(vehicle: Vehicle) -> None
                      "turning_resistance": 0.0, "turning_damping": 0.0},
               rotor={"drag_coefficient": 0.0})
     r, a = v.geometry.wheel_radius, v.geometry.arm
-    th_eq, k_m = 0.6, 8.0
+    th_eq, k_m = 0.6, 4.0  # at most 6.6 N a rotor: inside the 8.2 N the rotors can make
     m0 = v.weight * r * math.cos(th_eq)
 
     def moment(th: float) -> float:

@@ -122,9 +122,11 @@ def test_speed_beyond_dshot_is_flagged(vehicle: Vehicle) -> None:
     top = float(rm.thrust(vehicle.rotor, ds.speed_max(vehicle.dshot)))
     tiny = float(rm.thrust(vehicle.rotor, ds.speed_from_dshot(vehicle.dshot, 48))) / 4
     cmd = rotor_command(vehicle, [top * 1.05, tiny, 0.0, 0.0])
-    if top * 1.05 <= vehicle.rotor.thrust_max:
-        assert not cmd.thrust_saturated[0]
-    assert cmd.speed_saturated.tolist() == [True, True, False, False]
+    # one truth for thrust: thrust_max is k_f at DShot's top speed, so a demand past the top
+    # is a thrust saturation and the speed it asks for is the top one
+    assert vehicle.rotor.thrust_max == pytest.approx(top)
+    assert cmd.thrust_saturated[0]
+    assert cmd.speed_saturated.tolist()[1:] == [True, False, False]
     assert abs(cmd.actuator[0]) == 1.0
 
 

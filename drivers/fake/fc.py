@@ -460,6 +460,9 @@ class FakeFC:
         self.cfg = cfg
         self.plant = plant
         self.log = log
+        bias = getattr(plant, "gyro_bias", None)  # the simulated plant's IMU truth
+        self._gyro_bias: tuple[float, float, float] | None = (
+            (float(bias[0]), float(bias[1]), float(bias[2])) if bias and any(bias) else None)
         v = cfg.vehicle
         self._weight = v.weight
         self._mass = v.mass
@@ -601,6 +604,9 @@ class FakeFC:
             st = [*pl.position().tolist(), *pl.velocity().tolist(), *pl.attitude().tolist(),
                   *pl.body_rates().tolist()]
         p, v, q_enu, w = st[0:3], st[3:6], st[6:10], st[10:13]
+        gb = self._gyro_bias
+        if gb is not None:  # the gyro reads the body rates plus its bias
+            w = (w[0] + gb[0], w[1] + gb[1], w[2] + gb[2])
         o = self.origin_enu
         pos = enu_to_ned((p[0] - o[0], p[1] - o[1], p[2] - o[2]))
         q = quat_enu_flu_to_ned_frd((q_enu[0], q_enu[1], q_enu[2], q_enu[3]))

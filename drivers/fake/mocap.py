@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from rqd.config.runtime import Sensors
+from rqd.config.truth import Truth
 from rqd.controllers.estimator import MocapSample
 from rqd.controllers.frames import enu_to_ned, euler_from_quat, qmul, quat_enu_flu_to_ned_frd
 from rqd.drivers.fake.sensors import SensedPlant
@@ -76,11 +77,20 @@ class MocapFaults:
 
 class MocapSensor:
     """Motion capture of one plant: samples at ``mocap_rate`` [Hz], delivered
-    ``mocap_latency`` [s] after capture, with white position [m] and angle [rad] noise."""
+    ``mocap_latency`` [s] after capture, with white position [m] and angle [rad] noise.
+    ``truth`` (:class:`rqd.config.truth.Truth`) makes the true latency
+    ``mocap_latency + mocap_latency_offset`` plus a per-sample delay uniform in
+    [0, ``mocap_jitter``] (arrivals stay in capture order, as over one TCP stream)."""
 
     def __init__(self, cfg: Sensors, seed: int = 0, clock_offset: float = 0.0,
-                 stamp_clock: Callable[[], float] | None = None) -> None:
+                 stamp_clock: Callable[[], float] | None = None,
+                 truth: Truth | None = None) -> None:
         self.cfg = cfg
+        tr = truth if truth is not None else Truth()
+        self.latency = max(0.0, cfg.mocap_latency + tr.mocap_latency_offset)
+        """The true latency [s] (the jitter comes on top)."""
+        self.jitter = tr.mocap_jitter
+        self._last_arrival = -math.inf
         self.period = 1.0 / cfg.mocap_rate
         self.clock_offset = clock_offset
         """Added to the capture time in the stamps (a sender clock that is not the plant's)."""
@@ -133,4 +143,8 @@ class MocapSensor:
         self.captured += 1
         stamp = self.stamp_clock() if self.stamp_clock is not None else now + self.clock_offset
         late = f.late_by if f.late_from <= now < f.late_until else 0.0
-        self._queue.append((now + c.mocap_latency + late, MocapSample(stamp, (x, y, z), q)))
+        arrival = now + self.latency + late
+        if self.jitter > 0.0:
+            arrival = max(self._last_arrival, arrival + float(rng.uniform(0.0, self.jitter)))
+            self._last_arrival = arrival
+        self._queue.append((arrival, MocapSample(stamp, (x, y, z), q)))

@@ -46,9 +46,28 @@ gives the same trajectory bit for bit.
 
 The rotor, wheel and geometry constants are read off the controllers' models
 (controllers.rotor Eq. 1, controllers.wheel Eq. 3, controllers.mixer geometry) once, at
-construction. Since the plant puts the centre of mass at the wheel centre, its pivot lever
-is R_w and its thrust lever for rotors 1, 4 is R_w + a; geometry.pivot_to_cg and
-geometry.pivot_to_thrust are the controllers' estimates of those.
+construction, from the *true* vehicle: the nominal one plus ``[fakes.truth]``
+(:class:`rqd.config.truth.Truth`), which the controllers never see. With no truth the centre
+of mass sits at the wheel centre, so the pivot lever is R_w and the thrust lever for rotors
+1, 4 is R_w + a; geometry.pivot_to_cg and geometry.pivot_to_thrust are the controllers'
+estimates of those. The truth's deviations:
+
+* each rotor its own k_f, k_f,rev, k_m and time constant; rotors reach DShot's top speed
+  (Eq. 2), so the thrust limit is k_f there (one truth for thrust);
+* an ESC reversal delay (a reversing rotor stops at zero and stays stopped that long) and a
+  dead band (commands below it stop the rotor);
+* a centre of gravity off the wheel centre: in the wheel plane it changes each pivot's
+  H_g (and the upright support's window) and the rotors' arms in flight; along the axle it
+  turns the pendulum's CG angle by atan(e / H_g) (a standing tipping moment m g e). Lying
+  flat the CG is reported at floor height, and an offset along the rim's tangent is not
+  modelled (the wheel would roll to bring it over the contact);
+* a servo torque constant unlike the nominal the servo converts its current with, servo
+  friction (Coulomb, at the wheel), wheel slip (ground speed (1 - s) w_w R_w);
+* floor compliance (``floor_compliance``): the rim sinks d = N / k (contact.stiffness) and
+  the floor's damping (contact.damping) over the patch of half-length sqrt(2 R_w d) resists
+  the pivot, c a^2 / 3 per rad/s;
+* floor irregularity as a random torque about the pivot line and about the vertical,
+  ``floor_torque`` 1-sigma held for contact.disturbance_period, besides the force.
 """
 
 from __future__ import annotations
@@ -62,6 +81,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from rqd.config import Config
+from rqd.config.truth import Truth, true_vehicle
 from rqd.config.vehicle import Vehicle
 from rqd.controllers import mixer, pendulum, rotor, wheel
 from rqd.controllers.frames import qmul, quat_about_x, quat_about_z, rotation_matrix
@@ -141,17 +161,26 @@ def _coulomb(v: float, stop: float) -> float:
 class Plant:
     """The simulated vehicle (implements :class:`rqd.drivers.fake.ports.PlantPort`).
 
-    ``vehicle`` gives every parameter; ``rate`` [Hz] is the fixed integration rate (>= 1000);
+    ``vehicle`` is the nominal vehicle (the controllers' model) and ``truth`` how this one
+    differs from it (:class:`rqd.config.truth.Truth`, default none): the plant simulates
+    :func:`rqd.config.truth.true_vehicle` (``self.vehicle``) with each rotor's own
+    coefficients, the CG offset, the ESC's reversal, wheel slip, floor compliance and floor
+    irregularity of ``truth``. ``rate`` [Hz] is the fixed integration rate (>= 1000);
     ``world`` adds boxes to the floor; ``seed`` seeds the disturbance generator; ``soc`` is
     the battery's initial state of charge. The vehicle starts lying flat at the origin,
     yaw 0; use the ``place_*`` methods for other starts.
     """
 
     def __init__(self, vehicle: Vehicle, *, rate: float = 1000.0, world: World | None = None,
-                 seed: int = 0, soc: float = 1.0) -> None:
+                 seed: int = 0, soc: float = 1.0, truth: Truth | None = None) -> None:
         if not (math.isfinite(rate) and rate >= 1000.0):
             raise ValueError(f"plant rate must be >= 1000 Hz (got {rate!r})")
+        self.nominal = vehicle
+        """The vehicle the controllers believe in."""
+        self.truth = truth if truth is not None else Truth()
+        vehicle = true_vehicle(vehicle, self.truth)
         self.vehicle = vehicle
+        """The vehicle simulated: nominal plus the truth's deviations."""
         self.world = world if world is not None else World()
         self.rate = rate
         self.h = 1.0 / rate
@@ -159,25 +188,46 @@ class Plant:
         self.battery = Battery(vehicle.battery, soc=soc)
         self._power = PowerModel.from_vehicle(vehicle)
         v, rc, wc, cc = vehicle, vehicle.rotor, vehicle.wheel, vehicle.contact
-        # -- constants read off the controllers' models ------------------------------------
-        kf_kr = rotor.thrust(rc, [1.0, -1.0])
-        self._kf = float(kf_kr[0])
-        self._kr = float(-kf_kr[1])
-        self._km = float(rotor.drag_torque(rc, 1.0))
+        tr = self.truth
+        # -- constants read off the controllers' models, each rotor its own ------------------
+        nr = self.nominal.rotor
+        kf_kr = rotor.thrust(nr, [1.0, -1.0])
+        km = float(rotor.drag_torque(nr, 1.0))
+        self._kf4 = tuple(float(kf_kr[0]) * (1.0 + d) for d in tr.k_f_rel)
+        self._kr4 = tuple(float(-kf_kr[1]) * (1.0 + d) for d in tr.k_f_rev_rel)
+        self._km4 = tuple(km * (1.0 + d) for d in tr.k_m_rel)
         pos = mixer.rotor_positions(v)
         self._xs = tuple(float(p[0]) for p in pos)
         self._ys = tuple(float(p[1]) for p in pos)
         self._spin = tuple(float(s) for s in rc.spin)
-        self._w_fwd_max = math.sqrt(rc.thrust_max / self._kf)
-        self._w_rev_max = math.sqrt(rc.thrust_rev_max / self._kr)
-        self._alpha = 1.0 - math.exp(-self.h / rc.time_constant)
+        self._skm = tuple(sp * k for sp, k in zip(self._spin, self._km4, strict=True))
+        # one truth for thrust: the rotors reach DShot's top speed (Eq. 2) either way
+        self._w_fwd_max = self._w_rev_max = v.dshot.top_speed
+        self._alpha4 = tuple(1.0 - math.exp(-self.h / (nr.time_constant * (1.0 + d)))
+                             for d in tr.time_constant_rel)
+        self._esc_delay, self._esc_band = tr.esc_reversal_delay, tr.esc_dead_band
+        self._esc = self._esc_delay > 0.0 or self._esc_band > 0.0
+        self._esc_hold = [0.0, 0.0, 0.0, 0.0]
         self._gear = wheel.wheel_torque(wc, 1.0)         # wheel torque per servo torque
         self._ratio = wheel.servo_speed(wc, 1.0)         # servo speed per wheel speed
         self._tau_s_max = wheel.servo_torque_limit(wc)
+        # the servo is told a torque through the nominal torque constant; it makes the true
+        self._kt_scale = wc.torque_constant / self.nominal.wheel.torque_constant
         self._ws_max = wc.servo_speed_max
         self._meff = wheel.effective_mass(v)
         self._R = v.geometry.wheel_radius
+        self._Rr = self._R * (1.0 - tr.wheel_slip)
+        """Rolling radius [m]: ground speed per wheel rate, less than R_w by the slip."""
         self._hw = v.geometry.width_rolling / 2.0
+        # centre of gravity off the wheel centre (body frame) and the rotors' arms about it
+        self._cgx, self._cgy = tr.cg_across_axis
+        self._cgz = tr.cg_along_axis
+        self._xa = tuple(x - self._cgx for x in self._xs)
+        self._ya = tuple(y - self._cgy for y in self._ys)
+        self._L, self._dl, self._cg_yc = self._R, 0.0, 0.0
+        # floor compliance: viscous pivot resistance over the contact patch
+        self._fc_on = tr.floor_compliance
+        self._fc_k, self._fc_c = cc.stiffness, cc.damping
         self._m = v.mass
         self._g = v.gravity
         self._W = v.weight
@@ -200,6 +250,8 @@ class Plant:
         self._flat_sin = math.sin(cc.flat_touchdown_angle)
         self._rest = cc.restitution
         self._dist_sigma = cc.disturbance_force
+        self._dist_torque = tr.floor_torque
+        self._dist_on = self._dist_sigma > 0.0 or self._dist_torque > 0.0
         self._dist_every = max(1, round(cc.disturbance_period * rate))
         self._collider = Collider(self.world, self._R, self._hw)
         # -- state ----------------------------------------------------------------------------
@@ -242,7 +294,9 @@ class Plant:
         self._events: list[ContactEvent] = []
         self._touching: set[int] = set()
         self._dist = (0.0, 0.0)
+        self._dist_t = (0.0, 0.0)
         self._dist_buf: list[float] = []
+        self._dist_tbuf: list[float] = []
         self._e_n = 0
         self._cache_n = -1
         self._cache: tuple[float, ...] = ()
@@ -264,7 +318,7 @@ class Plant:
                       wheel_rate: float = 0.0, yaw_rate: float = 0.0) -> None:
         """Stand the vehicle upright on its rim at (x, y) [m], rolling along ``heading``
         [rad] at ``wheel_rate`` [rad/s] (v = w_w R_w), turning at ``yaw_rate`` [rad/s]."""
-        self._enter_rim(0.0, x, y, heading, _HALF_PI, 0.0, wheel_rate * self._R, yaw_rate,
+        self._enter_rim(0.0, x, y, heading, _HALF_PI, 0.0, wheel_rate * self._Rr, yaw_rate,
                         0.0)
         self._ww = wheel_rate
         self._engaged = True
@@ -322,8 +376,8 @@ class Plant:
 
     def thrusts(self) -> F64:
         """Signed rotor thrusts [N] (Eq. 1)."""
-        kf, kr = self._kf, self._kr
-        return np.array([kf * w * w if w >= 0 else -kr * w * w for w in self._w])
+        return np.array([kf * w * w if w >= 0 else -kr * w * w
+                         for w, kf, kr in zip(self._w, self._kf4, self._kr4, strict=True)])
 
     def set_servo_torque(self, tau: float) -> None:
         """Servo output torque before the gears [N m]; the current limit applies."""
@@ -508,26 +562,59 @@ class Plant:
             self._step()
         self._t_req = max(self._t_req, self._n * self.h)
 
+    def _esc_targets(self, h: float) -> list[float]:
+        """The speeds the ESCs drive toward: a command inside the dead band stops the rotor;
+        a rotor held stopped after a reversal stays stopped (:meth:`_esc_after`)."""
+        band, w, out = self._esc_band, self._w, list(self._c)
+        hold = self._esc_hold
+        for i in range(4):
+            if -band < out[i] < band:
+                out[i] = 0.0
+            if hold[i] > 0.0:
+                hold[i] -= h
+                w[i] = out[i] = 0.0
+        return out
+
+    def _esc_after(self, before: tuple[float, float, float, float]) -> None:
+        """After the lag step: a rotor that reached zero while reversing stops there for the
+        reversal delay; one spinning down inside the dead band stops."""
+        band, w = self._esc_band, self._w
+        for i in range(4):
+            b, a = before[i], w[i]
+            if (b > 0.0 > a) or (b < 0.0 < a):
+                w[i] = 0.0
+                self._esc_hold[i] = self._esc_delay
+            elif -band < a < band and abs(a) < abs(b):
+                w[i] = 0.0
+
     def _step(self) -> None:
         h = self.h
-        # rotors: first-order lag, Eq. 1
-        a = self._alpha
-        w, c = self._w, self._c
-        w0 = w[0] + (c[0] - w[0]) * a
-        w1 = w[1] + (c[1] - w[1]) * a
-        w2 = w[2] + (c[2] - w[2]) * a
-        w3 = w[3] + (c[3] - w[3]) * a
+        # rotors: first-order lag (each its own time constant), Eq. 1 with each its own k_f
+        a0, a1, a2, a3 = self._alpha4
+        w = self._w
+        if self._esc:
+            c = self._esc_targets(h)
+            before = (w[0], w[1], w[2], w[3])
+        else:
+            c = self._c
+        w0 = w[0] + (c[0] - w[0]) * a0
+        w1 = w[1] + (c[1] - w[1]) * a1
+        w2 = w[2] + (c[2] - w[2]) * a2
+        w3 = w[3] + (c[3] - w[3]) * a3
         w[0], w[1], w[2], w[3] = w0, w1, w2, w3
-        kf, kr, km = self._kf, self._kr, self._km
-        f0 = kf * w0 * w0 if w0 >= 0 else -kr * w0 * w0
-        f1 = kf * w1 * w1 if w1 >= 0 else -kr * w1 * w1
-        f2 = kf * w2 * w2 if w2 >= 0 else -kr * w2 * w2
-        f3 = kf * w3 * w3 if w3 >= 0 else -kr * w3 * w3
-        sp = self._spin
-        qz = -km * (sp[0] * w0 * abs(w0) + sp[1] * w1 * abs(w1) + sp[2] * w2 * abs(w2)
-                    + sp[3] * w3 * abs(w3))
+        if self._esc:
+            self._esc_after(before)
+            w0, w1, w2, w3 = w
+        kf, kr = self._kf4, self._kr4
+        f0 = kf[0] * w0 * w0 if w0 >= 0 else -kr[0] * w0 * w0
+        f1 = kf[1] * w1 * w1 if w1 >= 0 else -kr[1] * w1 * w1
+        f2 = kf[2] * w2 * w2 if w2 >= 0 else -kr[2] * w2 * w2
+        f3 = kf[3] * w3 * w3 if w3 >= 0 else -kr[3] * w3 * w3
+        sk = self._skm
+        qz = -(sk[0] * w0 * abs(w0) + sk[1] * w1 * abs(w1) + sk[2] * w2 * abs(w2)
+               + sk[3] * w3 * abs(w3))
         # servo: current limit, speed limit, gears (Eq. 3)
-        ts = self._tau_cmd
+        ts = self._tau_cmd * self._kt_scale
         tmax = self._tau_s_max
         if ts > tmax:
             ts = tmax
@@ -539,11 +626,17 @@ class Plant:
         self._tau_s = ts
         tw = self._gear * ts
         # disturbance (rolling only)
-        if self._dist_sigma > 0.0 and self._n % self._dist_every == 0:
-            if not self._dist_buf:
-                self._dist_buf = [float(x) for x in
-                                  self._rng.standard_normal(512) * self._dist_sigma]
-            self._dist = (self._dist_buf.pop(), self._dist_buf.pop())
+        if self._dist_on and self._n % self._dist_every == 0:
+            if self._dist_sigma > 0.0:
+                if not self._dist_buf:
+                    self._dist_buf = [float(x) for x in
+                                      self._rng.standard_normal(512) * self._dist_sigma]
+                self._dist = (self._dist_buf.pop(), self._dist_buf.pop())
+            if self._dist_torque > 0.0:
+                if not self._dist_tbuf:
+                    self._dist_tbuf = [float(x) for x in
+                                       self._rng.standard_normal(512) * self._dist_torque]
+                self._dist_t = (self._dist_tbuf.pop(), self._dist_tbuf.pop())
         mode = self._mode
         if mode == _AIR:
             self._step_air(h, f0, f1, f2, f3, qz, tw)
@@ -585,8 +678,8 @@ class Plant:
         v[0] += ax * h
         v[1] += ay * h
         v[2] += az * h
-        # moments (body) and Heun for the rates with the gyroscopic term
-        xs, ys = self._xs, self._ys
+        # moments (body, about the CG) and Heun for the rates with the gyroscopic term
+        xs, ys = self._xa, self._ya
         tx = f0 * ys[0] + f1 * ys[1] + f2 * ys[2] + f3 * ys[3]
         ty = -(f0 * xs[0] + f1 * xs[1] + f2 * xs[2] + f3 * xs[3])
         tz = qz + tw  # reaction of the wheel drive on the frame
@@ -692,7 +785,7 @@ class Plant:
         thd = (l_spin + l_orb) / ip
         self._enter_rim(beta, cxw, cyw, psi, th, thd, vf, wzw, vl)
         self._event(EventKind.TOUCH_DOWN, (cxw, cyw, 0.0), "rim")
-        if math.hypot(vf - self._ww * rr, vl) > self._stick:
+        if math.hypot(vf - self._ww * self._Rr, vl) > self._stick:
             self._sliding = True
             self._event(EventKind.SLIDE, (cxw, cyw, 0.0), "touched down skidding")
 
@@ -731,8 +824,11 @@ class Plant:
         pym = f0 * ys[0] + f1 * ys[1] + f2 * ys[2] + f3 * ys[3]
         pmag = math.hypot(pxm, pym)
         rr = self._R
-        if pmag > 1e-12 and n * u * rr + pmag - big_w * rr > 0.0:
+        ux = uy = 0.0
+        if pmag > 1e-12:
             ux, uy = -n * pxm / pmag, -n * pym / pmag
+        if pmag > 1e-12 and n * u * rr + pmag - big_w * (rr - self._cgx * ux
+                                                         - self._cgy * uy) > 0.0:
             beta = math.atan2(ux, -uy)
             rm = rotation_matrix(self._flat_q())
             cxw = p[0] + rr * (rm[0][0] * ux + rm[0][1] * uy)
@@ -743,7 +839,7 @@ class Plant:
             vf = v[0] * cp + v[1] * sp_
             vl = -v[0] * sp_ + v[1] * cp
             self._enter_rim(beta, cxw, cyw, psi, th, 0.0, vf, self._r, vl)
-            if math.hypot(vf - self._ww * rr, vl) > self._stick:
+            if math.hypot(vf - self._ww * self._Rr, vl) > self._stick:
                 self._sliding = True
                 self._event(EventKind.SLIDE, (cxw, cyw, 0.0), "tilted up skidding")
             return
@@ -802,6 +898,14 @@ class Plant:
         self._yc = tuple(-sb * x + cb * y for x, y in zip(self._xs, self._ys, strict=True))
         self._ixc = cb * cb * self._ixx + sb * sb * self._iyy
         self._izc = self._izz
+        # the CG in the contact frame: y_C (in plane, from the centre) and z_C (along the axle)
+        self._cg_yc = -sb * self._cgx + cb * self._cgy
+        lp = self._R + self._cg_yc
+        self._L = math.hypot(lp, self._cgz)
+        self._dl = math.atan2(self._cgz, lp)
+        if self._cg_yc != 0.0:
+            self._sup = pendulum.Support.of(self.vehicle, cg_height=lp)
+            self._sup_torque, self._sup_after = self._sup.torque, self._sup.engaged_after
         self._cx, self._cy = cx, cy
         self._psi, self._th, self._thd = psi, th, thd
         self._vf, self._r, self._sd = vf, r, vl
@@ -813,20 +917,35 @@ class Plant:
                   tw: float) -> None:
         th, thd, vf, r = self._th, self._thd, self._vf, self._r
         s, c = math.sin(th), math.cos(th)
-        m, rr, big_w = self._m, self._R, self._W
-        l_ = rr
+        m, rr, big_w = self._m, self._Rr, self._W
+        # the CG: distance L from the contact at angle theta + dl (dl from an offset along
+        # the axle); sg, cg_ its sine and cosine (= s, c with the CG at the wheel centre)
+        l_ = self._L
+        if self._dl != 0.0:
+            sg, cg_ = math.sin(th + self._dl), math.cos(th + self._dl)
+        else:
+            sg, cg_ = s, c
         xc, yc = self._xc, self._yc
         u = f0 + f1 + f2 + f3
-        m_c = f0 * yc[0] + f1 * yc[1] + f2 * yc[2] + f3 * yc[3]   # thrust moment about CG
+        # thrust moment about the CG (rotor arms in the wheel plane, about the CG's)
+        m_c = f0 * yc[0] + f1 * yc[1] + f2 * yc[2] + f3 * yc[3] - u * self._cg_yc
         yaw_t = -s * (f0 * xc[0] + f1 * xc[1] + f2 * xc[2] + f3 * xc[3]) + c * qz
         fy_thr = -u * s
         fz = u * c
         dx_, dy_ = self._dist if self._dist_sigma > 0.0 else (0.0, 0.0)
         # support of the horn gimbals while upright
         ms = self._sup_torque(th, thd, True) if self._engaged else 0.0
+        if self._dist_torque > 0.0:   # floor irregularity: about the pivot line and the vertical
+            ms += self._dist_t[0]
+            yaw_t += self._dist_t[1]
+        if self._fc_on and self._normal > 0.0:
+            # the rim sinks d = N/k into the floor; the floor's damping over the contact patch
+            # (half-length a = sqrt(2 R d)) resists the pivot: c a^2 / 3 per rad/s
+            a2 = 2.0 * self._R * self._normal / self._fc_k
+            ms -= self._fc_c * a2 / 3.0 * thd
         th_before = th
         mg = self._iw * self._ww * r * s                       # gyroscopic tip of the wheel
-        fy = fy_thr - m * vf * r + m * r * r * l_ * c + dy_   # lateral, with pseudo-forces
+        fy = fy_thr - m * vf * r + m * r * r * l_ * cg_ + dy_  # lateral, with pseudo-forces
         ip = self._ixc + m * l_ * l_
         lin_drag = self._cd + (self._cg if self._engaged else 0.0)
         mu = self._mu
@@ -839,12 +958,12 @@ class Plant:
             tentative = False
         if not sliding:
             mc_tot = m_c + ms + mg
-            thdd = (mc_tot + l_ * c * fz - l_ * s * fy - big_w * l_ * c) / ip
-            normal = m * (l_ * c * thdd - l_ * s * thd * thd) - fz + big_w
+            thdd = (mc_tot + l_ * cg_ * fz - l_ * sg * fy - big_w * l_ * cg_) / ip
+            normal = m * (l_ * cg_ * thdd - l_ * sg * thd * thd) - fz + big_w
             if normal <= 0.0:
                 self._lift_off_rim(normal)
                 return
-            lat = m * (-l_ * s * thdd - l_ * c * thd * thd) - fy
+            lat = m * (-l_ * sg * thdd - l_ * cg_ * thd * thd) - fy
             # rolling: Coulomb rolling resistance and bearing friction as a stop
             drive = tw / rr + dx_ - lin_drag * vf
             vn = vf + h * drive / self._meff
@@ -873,11 +992,11 @@ class Plant:
                 dxs, dys = -sx / sm, -sy / sm
             else:
                 dxs, dys = self._slip_dir
-            kk = l_ * (-c + s * mu * dys)
-            bb = -m * l_ * s * thd * thd - fz + big_w
-            den = self._ixc - kk * m * l_ * c
+            kk = l_ * (-cg_ + sg * mu * dys)
+            bb = -m * l_ * sg * thd * thd - fz + big_w
+            den = self._ixc - kk * m * l_ * cg_
             thdd = (m_c + ms + mg + kk * bb) / den
-            normal = m * l_ * c * thdd + bb
+            normal = m * l_ * cg_ * thdd + bb
             if normal <= 0.0:
                 self._lift_off_rim(normal)
                 return
@@ -886,7 +1005,7 @@ class Plant:
             self._friction = fr
             # lateral: CG acceleration, then the contact's
             ycg = (fy + fr * dys) / m
-            sdd = ycg + l_ * s * thdd + l_ * c * thd * thd
+            sdd = ycg + l_ * sg * thdd + l_ * cg_ * thd * thd
             self._sd += h * sdd
             vf_new = vf + h * (fr * dxs - lin_drag * vf + dx_) / m
             rrm = self._crr * normal * rr + self._tbear
@@ -899,7 +1018,7 @@ class Plant:
             self._sliding = False
             self._crossed = False
         # yaw about the vertical through the contact
-        iv = (self._izc + m * l_ * l_) * c * c + self._iyaw * s * s
+        iv = (self._izc + m * l_ * l_) * cg_ * cg_ + self._iyaw * s * s
         rn = r + h * (yaw_t - self._tdamp * r) / iv
         rn = _coulomb(rn, h * self._ttr * normal / big_w / iv)
         # integrate (semi-implicit)
@@ -928,10 +1047,10 @@ class Plant:
         return qmul(qmul(quat_about_z(self._psi), quat_about_x(self._th)), quat_about_z(-self._beta))
 
     def _rim_full(self) -> tuple[float, ...]:
-        th, psi, l_ = self._th, self._psi, self._R
-        s, c = math.sin(th), math.cos(th)
+        th, psi, l_ = self._th, self._psi, self._L
+        s, c = math.sin(th + self._dl), math.cos(th + self._dl)
         cp, sp_ = math.cos(psi), math.sin(psi)
-        # CG = contact + Rz(psi) (0, l cos th, l sin th)
+        # CG = contact + Rz(psi) (0, L cos(th + dl), L sin(th + dl))
         ox, oy, oz = -sp_ * l_ * c, cp * l_ * c, l_ * s
         px, py, pz = self._cx + ox, self._cy + oy, oz
         wxw, wyw, wzw = self._thd * cp, self._thd * sp_, self._r
@@ -973,10 +1092,11 @@ class Plant:
                     "flat" if th <= 0.0 else "flat, upside down", self._td_rate)
 
     def _respond_rim(self) -> None:
-        th, psi, l_ = self._th, self._psi, self._R
+        th, psi, l_ = self._th, self._psi, self._L
         s, c = math.sin(th), math.cos(th)
         cp, sp_ = math.cos(psi), math.sin(psi)
-        cg = (self._cx - sp_ * l_ * c, self._cy + cp * l_ * c, l_ * s)
+        sg, cg_ = math.sin(th + self._dl), math.cos(th + self._dl)
+        cg = (self._cx - sp_ * l_ * cg_, self._cy + cp * l_ * cg_, l_ * sg)
         axis = (sp_ * s, -cp * s, c)
         hits = self._collider.collide(cg, axis)
         now = {h_.box for h_ in hits}
@@ -996,7 +1116,7 @@ class Plant:
                 self._sd -= k * (-sp_ * nx + cp * ny)
                 if not self._sliding:
                     self._sd = 0.0
-                    self._ww = self._vf / self._R
+                    self._ww = self._vf / self._Rr
             # yawing into the box stops the turn
             px, py = hit.point[0] - self._cx, hit.point[1] - self._cy
             if self._r * (-py * nx + px * ny) < 0.0:
@@ -1033,10 +1153,18 @@ class Plant:
         """[p(3), v(3), q(4), body rates(3), wheel angle, wheel rate, rotor speeds(4)]."""
         return np.array([*self._full(), self._phi, self._ww, *self._w])
 
+    @property
+    def gyro_bias(self) -> tuple[float, float, float]:
+        """The IMU's gyro bias, body FLU [rad/s] (truth): what a flight controller sensing
+        this plant adds to the body rates."""
+        return self.truth.gyro_bias
+
     @classmethod
     def from_config(cls, cfg: Config, world: World | None = None) -> Plant:
-        """A plant from a whole :class:`rqd.config.Config` (vehicle, fakes.plant_rate, seed)."""
-        return cls(cfg.vehicle, rate=cfg.fakes.plant_rate, world=world, seed=cfg.fakes.seed)
+        """A plant from a whole :class:`rqd.config.Config` (the nominal vehicle with
+        fakes.truth, fakes.plant_rate, seed)."""
+        return cls(cfg.vehicle, rate=cfg.fakes.plant_rate, world=world, seed=cfg.fakes.seed,
+                   truth=cfg.fakes.truth)
 
 
 if TYPE_CHECKING:

@@ -20,6 +20,7 @@ import numpy as np
 
 from rqd.config import Config
 from rqd.config.runtime import Sensors as SensorsConfig
+from rqd.config.truth import Truth
 from rqd.controllers.frames import qmul
 from rqd.drivers.fake.ports import F64
 
@@ -113,10 +114,15 @@ class _Channel:
 
 class SensorSuite:
     """All sensors of the vehicle, sampling a plant. ``gravity`` [m/s^2] is the IMU's gravity
-    model (the vehicle config's); ``seed`` seeds the noise."""
+    model (the vehicle config's); ``seed`` seeds the noise; ``truth`` adds its gyro and
+    accelerometer biases (body FLU) to the IMU's readings."""
 
-    def __init__(self, cfg: SensorsConfig, *, gravity: float, seed: int = 0) -> None:
+    def __init__(self, cfg: SensorsConfig, *, gravity: float, seed: int = 0,
+                 truth: Truth | None = None) -> None:
         self.cfg = cfg
+        tr = truth if truth is not None else Truth()
+        self._gyro_bias = np.array(tr.gyro_bias, dtype=float)
+        self._accel_bias = np.array(tr.accel_bias, dtype=float)
         self._g = gravity
         self._rng = np.random.default_rng(seed)
         self._mocap = _Channel(cfg.mocap_rate, cfg.mocap_latency)
@@ -142,8 +148,9 @@ class SensorSuite:
         if now + eps >= ch.next_t:
             q = _perturb(tuple(float(x) for x in plant.attitude()),  # type: ignore[arg-type]
                          rng.standard_normal(3) * c.attitude_noise)
-            w = plant.body_rates() + rng.standard_normal(3) * c.gyro_noise
-            acc = self._specific_force(plant, now) + rng.standard_normal(3) * c.accel_noise
+            w = plant.body_rates() + self._gyro_bias + rng.standard_normal(3) * c.gyro_noise
+            acc = (self._specific_force(plant, now) + self._accel_bias
+                   + rng.standard_normal(3) * c.accel_noise)
             self._push(ch, now, ImuSample(now, q, (float(w[0]), float(w[1]), float(w[2])),
                                           (float(acc[0]), float(acc[1]), float(acc[2]))))
         ch = self._wheel
@@ -192,4 +199,5 @@ class SensorSuite:
     @classmethod
     def from_config(cls, cfg: Config) -> SensorSuite:
         """Sensors from a whole :class:`rqd.config.Config` (fakes.sensors, seed, gravity)."""
-        return cls(cfg.fakes.sensors, gravity=cfg.vehicle.gravity, seed=cfg.fakes.seed)
+        return cls(cfg.fakes.sensors, gravity=cfg.vehicle.gravity, seed=cfg.fakes.seed,
+                   truth=cfg.fakes.truth)

@@ -8,6 +8,7 @@ from typing import Annotated, Literal
 from pydantic import Field, field_validator, model_validator
 
 from rqd.config.base import Model
+from rqd.config.truth import Truth
 
 
 class Loop(Model):
@@ -203,6 +204,8 @@ class Fakes(Model):
     seed: int = Field(1, ge=0, description="Noise seed")
     dataflash_log: Path | None = Field(None, description="Where the fake FC writes its .bin log")
     sensors: Sensors = Sensors()
+    truth: Truth = Field(Truth(), description="How the simulated vehicle differs from "
+                                              "[vehicle] (the controllers never see it)")
     fc_params: dict[Annotated[str, Field(pattern=r"^[A-Z][A-Z0-9_]{0,15}$")], float] = Field(
         default_factory=dict,
         description="Fake FC parameter overrides by ArduPilot name, e.g. FS_GCS_ENABLE = 5 "

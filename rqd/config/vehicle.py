@@ -7,7 +7,7 @@ from ../shared/spec/vehicle.md and are meant to be replaced by calibration.
 from __future__ import annotations
 
 import math
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import Field, model_validator
 
@@ -15,6 +15,23 @@ from rqd.config.base import Model
 
 Pos = Annotated[float, Field(gt=0)]
 NonNeg = Annotated[float, Field(ge=0)]
+
+DSHOT_TOP = 2047  # the highest DShot throttle value (the protocol's; controllers/dshot.py)
+THRUST_AGREEMENT = 0.03
+"""A thrust limit given in a config may differ from k_f at Eq. 2's top speed by this much [-]."""
+
+
+def _fill_thrust_limits(rotor: dict[str, Any], top_speed: float) -> dict[str, Any]:
+    """``rotor`` (a [vehicle.rotor] table) with thrust_max and thrust_rev_max derived from
+    k_f, k_f_rev and the top speed [rad/s] where left out: one truth for thrust."""
+    out = dict(rotor)
+    w2 = top_speed * top_speed
+    for key, coef in (("thrust_max", "k_f"), ("thrust_rev_max", "k_f_rev")):
+        if out.get(key) is None:
+            k = out.get(coef, Rotor.model_fields[coef].default)
+            if isinstance(k, int | float) and not isinstance(k, bool):
+                out[key] = float(k) * w2
+    return out
 
 
 class Geometry(Model):
@@ -58,9 +75,12 @@ class Rotor(Model):
                        description="Drag-torque coefficient [N m/(rad/s)^2]")
     k_f_rev: float = Field(4.14e-7, gt=0, le=1e-3,
                            description="Thrust coefficient in reversed spin [N/(rad/s)^2]")
-    thrust_max: float = Field(15.0, gt=0, le=200, description="Forward thrust limit [N]")
-    thrust_rev_max: float = Field(6.0, gt=0, le=200,
-                                  description="Reversed thrust limit (magnitude) [N]")
+    thrust_max: float = Field(..., gt=0, le=200,
+                              description="Forward thrust limit [N]: k_f at Eq. 2's top speed "
+                                          "(derived when left out; a given value must agree)")
+    thrust_rev_max: float = Field(..., gt=0, le=200,
+                                  description="Reversed thrust limit (magnitude) [N]: k_f_rev "
+                                              "at Eq. 2's top speed (derived when left out)")
     time_constant: float = Field(0.03, gt=0, le=1.0,
                                  description="First-order motor lag of rotor speed [s]")
     spin: tuple[int, int, int, int] = Field(
@@ -69,6 +89,13 @@ class Rotor(Model):
                     "above (reaction torque -k_m w^2 about body z), -1 clockwise [-]")
     drag_coefficient: float = Field(0.25, ge=0, le=100,
                                     description="Linear aerodynamic drag of the body [N/(m/s)]")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _derive_limits(cls, data: Any) -> Any:
+        # a Rotor on its own: the limits at the default DShot fit's top speed (a Vehicle fills
+        # them first from its own [vehicle.dshot])
+        return _fill_thrust_limits(data, DShot().top_speed) if isinstance(data, dict) else data
 
     @model_validator(mode="after")
     def _spin_signs(self) -> Rotor:
@@ -88,6 +115,13 @@ class DShot(Model):
     forward_band: Literal["low", "high"] = Field(
         "low", description="3D mode: which throttle band (48..1047 low, 1048..2047 high) "
                             "spins the rotor forward; depends on the ESC's direction setting")
+
+    @property
+    def top_speed(self) -> float:
+        """Highest rotor speed DShot commands on Eq. 2's rising branch [rad/s] (at U = 2047,
+        or where the parabola peaks if that comes first)."""
+        u = DSHOT_TOP if self.p1 >= 0 else min(DSHOT_TOP, -self.p2 / (2.0 * self.p1))
+        return max(0.0, self.p1 * u * u + self.p2 * u + self.p3)
 
     @model_validator(mode="after")
     def _monotonic_over_some_range(self) -> DShot:
@@ -232,6 +266,34 @@ class Vehicle(Model):
     def weight(self) -> float:
         """m g [N]."""
         return self.mass * self.gravity
+
+    @model_validator(mode="before")
+    @classmethod
+    def _thrust_from_top_speed(cls, data: Any) -> Any:
+        if not isinstance(data, dict):
+            return data
+        rotor, dshot = data.get("rotor", {}), data.get("dshot", {})
+        if not isinstance(rotor, dict):
+            return data
+        try:
+            top = (dshot if isinstance(dshot, DShot) else DShot.model_validate(dshot)).top_speed
+        except (ValueError, TypeError):
+            return data  # the dshot table's own errors are reported by its validation
+        return {**data, "rotor": _fill_thrust_limits(rotor, top)}
+
+    @model_validator(mode="after")
+    def _thrust_agrees(self) -> Vehicle:
+        w2 = self.dshot.top_speed ** 2
+        r = self.rotor
+        for key, given, coef in (("thrust_max", r.thrust_max, r.k_f),
+                                 ("thrust_rev_max", r.thrust_rev_max, r.k_f_rev)):
+            derived = coef * w2
+            if abs(given - derived) > THRUST_AGREEMENT * derived:
+                raise ValueError(
+                    f"rotor.{key} = {given:.3g} N disagrees with Eq. 1 at Eq. 2's top speed "
+                    f"({self.dshot.top_speed:.0f} rad/s): {derived:.3g} N; leave it out to "
+                    f"derive it, or calibrate the DShot fit and k_f together")
+        return self
 
     @model_validator(mode="after")
     def _hover_possible(self) -> Vehicle:

@@ -69,7 +69,7 @@ def links_ready(state: dict[str, Any] | None) -> bool:
 
 def build_plant(cfg: Config, sc: Scenario) -> Plant:
     """The plant for a scenario, placed at its start."""
-    plant = Plant(cfg.vehicle, rate=cfg.fakes.plant_rate, world=sc.world, seed=cfg.fakes.seed)
+    plant = Plant.from_config(cfg, world=sc.world)
     place(plant, sc.start)
     return plant
 

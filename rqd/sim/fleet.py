@@ -81,7 +81,7 @@ def _shift(b: Box, dx: float, dy: float, name: str) -> Box:
 
 def start_pose(cfg: Config, sc: Scenario) -> tuple[Vec3, Vec3]:
     """(centre, wheel axis) of a vehicle at its scenario's start, in its frame."""
-    plant = Plant(cfg.vehicle, rate=cfg.fakes.plant_rate, seed=cfg.fakes.seed)
+    plant = Plant.from_config(cfg)
     place(plant, sc.start)
     p = plant.position()
     q = plant.attitude()
@@ -255,8 +255,7 @@ def run_fleet_fast(lead: Scenario, members: list[Member], out: Path | None = Non
     vehicles: list[FastVehicle] = []
     try:
         for m in members:
-            plant = Plant(m.cfg.vehicle, rate=m.cfg.fakes.plant_rate, world=m.world,
-                          seed=m.cfg.fakes.seed)
+            plant = Plant.from_config(m.cfg, world=m.world)
             place(plant, m.sc.start)
             vout = None
             if out is not None:

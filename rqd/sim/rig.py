@@ -96,7 +96,8 @@ class FakeHardware:
         cfg = self.cfg
         use_sitl = cfg.fakes.fc == "sitl"
         rate = sitl_plant_rate(cfg) if use_sitl else cfg.fakes.plant_rate
-        self.plant = Plant(cfg.vehicle, rate=rate, world=self.world, seed=cfg.fakes.seed)
+        self.plant = Plant(cfg.vehicle, rate=rate, world=self.world, seed=cfg.fakes.seed,
+                           truth=cfg.fakes.truth)
         place(self.plant, self.start)
         self.servo = FakeRmdx(cfg.links.servo.motor_id, cfg.vehicle.wheel, self.plant)
         if use_sitl:
@@ -112,7 +113,7 @@ class FakeHardware:
                                            channel=cfg.links.servo.channel)
         if cfg.estimator.pose_source == "mocap":
             self.mocap = MocapSensor(cfg.fakes.sensors, seed=cfg.fakes.seed,
-                                     stamp_clock=time.monotonic)
+                                     stamp_clock=time.monotonic, truth=cfg.fakes.truth)
 
     def mocap_connect(self) -> tuple[str, ...]:
         """Where the mocap publisher connects: the daemon's endpoints."""

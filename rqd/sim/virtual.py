@@ -59,7 +59,8 @@ class VirtualRig:
                                     else self.fake_servo)
         self.io = InProcessIO(self.fc, self.servo)
         self._filter = fc_filter
-        self.mocap = (MocapSensor(cfg.fakes.sensors, seed=cfg.fakes.seed, stamp_clock=mocap_clock)
+        self.mocap = (MocapSensor(cfg.fakes.sensors, seed=cfg.fakes.seed, stamp_clock=mocap_clock,
+                                  truth=cfg.fakes.truth)
                       if mocap else None)
         """The motion capture of the plant (``mocap.faults`` for fault tests)."""
         self._arrived: list[MocapArrival] = []
