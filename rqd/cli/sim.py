@@ -40,6 +40,12 @@ def register(sub: Any) -> None:
     p.add_argument("--out", default=None, metavar="DIR",
                    help="report folder (default out/sim/NAME)")
     p.add_argument("--seed", type=int, default=None, help="noise seed of the fakes")
+    p.add_argument("--profile", default=None, metavar="NAME",
+                   help="uncertainty profile the plant's truth is drawn from: none, default, "
+                        "harsh (default: none; with --truth-seed: default)")
+    p.add_argument("--truth-seed", type=int, default=None, metavar="S",
+                   help="seed of the truth drawn from --profile (a campaign's run: also the "
+                        "noise seed unless --seed is given)")
     p.add_argument("--config", default=None, metavar="FILE",
                    help="config (default: the bundled sim.toml)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
@@ -77,10 +83,15 @@ def scenario_config(path: str | None, overrides: dict[str, Any],
 
 
 def _config(args: argparse.Namespace, overrides: dict[str, Any]) -> Any:
-    cfg, path = scenario_config(args.config, overrides, args.seed)
+    seed = args.seed if args.seed is not None else args.truth_seed
+    cfg, path = scenario_config(args.config, overrides, seed)
     if getattr(args, "fc", None) is not None:
         from rqd.cli.fakes import with_fc
         cfg = with_fc(cfg, args.fc)
+    profile = args.profile or ("default" if args.truth_seed is not None else None)
+    if profile is not None:
+        from rqd.drivers.fake.profiles import sample, with_truth
+        cfg = with_truth(cfg, sample(profile, args.truth_seed or 0))
     return cfg, path
 
 
@@ -129,6 +140,15 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"rqd sim: {e}", file=sys.stderr)
         return 2
+    if args.truth_seed is not None and args.truth_seed < 0:
+        print("rqd sim: --truth-seed must be >= 0", file=sys.stderr)
+        return 2
+    if args.profile is not None:
+        from rqd.drivers.fake.profiles import PROFILES
+        if args.profile not in PROFILES:
+            print(f"rqd sim: no profile {args.profile!r} (known: {', '.join(PROFILES)})",
+                  file=sys.stderr)
+            return 2
     names = list_scenarios() if args.scenario == "all" else [args.scenario]
     mode = "fast" if args.fast else "realtime"
     if args.fc == "sitl" and mode == "fast":
@@ -162,6 +182,8 @@ def run(args: argparse.Namespace) -> int:
                                announce=lambda m: print(m, file=sys.stderr, flush=True))
         prog.done()
         rep = report_dict(res, mode, cfg_path, cfg.fakes.seed, sc.experiment, sc.description)
+        if not cfg.fakes.truth.nominal:
+            rep["truth"] = cfg.fakes.truth.model_dump(mode="json")
         try:
             from rqd.sim.plots import write_plots
             rep["plots"] = [str(p) for p in write_plots(out, res)]
