@@ -26,6 +26,7 @@ COMMANDS: dict[str, str] = {
     "router": "rqd.cli.router",
     "fleet": "rqd.cli.fleet",
     "pki": "rqd.cli.pki",
+    "campaign": "rqd.cli.campaign",
 }
 
 

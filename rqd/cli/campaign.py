@@ -1,0 +1,98 @@
+"""``rqd campaign``: a scenario (or all) run N times in virtual time on plants drawn from an
+uncertainty profile; a report with success rates, percentiles, the worst runs and plots.
+Exit 0 when every run passed, 1 when some failed, 2 on bad usage."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+from rqd.config import ConfigError
+
+
+def register(sub: Any) -> None:
+    """Add ``campaign``."""
+    p = sub.add_parser("campaign", help="robustness campaign: a scenario N times on perturbed "
+                                        "plants (uncertainty profiles)")
+    p.add_argument("--scenario", required=True, metavar="NAME",
+                   help="a bundled scenario, a scenario file, or 'all' (every scenario but "
+                        "the fleet's)")
+    p.add_argument("--runs", type=int, default=20, metavar="N", help="runs per scenario")
+    p.add_argument("--profile", default="default", metavar="P",
+                   help="uncertainty profile: none, default, harsh (default: default)")
+    p.add_argument("--workers", type=int, default=None, metavar="K",
+                   help="local worker processes (default: the CPUs; 1 runs in this process)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="a Dask scheduler (tcp://host:8786) instead of local workers")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="report folder (default out/campaign/SCENARIO-PROFILE)")
+    p.add_argument("--seed", type=int, default=0, metavar="S0",
+                   help="first truth seed (runs use S0 .. S0+N-1)")
+    p.add_argument("--config", default=None, metavar="FILE",
+                   help="base config (default: the bundled sim.toml)")
+    p.add_argument("--no-plots", action="store_true", help="skip the plots")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help="print campaign.json's summary")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the campaign and write its report."""
+    from rqd.sim.campaign import Progress, run_campaign, specs, summarise, table, write_plots
+    from rqd.drivers.fake.profiles import PROFILES
+    from rqd.sim.scenario import list_scenarios, load_scenario
+
+    if args.profile not in PROFILES:
+        print(f"rqd campaign: no profile {args.profile!r} (known: {', '.join(PROFILES)})",
+              file=sys.stderr)
+        return 2
+    if args.runs < 1 or (args.workers is not None and args.workers < 1) or args.seed < 0:
+        print("rqd campaign: --runs and --workers must be >= 1, --seed >= 0", file=sys.stderr)
+        return 2
+    names = ([n for n in list_scenarios() if n != "fleet"] if args.scenario == "all"
+             else [args.scenario])
+    try:
+        names = [load_scenario(n).name if n.endswith(".toml") else n for n in names]
+        for n in names:
+            load_scenario(n)
+    except ConfigError as e:
+        for pr in e.problems:
+            print(f"rqd campaign: {e.source}: {pr}", file=sys.stderr)
+        return 2
+    todo = specs(names, args.runs, args.profile, seed0=args.seed, config=args.config)
+    workers = args.workers or max(1, os.cpu_count() or 1)
+    out = Path(args.out or f"out/campaign/{args.scenario}-{args.profile}")
+    out.mkdir(parents=True, exist_ok=True)
+    where = args.scheduler or f"{workers} local worker{'s' if workers > 1 else ''}"
+    if not args.quiet:
+        print(f"rqd campaign: {len(todo)} runs ({', '.join(names)} x {args.runs}), profile "
+              f"{args.profile}, on {where}", file=sys.stderr)
+    try:
+        records = run_campaign(todo, workers=workers, scheduler=args.scheduler,
+                               progress=Progress(len(todo), args.quiet))
+    except RuntimeError as e:
+        print(f"rqd campaign: {e}", file=sys.stderr)
+        return 2
+    summary = summarise(records, args.profile)
+    summary["command"] = " ".join(["rqd", "campaign", *sys.argv[2:]]) \
+        if sys.argv[1:2] == ["campaign"] else ""
+    plots: list[str] = []
+    if not args.no_plots:
+        try:
+            plots = [str(p) for p in write_plots(out / "plots", records)]
+        except ImportError:
+            print("rqd campaign: no plots (matplotlib missing: the plots extra)",
+                  file=sys.stderr)
+    summary["plots"] = plots
+    (out / "campaign.json").write_text(json.dumps({**summary, "records": records}, indent=1))
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(table(summary))
+        print(f"\n  report: {out / 'campaign.json'}" + (f", plots: {out / 'plots'}"
+                                                         if plots else ""))
+    return 0 if all(r["passed"] for r in records) else 1
