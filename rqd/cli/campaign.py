@@ -42,8 +42,8 @@ def register(sub: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the campaign and write its report."""
-    from rqd.sim.campaign import Progress, run_campaign, specs, summarise, table, write_plots
     from rqd.drivers.fake.profiles import PROFILES
+    from rqd.sim.campaign import Progress, run_campaign, specs, summarise, table, write_plots
     from rqd.sim.scenario import list_scenarios, load_scenario
 
     if args.profile not in PROFILES:

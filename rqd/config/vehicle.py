@@ -255,7 +255,7 @@ class Vehicle(Model):
     gravity: float = Field(9.80665, gt=0, le=30, description="Gravitational acceleration [m/s^2]")
     geometry: Geometry = Geometry()
     inertia: Inertia = Inertia()
-    rotor: Rotor = Rotor()
+    rotor: Rotor = Rotor.model_validate({})  # thrust limits derived
     dshot: DShot = DShot()
     wheel: Wheel = Wheel()
     battery: Battery = Battery()

@@ -73,8 +73,8 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     """Run ``spec`` (in whatever process): the run's record for :func:`summarise`."""
     from rqd.cli.sim import scenario_config
     from rqd.drivers.fake.profiles import sample, with_truth
-    from rqd.sim.scenario import load_scenario
     from rqd.sim.fast import run_fast
+    from rqd.sim.scenario import load_scenario
 
     t0 = time.perf_counter()
     sc = load_scenario(spec.scenario, dict(spec.sets) or None)
@@ -144,15 +144,16 @@ def run_dask(todo: list[RunSpec], scheduler: Any) -> Iterator[dict[str, Any]]:
     """Run ``todo`` on a Dask cluster: ``scheduler`` is its address (``tcp://host:8786``) or
     a ``distributed.Client``. Records as they finish."""
     try:
-        from distributed import Client, as_completed as dask_completed
+        from distributed import Client
+        from distributed import as_completed as dask_completed
     except ImportError:
         raise RuntimeError("--scheduler needs dask.distributed: pip install 'rqd[campaign]'") \
             from None
     own = not isinstance(scheduler, Client)
-    client = Client(scheduler, timeout=30) if own else scheduler
+    client = Client(scheduler, timeout=30) if own else scheduler  # type: ignore[no-untyped-call]
     try:
         futs = [client.submit(run_one, s, pure=False) for s in todo]
-        for f in dask_completed(futs):
+        for f in dask_completed(futs):  # type: ignore[no-untyped-call]
             yield f.result()
     finally:
         if own:
@@ -206,6 +207,7 @@ def margin(c: dict[str, Any]) -> float:
     """How far a criterion's figure is inside its bar, relative to the bar (< 0: failed;
     a missing figure: -inf; report-only criteria: +inf)."""
     x, v, op = c["measured"], float(c["value"]), c["op"]
+    x = None if x is None else float(x)
     if op == "report":
         return math.inf
     if x is None:
