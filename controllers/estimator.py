@@ -63,7 +63,11 @@ reasons. Stale: not initialised, a source older than its timeout, or the positio
 1-sigma above its limit. Diverged: the mean mocap NIS above ``nis_diverged``, half of
 ``reject_streak`` gated mocap samples in a row, or a recent re-initialisation: a run of
 ``reject_streak`` gated samples means the filter lost the vehicle, so it re-seats the pose on
-mocap and reports diverged for ``reset_hold`` seconds.
+mocap and reports diverged for ``reset_hold`` seconds. It re-seats only at the end of a
+:class:`ConsistentRun` (``restart_samples`` in a row from one consistent source within
+``restart_window``): never on a lone outlier, and not while a second consistent source
+disagrees. :class:`MocapGate` is the same test for the poses forwarded to the flight
+controller, in every mode: only poses consistent with the last one forwarded go on.
 
 Transitions (:class:`ThetaEstimator`): a 2-state Kalman filter [theta, theta rate] (white
 angular acceleration) fed by theta = atan2(y_b . up, z_b . up) from the FC's attitude and its
@@ -416,6 +420,90 @@ class _WindowMin:
 
 # --------------------------------------------------------------------------- rolling EKF
 
+class ConsistentRun:
+    """Where to restart after a divergence: ``n`` samples within ``window`` [s], each within
+    ``speed`` [m/s] x dt + ``margin`` [m] of the one before it in its run (one source), and
+    no other run of ``n // 2`` or more in the window (two consistent sources on one key, as a
+    mislabelled rigid body makes: ambiguous, no restart). A lone outlier never restarts."""
+
+    MAX_RUNS = 8
+
+    def __init__(self, n: int, window: float, speed: float, margin: float) -> None:
+        self.n, self.window, self.speed, self.margin = n, window, speed, margin
+        self._runs: list[list[tuple[float, float, float, float]]] = []
+
+    def clear(self) -> None:
+        """Forget the candidate runs (a sample was accepted the normal way)."""
+        self._runs = []
+
+    def offer(self, t: float, x: float, y: float, z: float = 0.0) -> bool:
+        """A sample at t [s] (x, y, z [m]); True when it completes a restart run."""
+        old = t - self.window
+        runs = [[s for s in r if s[0] >= old] for r in self._runs]
+        runs = [r for r in runs if r]
+        best: list[tuple[float, float, float, float]] | None = None
+        best_d = math.inf
+        for r in runs:
+            lt, lx, ly, lz = r[-1]
+            d = math.sqrt((x - lx) ** 2 + (y - ly) ** 2 + (z - lz) ** 2)
+            if d <= self.speed * max(t - lt, 0.0) + self.margin and d < best_d:
+                best, best_d = r, d
+        if best is None:
+            best = []
+            runs.append(best)
+            if len(runs) > self.MAX_RUNS:
+                runs.sort(key=len)
+                runs.pop(0)
+        best.append((t, x, y, z))
+        self._runs = runs
+        if len(best) >= self.n:
+            rivals = [r for r in runs if r is not best and len(r) >= max(2, self.n // 2)]
+            if not rivals:
+                self._runs = []
+                return True
+        return False
+
+
+class MocapGate:
+    """Which mocap samples are the vehicle's (the poses forwarded to the flight controller):
+    within ``speed`` x dt + ``margin`` of the last one through; when none has passed for
+    ``timeout`` [s] (or at the start), only the end of a :class:`ConsistentRun` passes."""
+
+    def __init__(self, cfg: EstimatorConfig) -> None:
+        self.speed, self.margin = cfg.forward_gate_speed, cfg.forward_gate_margin
+        self.timeout = cfg.forward_gate_timeout
+        self.run = ConsistentRun(cfg.restart_samples, cfg.restart_window, self.speed,
+                                 self.margin)
+        self._last: tuple[float, float, float, float] | None = None
+        self.refused = 0
+        self.restarts = 0
+
+    def offer(self, s: MocapSample) -> bool:
+        """True: ``s`` is the vehicle's (forward it); False: refused (counted)."""
+        t = s.t
+        x, y, z = (float(c) for c in s.position)
+        if not all(math.isfinite(v) for v in (t, x, y, z)):
+            self.refused += 1
+            return False
+        last = self._last
+        if last is not None and 0.0 <= t - last[0] <= self.timeout:
+            d = math.sqrt((x - last[1]) ** 2 + (y - last[2]) ** 2 + (z - last[3]) ** 2)
+            if d <= self.speed * (t - last[0]) + self.margin:
+                self._last = (t, x, y, z)
+                self.run.clear()
+                return True
+        elif self.run.offer(t, x, y, z):
+            self._last = (t, x, y, z)
+            self.restarts += 1
+            return True
+        else:
+            self.refused += 1
+            return False
+        # refused while tracking: candidate runs start only once tracking is lost
+        self.refused += 1
+        return False
+
+
 class RollingEstimator:
     """The rolling-state EKF (see the module docstring). Feed measurements in any order of
     arrival with their times on the daemon's clock; read :meth:`state` at the tick time."""
@@ -441,6 +529,8 @@ class RollingEstimator:
         self._nis: dict[Source, deque[float]] = {s: deque(maxlen=cfg.nis_window)
                                                  for s in SOURCES}
         self._streak = 0
+        self._run = ConsistentRun(cfg.restart_samples, cfg.restart_window,
+                                  cfg.forward_gate_speed, cfg.forward_gate_margin)
         self._reset_t = -math.inf
         self.resets = 0
         self.manoeuvres = 0
@@ -542,11 +632,14 @@ class RollingEstimator:
         res = self._fuse(_MOCAP, t, (x, y, wrap_angle(yaw)))
         if res.reason == "gated":
             self._streak += 1
-            if self._streak >= c.reject_streak:
+            # lost: re-seat on mocap, but only at the end of a run of consistent samples from
+            # one source (never on a lone outlier, never while two sources disagree)
+            if self._run.offer(t, x, y) and self._streak >= c.reject_streak:
                 self.reinitialise(t, x, y, yaw)
                 return Update(True, "reinitialised", res.nis, t=t)
         elif res.accepted:
             self._streak = 0
+            self._run.clear()
         return res
 
     def odometry(self, t: float, wheel_omega: float) -> Update:

@@ -136,6 +136,26 @@ class Estimator(Model):
                                            "the pose from mocap; half as many report diverged "
                                            "(50: 0.25 s of gated 100 Hz mocap, as long as a "
                                            "pose may be stale) [-]")
+    restart_samples: int = Field(10, ge=2, le=10000,
+                                 description="After a divergence the filter, and the gate of "
+                                             "the poses forwarded to the flight controller, "
+                                             "restart only on this many mocap samples in a "
+                                             "row from one consistent source, none on a lone "
+                                             "outlier; a second consistent source of half as "
+                                             "many (a mislabelled rigid body) blocks the "
+                                             "restart [-]")
+    restart_window: float = Field(0.3, gt=0, le=60,
+                                  description="... within this long [s]")
+    forward_gate_speed: float = Field(5.0, gt=0, le=100,
+                                      description="A mocap pose is forwarded to the flight "
+                                                  "controller only within this speed of the "
+                                                  "last forwarded one (plus "
+                                                  "forward_gate_margin) [m/s]")
+    forward_gate_margin: float = Field(0.05, gt=0, le=10,
+                                       description="Noise allowance of that gate [m]")
+    forward_gate_timeout: float = Field(0.3, gt=0, le=60,
+                                        description="No pose through the gate this long: "
+                                                    "it restarts on a consistent run [s]")
     reset_hold: float = Field(0.5, ge=0, le=60,
                               description="Diverged is held this long after a re-initialisation "
                                           "[s]")

@@ -12,7 +12,9 @@ the last few mocap samples (kept for that), with no gap in the pose. While it is
 its health is the pose's: stale or diverged, the core sees no pose, with the filter's reasons,
 and its pose failsafe acts as for a lost link. Lying flat and flying, the pose is the flight
 controller's, whose own EKF is fed the same mocap (forwarded by the daemon as
-VISION_POSITION_ESTIMATE).
+VISION_POSITION_ESTIMATE): only the samples the estimator validated, never an outlier
+(:class:`~rqd.controllers.estimator.MocapGate` in every mode, and while rolling the EKF's
+acceptance too); the filter restarts from validated samples only.
 
 Whatever the pose source, theta and its rate (the transition controller's state) come from the
 pivot-angle filter (:class:`~rqd.controllers.estimator.ThetaEstimator`) over the flight
@@ -30,6 +32,7 @@ from dataclasses import dataclass, replace
 from rqd.config import Config
 from rqd.controllers.estimator import (
     Health,
+    MocapGate,
     MocapSample,
     RollingEstimator,
     ThetaEstimator,
@@ -75,6 +78,8 @@ class Fusion:
         self._att_t = -math.inf
         self._forward_due = -math.inf
         self._unsent: list[MocapSample] = []
+        self.gate = MocapGate(cfg.estimator)
+        """What may reach the flight controller: only poses consistent with the vehicle's."""
         self.refused: dict[str, int] = {}
         """Mocap samples the filter refused, by the first word of the reason."""
         self.last_refusal = ""
@@ -84,17 +89,21 @@ class Fusion:
         if not self.enabled:
             return
         for arrival, s in samples:
-            self._unsent.append(s)
-            self._recent.append((arrival, s))
-            if self._in_band:
-                self._feed(arrival, s)
+            valid = self.gate.offer(s)
+            if valid:
+                self._recent.append((arrival, s))  # the filter restarts on these only
+            if self._in_band:  # the EKF in charge: it must accept the pose too
+                valid = self._feed(arrival, s) and valid
+            if valid:
+                self._unsent.append(s)
 
-    def _feed(self, arrival: float, s: MocapSample) -> None:
+    def _feed(self, arrival: float, s: MocapSample) -> bool:
         u = self.ekf.mocap(arrival, s)
         if not u.accepted and u.reason not in ("gated", "reinitialised"):
             key = u.reason.split(":", 1)[0]
             self.refused[key] = self.refused.get(key, 0) + 1
             self.last_refusal = u.reason
+        return u.accepted
 
     def _theta(self, now: float, snap: Snapshot, base: Estimate | None) -> Estimate | None:
         att = snap.attitude
