@@ -54,7 +54,20 @@ tracking error; only the timeout still runs. Theta and the rotors share the flig
 controller's link, so a gap in one is a gap in the other, and a vehicle whose attitude stalls
 is not one that has left its reference (the fakes' plant even freezes with it).
 
-Completion: |theta - target| <= done_angle and |theta'| <= done_rate for done_time. Abort on
+Robustness: the model's torque is only as good as m, H_g, I_p and k_f; a centre of gravity off
+its estimate (along the axle it moves the balance point off pi/2 by atan(e / H_g)) or wrong
+thrust coefficients leave a torque the computed torque does not know. An integral of the
+angle error, k_i I_p int(theta_d - theta), added to tau, estimates it (a disturbance observer
+of the constant kind; k_i < k_p k_v keeps the loop stable). It integrates on fresh steps only,
+not while the support is in the model (the gimbals carry the load), not on the floor, and not
+while the thrust is saturated in the direction it would grow (anti-windup); it is kept within
+``integral_limit`` m g l and carried over an abort (the vehicle has not changed). Lying down,
+once the reference has arrived the integral lets go over done_time: the floor takes the load.
+
+Completion: |theta - target| <= done_angle and |theta'| <= done_rate for done_time, and
+standing up, the gimbals holding (the support engaged at the measured angle: a vehicle left
+short of upright falls back once the rotors let go), lying down, the floor reached
+(floor_angle). Abort on
 timeout, on overshoot past overshoot_limit, or when the tracking error exceeds abort_error
 (or the thrust stays saturated for abort_saturated_time while the error grows): a new
 reference then heads back to the side the transition started from (given max(timeout,
@@ -158,6 +171,8 @@ class TransitionController:
         self.last_cmd: TransitionCommand | None = None
         self.held = 0.0
         """[s] time the reference has been held on stale measurements in this leg"""
+        self.integral = 0.0
+        """[N m] the integral action's torque (see the module docstring)"""
 
     def start(self, target: Target, theta: float, rate: float, t: float) -> None:
         """Begin a transition to ``target`` from the measured angle [rad] at time t [s]."""
@@ -169,6 +184,7 @@ class TransitionController:
         self.engaged = d <= sup.window if target == "flat" else d < sup.engage
         self.theta_last = theta
         self._begin(target, theta, t, "running")
+        self.integral = 0.0
         self.max_overshoot = 0.0
         self.touchdown_rate = None
 
@@ -206,8 +222,9 @@ class TransitionController:
             return self._safe("idle: no transition requested", ok=True)
         if not fresh:
             return self._hold(theta, t)
+        dt = max(0.0, t - self.t_prev)
         self.t_prev = t
-        cmd, st = self._step(theta, rate, t)
+        cmd, st = self._step(theta, rate, t, dt)
         self.last_cmd = cmd
         return cmd, st
 
@@ -278,7 +295,8 @@ class TransitionController:
                 chi = min(chi, root)
         return max(lo, clo), min(hi, chi), [] if clo <= chi else ["contact"]
 
-    def _step(self, theta: float, rate: float, t: float) -> tuple[TransitionCommand, Status]:
+    def _step(self, theta: float, rate: float, t: float,
+              dt: float = 0.0) -> tuple[TransitionCommand, Status]:
         c, v = self.cfg, self.vehicle
         tau_t = t - self.t0 - self.held
         th_d, w_d, a_d = min_jerk(self.theta0, self.goal, c.duration, tau_t)
@@ -294,7 +312,11 @@ class TransitionController:
             self.max_overshoot = max(self.max_overshoot, theta - UPRIGHT)
         sat: list[str] = []
         tau_prime = a_d + c.kv * (w_d - rate) + c.kp * (th_d - theta)
-        tau = self.inertia * tau_prime + pendulum.gravity_torque(v, theta) - ms
+        on_floor = self.goal == FLAT and (self.floor_since is not None
+                                          or theta <= c.floor_angle)
+        err = th_d - theta
+        grow = self.integral + c.ki * self.inertia * err * dt
+        tau = self.inertia * tau_prime + pendulum.gravity_torque(v, theta) - ms + self.integral
         h = v.geometry.pivot_to_thrust
         f = tau / h
         f_lo, f_hi, flags = self._thrust_bounds(theta, rate, ms)
@@ -328,6 +350,16 @@ class TransitionController:
             elif f_c != f:
                 sat.append("contact")
             f = f_c
+        # integral action (anti-windup: not while the thrust is pinned the way it would grow)
+        pinned = ("thrust" in sat or "contact" in sat) and (
+            (err > 0 and f >= f_hi - 1e-9) or (err < 0 and f <= f_lo + 1e-9))
+        if self.goal == FLAT and (on_floor or tau_t >= c.duration):
+            # lying down, the floor takes the load at the end: the integral lets go over
+            # done_time, so it never holds the vehicle up short of the floor
+            self.integral *= max(0.0, 1.0 - dt / max(c.done_time, 1e-3))
+        elif c.ki > 0 and dt > 0 and not sup_on and not pinned:
+            lim = c.integral_limit * v.weight * v.geometry.pivot_to_cg
+            self.integral = min(max(grow, -lim), lim)
         cmd_thr = allocation.transition_thrusts(v, f * h)
         sat += [s for s in cmd_thr.saturated if s not in sat]
         torque = float(cmd_thr.thrusts[0] + cmd_thr.thrusts[3]) * h
@@ -346,6 +378,10 @@ class TransitionController:
         if self.goal == FLAT and theta <= c.floor_angle and self.touchdown_rate is None:
             self.touchdown_rate = abs(rate)
         in_band = abs(theta - self.goal) <= c.done_angle and abs(rate) <= c.done_rate
+        if self.goal == UPRIGHT and not self.engaged:
+            in_band = False  # short of upright: the gimbals do not hold it yet
+        if self.goal == FLAT and self.floor_since is None and self.phase == "running":
+            in_band = False  # lying down ends on the floor, not held just above it
         if in_band:
             if self.in_band_since is None:
                 self.in_band_since = t

@@ -262,3 +262,35 @@ def test_with_truth_leaves_the_controllers_view(sim_config: Config) -> None:
     assert plant.nominal == sim_config.vehicle
     assert plant.vehicle.mass != sim_config.vehicle.mass
     assert wheel.effective_mass(plant.vehicle) != wheel.effective_mass(cfg.vehicle)
+
+
+def _stand_up(sim_config: Config, truth: Truth, ki: float) -> tuple[str, Plant]:
+    """The transition controller (nominal model, integral gain ki) standing a true plant up."""
+    from rqd.controllers.transition import TransitionController
+
+    v = sim_config.vehicle
+    tc = sim_config.controllers.transition.model_copy(update={"ki": ki})
+    ctl = TransitionController(tc, v)
+    p = Plant(v, truth=truth)
+    phase = "idle"
+    for i in range(int(8.0 * 200)):
+        cmd, _ = ctl.compute((p.theta(), p.theta_rate()), "upright", i / 200)
+        phase = cmd.phase
+        if phase in ("done", "aborted", "failed"):
+            break
+        p.set_rotor_commands(rotor.speed_for_thrust(v.rotor, cmd.thrusts).omega)
+        p.run_steps(5)
+    p.set_rotor_commands(np.zeros(4))
+    p.run_steps(1000)
+    return phase, p
+
+
+def test_stand_up_tolerates_a_cg_off_the_wheel_plane(sim_config: Config) -> None:
+    """A CG 4 mm off the wheel plane moves the balance point 1.3 deg past upright: without
+    integral action the controller settled short of the gimbals and the vehicle fell back
+    once the rotors let go (a campaign found it); with it, it stands on the gimbals."""
+    t = Truth(cg_along_axis=-0.004, k_f_rel=(-0.08, 0.0, 0.0, -0.08))
+    phase, p = _stand_up(sim_config, t, 40.0)
+    assert phase == "done" and p.mode is Mode.UPRIGHT
+    phase0, p0 = _stand_up(sim_config, t, 0.0)
+    assert p0.mode is not Mode.UPRIGHT or phase0 != "done"

@@ -91,6 +91,13 @@ class Transition(Model):
     duration: float = Field(2.0, gt=0.1, le=30, description="Reference profile duration [s]")
     kp: float = Field(36.0, gt=0, le=1e4, description="k_p [1/s^2]")
     kv: float = Field(12.0, gt=0, le=1e3, description="k_v [1/s]")
+    ki: float = Field(40.0, ge=0, le=1e4,
+                      description="k_i [1/s^3]: integral action on the angle error, the "
+                                  "estimate of a torque the model lacks (CG off its estimate, "
+                                  "thrust coefficients); below k_p k_v for stability; 0: off")
+    integral_limit: float = Field(0.3, ge=0, le=1,
+                                  description="The integral's torque is kept within this "
+                                              "fraction of m g l [-]")
     done_angle: float = Field(0.03, gt=0, le=0.5, description="Completion band on theta [rad]")
     done_rate: float = Field(0.1, gt=0, le=5, description="Completion band on theta rate [rad/s]")
     done_time: float = Field(0.3, ge=0, le=10, description="Time inside the band to finish [s]")
