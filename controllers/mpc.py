@@ -52,6 +52,11 @@ side): 94 % of the circle's steps explicit, median 54 us at N = 20 and 59 us at 
 ~210 / ~390 us in a run of the OSQP-only code beside the same peers), RMS 0.652 / 0.580 mm
 against IPOPT's 0.619 / 0.564 mm.
 
+``cost = "paper"`` solves Eq. 16 as printed instead: Q and S on the position errors only and
+R on the input itself, ||u_ref + du||_R (a linear term 2 R u_ref on du, set every step, so
+OSQP always solves). On a circle the yaw rate the path needs then costs R, and the optimum
+trades a steady cross-track offset for it: the figure exp5 reports beside ours.
+
 Yaw errors are wrapped to [-pi, pi). Two problems are built once, each of fixed sparsity: the
 plain one, and the same plus the corridor rows and slacks, solved only while some corridor row
 applies over the horizon (a far-away or absent corridor costs nothing: the rows used to be
@@ -265,11 +270,15 @@ class _Qp:
         self.a = a
         self.sa, self.sb = np.asarray(sa), np.asarray(sb)
         self.sc = np.asarray(sc, dtype=np.intp).reshape(n if corridor else 0, ROWS * 3)
-        # cost
+        # cost (the paper's Eq. 16: position-only Q and S, R on u itself: see set_input_cost)
+        self.paper = cfg.cost == "paper"
+        qw = (cfg.q[0], cfg.q[1], 0.0, 0.0) if self.paper else cfg.q
+        sw = (cfg.s[0], cfg.s[1], 0.0, 0.0) if self.paper else cfg.s
+        self.r2 = 2.0 * np.asarray(cfg.r, dtype=float)
         pdiag = np.zeros(self.nz)
         for k in range(1, n):
-            pdiag[lay.ie + NX * k: lay.ie + NX * (k + 1)] = cfg.q
-        pdiag[lay.ie + NX * n: lay.ie + NX * (n + 1)] = cfg.s
+            pdiag[lay.ie + NX * k: lay.ie + NX * (k + 1)] = qw
+        pdiag[lay.ie + NX * n: lay.ie + NX * (n + 1)] = sw
         pdiag[lay.iu: lay.isl] = np.tile(cfg.r, n)
         q = np.zeros(self.nz)
         if corridor:
@@ -354,9 +363,14 @@ class _Qp:
         """The corridor rows' current coefficients, shape (n, ROWS, 3)."""
         return self.a.values[self.sc].reshape(self.lay.n, ROWS, 3)
 
+    def set_input_cost(self, ur: F64) -> None:
+        """The paper's ||u_ref + du||_R: its linear term 2 R u_ref on du (the rest is
+        du' R du, already in P, and a constant)."""
+        self.q[self.lay.iu:self.lay.isl] = (self.r2 * ur).ravel()
+
     def push(self) -> None:
         """Send this step's bounds (and A's values, when they changed) to OSQP."""
-        self._h.update_data_vec(q=None, l=self.l, u=self.u)
+        self._h.update_data_vec(q=self.q if self.paper else None, l=self.l, u=self.u)
         if self.a_dirty:
             self.a_dirty = False
             ax = self.a.csc_data()
@@ -553,7 +567,9 @@ class RollingMpc:
         np.subtract(self._umax, ur, out=qp.hi_u)
         np.subtract(-cfg.speed_max, xr[1:, 2], out=qp.lo_v)
         np.subtract(cfg.speed_max, xr[1:, 2], out=qp.hi_v)
-        sol = None if qp.corridor else self._explicit(qp, key, steady, e0)
+        if qp.paper:
+            qp.set_input_cost(ur)  # a linear cost term: the explicit step assumes none
+        sol = None if qp.corridor or qp.paper else self._explicit(qp, key, steady, e0)
         if sol is not None:
             z, y = sol
             status, iters, stime = "solved", 0, time.perf_counter() - t0

@@ -82,6 +82,37 @@ def scenario_config(path: str | None, overrides: dict[str, Any],
     return parse_config(data, path), path
 
 
+COST_FIGURES = ("circle_radial_rms_cm", "circle_radial_max_cm", "roll_rms_error_cm",
+                "rolling_yaw_jerk_rms")
+
+
+def cost_comparison(cfg: Any, sc: Any, ours: dict[str, Any]) -> dict[str, Any]:
+    """The scenario again in virtual time with the paper's MPC cost (Eq. 16 as printed):
+    the circle figures of both forms (``ours`` from the run just made)."""
+    from rqd.sim.fast import run_fast
+
+    mpc = cfg.controllers.mpc.model_copy(update={"cost": "paper"})
+    pcfg = cfg.model_copy(update={
+        "controllers": cfg.controllers.model_copy(update={"mpc": mpc}),
+        "logging": cfg.logging.model_copy(update={"enabled": False})})
+    res = run_fast(pcfg, sc)
+    return {"ours": {k: ours.get(k) for k in COST_FIGURES},
+            "paper": {k: res.figures.get(k) for k in COST_FIGURES},
+            "paper_run_passed": res.passed,
+            "note": "paper: Eq. 16 as printed (R on u itself, Q and S on position only), "
+                    "same scenario, seed and truth, virtual time"}
+
+
+def cost_table(cmp: dict[str, Any]) -> str:
+    """The cost comparison as text."""
+    def f(x: Any) -> str:
+        return f"{x:.4g}" if isinstance(x, int | float) else "-"
+    rows = [f"  {'MPC cost':<24} {'ours':>10} {'paper (Eq. 16)':>15}"]
+    rows += [f"  {k:<24} {f(cmp['ours'][k]):>10} {f(cmp['paper'][k]):>15}"
+             for k in COST_FIGURES]
+    return "\n".join(rows)
+
+
 def _config(args: argparse.Namespace, overrides: dict[str, Any]) -> Any:
     seed = args.seed if args.seed is not None else args.truth_seed
     cfg, path = scenario_config(args.config, overrides, seed)
@@ -184,6 +215,8 @@ def run(args: argparse.Namespace) -> int:
         rep = report_dict(res, mode, cfg_path, cfg.fakes.seed, sc.experiment, sc.description)
         if not cfg.fakes.truth.nominal:
             rep["truth"] = cfg.fakes.truth.model_dump(mode="json")
+        if sc.paper.get("compare_mpc_cost") and cfg.controllers.mpc.cost == "ours":
+            rep["mpc_cost"] = cost_comparison(cfg, sc, res.figures)
         try:
             from rqd.sim.plots import write_plots
             rep["plots"] = [str(p) for p in write_plots(out, res)]
@@ -195,6 +228,8 @@ def run(args: argparse.Namespace) -> int:
             print(json.dumps(rep, default=str))
         else:
             print(summary_table(rep))
+            if "mpc_cost" in rep:
+                print(cost_table(rep["mpc_cost"]))
             print(f"  report: {out / 'report.json'}")
     if len(results) > 1 and not args.json:
         print()

@@ -35,6 +35,11 @@ class Mpc(Model):
     formulation: Literal["path", "world"] = Field(
         "path", description="Error dynamics in the path frame (constant constraint matrix on "
                             "lines and arcs) or the world frame linearised about the reference")
+    cost: Literal["ours", "paper"] = Field(
+        "ours", description="'ours': R on the input's deviation from the reference's "
+                            "feed-forward, Q on all four errors; 'paper': Eq. 16 as printed, "
+                            "R on the input itself (||u||_R) and Q, S on position only (a "
+                            "circle then pays for its own yaw rate: a steady offset)")
     corridor_weight: float = Field(1e3, gt=0, le=1e9,
                                    description="Penalty on corridor violation (soft constraint, "
                                                "quadratic and linear) [1/m^2, 1/m]")
