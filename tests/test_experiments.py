@@ -147,7 +147,7 @@ def test_reports_and_all_table(runs: dict[str, SimResult]) -> None:
     assert "FAIL" not in text  # every row judged, exp6's flying rows too
     e6 = next(r for r in reps if r["scenario"] == "exp6")
     runs_ = [row["run"] for row in e6["energy_table"]]
-    assert "HyTAQ (0.45 kg, 11.1 V)" in runs_ and "ours: rolling" in runs_
+    assert "HyTAQ (0.45 kg, 11.1 V)" in runs_ and "ours: rolling (calibrated)" in runs_
     s = summary_table(e6)
     assert "Table 1" in s and "657.8" in s and "ours: flying" in s
     json.dumps(e6, default=str)  # JSON-able

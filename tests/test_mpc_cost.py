@@ -45,7 +45,7 @@ def _circle_rms(cfg: Config, cost: str) -> tuple[float, float, list[str]]:
 def test_paper_cost_leaves_a_steady_offset(sim_config: Config) -> None:
     """||u||_R charges the yaw rate a circle needs, so the paper's form cuts inside the
     circle by a steady offset; ours (R on the deviation from the feed-forward) does not."""
-    ours, ours_mean, bad0 = _circle_rms(sim_config, "ours")
+    ours, _, bad0 = _circle_rms(sim_config, "ours")
     paper, paper_mean, bad1 = _circle_rms(sim_config, "paper")
     assert not bad0 and not bad1
     assert ours < 0.002

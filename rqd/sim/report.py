@@ -33,7 +33,10 @@ def energy_table(result: Any, voltage: float | None = None) -> list[dict[str, An
         return []
     v = voltage or float(paper.get("voltage", 14.8))
     f = result.figures
-    for run, key in (("ours: rolling", "rolling"), ("ours: flying", "flight")):
+    # both rows are calibrated against the paper's (rotor idle power, the manual profile):
+    # consistency with that calibration, not predictions (exp6's criteria notes say which)
+    for run, key in (("ours: rolling (calibrated)", "rolling"),
+                     ("ours: flying (calibrated)", "flight")):
         w, secs = f.get(f"{key}_power_w"), f.get(f"{key}_seconds")
         if not isinstance(w, int | float) or not secs:
             continue
