@@ -130,3 +130,12 @@ def test_cli_writes_campaign_json_and_plots(tmp_path: Path,
     assert "smoke:" in capsys.readouterr().out
     assert main(["campaign", "--scenario", "smoke", "--profile", "gentle"]) == 2
     assert main(["campaign", "--scenario", "nosuch", "--runs", "1"]) == 2
+
+
+def test_bench_campaign_section() -> None:
+    from rqd.bench import campaign
+
+    res = campaign.run(quick=True, runs=1)
+    e = res["scenarios"]["smoke"]
+    assert e["runs"] == 1 and e["cpu_s_per_run"] > 0 and e["runs_per_min_per_core"] > 0
+    assert "runs/min/core" in campaign.render(res)

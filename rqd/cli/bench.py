@@ -26,6 +26,7 @@ SECTIONS: dict[str, str] = {
     "zenoh": "rqd.bench.zenoh",
     "footprint": "rqd.bench.footprint",
     "fleet": "rqd.bench.fleet",
+    "campaign": "rqd.bench.campaign",
 }
 # run only when named (rqd bench soak): 30 min (--quick: 60 s)
 EXTRA_SECTIONS: dict[str, str] = {"soak": "rqd.bench.soak"}
