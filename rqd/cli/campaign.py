@@ -27,7 +27,8 @@ def register(sub: Any) -> None:
     p.add_argument("--workers", type=int, default=None, metavar="K",
                    help="local worker processes (default: the CPUs; 1 runs in this process)")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                   help="a Dask scheduler (tcp://host:8786) instead of local workers")
+                   help="a Dask scheduler (tcp://host:8786) instead of local workers; "
+                        "'local': a Dask LocalCluster of --workers processes on 127.0.0.1")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="report folder (default out/campaign/SCENARIO-PROFILE)")
     p.add_argument("--seed", type=int, default=0, metavar="S0",
@@ -38,6 +39,17 @@ def register(sub: Any) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print campaign.json's summary")
     p.set_defaults(func=run)
+
+
+def local_cluster(workers: int) -> Any:
+    """A Dask LocalCluster on loopback: ``workers`` worker processes, one thread each."""
+    try:
+        from distributed import LocalCluster
+    except ImportError:
+        raise RuntimeError("--scheduler needs dask.distributed: pip install 'rqd[campaign]'") \
+            from None
+    return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,  # type: ignore[no-untyped-call]
+                        host="127.0.0.1", dashboard_address=None)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -71,12 +83,20 @@ def run(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(f"rqd campaign: {len(todo)} runs ({', '.join(names)} x {args.runs}), profile "
               f"{args.profile}, on {where}", file=sys.stderr)
+    cluster = None
     try:
-        records = run_campaign(todo, workers=workers, scheduler=args.scheduler,
+        scheduler = args.scheduler
+        if scheduler == "local":
+            cluster = local_cluster(workers)
+            scheduler = cluster.scheduler_address
+        records = run_campaign(todo, workers=workers, scheduler=scheduler,
                                progress=Progress(len(todo), args.quiet))
     except RuntimeError as e:
         print(f"rqd campaign: {e}", file=sys.stderr)
         return 2
+    finally:
+        if cluster is not None:
+            cluster.close()
     summary = summarise(records, args.profile)
     summary["command"] = " ".join(["rqd", "campaign", *sys.argv[2:]]) \
         if sys.argv[1:2] == ["campaign"] else ""
