@@ -33,8 +33,13 @@ is only feasible when contact.friction * friction_margin exceeds that; the defau
 
 Touchdown: lying down, once theta <= floor_angle the vehicle is on the floor: the rate there
 is the touchdown rate (checked against touchdown_rate_max), and from then on the lift is kept
-between 0 and the gravity hold m g l cos(theta), ramped to zero over done_time, so the rotors
-hand the weight to the floor instead of lifting the vehicle back onto its rim.
+between 0 and floor_hold times the gravity hold m g l cos(theta), ramped to zero over
+done_time, so the rotors hand the weight to the floor instead of lifting the vehicle back onto
+its rim (floor_hold < 1: a vehicle whose weight moment is a little less than the model's, a CG
+nearer the pivot, is not tipped up again). The reference
+aims 2 floor_angle below the floor (the floor stops it there), and the integral keeps working
+until the floor is reached: rotors a few % stronger than the model's would otherwise hold the
+vehicle a few mm off the floor.
 
 Limits (each reported in Status.saturated when it binds):
 - rotor thrust: the pair's torque range, reversed spin for negative torque ("thrust");
@@ -62,7 +67,7 @@ of the constant kind; k_i < k_p k_v keeps the loop stable). It integrates on fre
 not while the support is in the model (the gimbals carry the load), not on the floor, and not
 while the thrust is saturated in the direction it would grow (anti-windup); it is kept within
 ``integral_limit`` m g l and carried over an abort (the vehicle has not changed). Lying down,
-once the reference has arrived the integral lets go over done_time: the floor takes the load.
+on the floor the integral lets go over done_time: the floor takes the load.
 
 Completion: |theta - target| <= done_angle and |theta'| <= done_rate for done_time, and
 standing up, the gimbals holding (the support engaged at the measured angle: a vehicle left
@@ -299,7 +304,10 @@ class TransitionController:
               dt: float = 0.0) -> tuple[TransitionCommand, Status]:
         c, v = self.cfg, self.vehicle
         tau_t = t - self.t0 - self.held
-        th_d, w_d, a_d = min_jerk(self.theta0, self.goal, c.duration, tau_t)
+        # lying down aims 2 floor_angle below the floor, so that rotors a little stronger than
+        # the model's cannot hold the vehicle just above it: the floor stops it
+        aim = self.goal - 2.0 * c.floor_angle if self.goal == FLAT else self.goal
+        th_d, w_d, a_d = min_jerk(self.theta0, aim, c.duration, tau_t)
         last = theta if self.theta_last is None else self.theta_last
         self.engaged = self.support.engaged_after(self.engaged, last, theta)
         self.theta_last = theta
@@ -334,12 +342,13 @@ class TransitionController:
                 if direction * (stop - self.goal) > c.done_angle:
                     f = f_brake
                     sat.append("brake")
-        if self.goal == FLAT and (self.floor_since is not None or theta <= c.floor_angle):
+        if on_floor:
             # on the floor: never lift it again; hand the weight to the floor over done_time
             if self.floor_since is None:
                 self.floor_since = t
             ramp = max(0.0, 1.0 - (t - self.floor_since) / max(c.done_time, 1e-3))
-            f = min(max(f, 0.0), ramp * max(pendulum.gravity_torque(v, theta), 0.0) / h)
+            f = min(max(f, 0.0),
+                    c.floor_hold * ramp * max(pendulum.gravity_torque(v, theta), 0.0) / h)
         if f_lo > f_hi:  # contact cannot be kept: choose the side nearest the rotor limits
             f_lo = f_hi = min(max(f, self.tau_min / h), self.tau_max / h)
         if f < f_lo or f > f_hi:
@@ -353,9 +362,9 @@ class TransitionController:
         # integral action (anti-windup: not while the thrust is pinned the way it would grow)
         pinned = ("thrust" in sat or "contact" in sat) and (
             (err > 0 and f >= f_hi - 1e-9) or (err < 0 and f <= f_lo + 1e-9))
-        if self.goal == FLAT and (on_floor or tau_t >= c.duration):
+        if on_floor:
             # lying down, the floor takes the load at the end: the integral lets go over
-            # done_time, so it never holds the vehicle up short of the floor
+            # done_time
             self.integral *= max(0.0, 1.0 - dt / max(c.done_time, 1e-3))
         elif c.ki > 0 and dt > 0 and not sup_on and not pinned:
             lim = c.integral_limit * v.weight * v.geometry.pivot_to_cg

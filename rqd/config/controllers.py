@@ -119,6 +119,11 @@ class Transition(Model):
                                            "floor: the touchdown rate is taken there and the "
                                            "lift is capped at the gravity hold, ramped to zero "
                                            "over done_time [rad]")
+    floor_hold: float = Field(0.85, gt=0, le=1,
+                              description="On the floor the lift starts from this fraction of "
+                                          "the model's gravity hold (below 1: a true weight "
+                                          "moment up to this much smaller is not tipped up "
+                                          "again) [-]")
     release_lead: float = Field(0.06, ge=0, le=0.5,
                                 description="Lying down, the support is dropped from the "
                                             "model when theta + theta' release_lead leaves "
