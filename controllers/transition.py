@@ -51,7 +51,8 @@ Limits (each reported in Status.saturated when it binds):
   friction_margin (the pivot does not slide) ("contact");
 - overshoot: when the stopping angle theta + |theta'| 2 T_m + theta'^2 / (2 |a_brake|) under
   the strongest braking the limits allow (T_m the rotor time constant) passes the target, the
-  controller brakes at once ("brake").
+  controller brakes at once ("brake"); T_m is at least ``brake_lag`` / 2 (a true motor lag
+  longer than the model's, an ESC's reversal delay).
 Stale measurements: the reference runs on the time in which theta was fresh. A step whose
 measurement is stale (``fresh=False``: the pivot-angle filter has had no attitude for longer
 than its timeout) repeats the last command, does not advance the reference and judges no
@@ -335,8 +336,9 @@ class TransitionController:
             f_brake = f_lo if direction > 0 else f_hi
             acc_brake = pendulum.angular_acceleration(v, theta, f_brake * h)
             if direction * acc_brake < 0:
-                # the rotors need about two time constants to reach the braking thrust
-                lag = 2.0 * v.rotor.time_constant
+                # the rotors need about two time constants to reach the braking thrust, more
+                # when the true lag is longer or an ESC reverses first (brake_lag)
+                lag = max(2.0 * v.rotor.time_constant, c.brake_lag)
                 stop = theta + direction * (abs(rate) * lag
                                             + rate * rate / (2 * abs(acc_brake)))
                 if direction * (stop - self.goal) > c.done_angle:
