@@ -139,3 +139,19 @@ def test_bench_campaign_section() -> None:
     e = res["scenarios"]["smoke"]
     assert e["runs"] == 1 and e["cpu_s_per_run"] > 0 and e["runs_per_min_per_core"] > 0
     assert "runs/min/core" in campaign.render(res)
+
+
+def test_replay_command_reproduces_the_run(tmp_path: Path) -> None:
+    """The command a campaign prints for a run gives that run again: same truth, same noise,
+    same figures."""
+    rec = run_one(RunSpec("smoke", 6, "default"))
+    argv = [*rec["replay"].split()[1:], "--quiet", "--out", str(tmp_path)]
+    assert argv[:2] == ["sim", "--scenario"]
+    main(argv)
+    rep = json.loads((tmp_path / "report.json").read_text())
+    assert rep["truth"]["profile"] == "default" and rep["truth"]["seed"] == 6
+    assert rep["seed"] == 6
+    got = {c["metric"]: c["measured"] for c in rep["criteria"]}
+    want = {c["metric"]: c["measured"] for c in rec["criteria"]}
+    assert got == want
+    assert main(["sim", "--scenario", "smoke", "--fast", "--profile", "gentle"]) == 2
