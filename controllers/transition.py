@@ -64,9 +64,11 @@ Robustness: the model's torque is only as good as m, H_g, I_p and k_f; a centre 
 its estimate (along the axle it moves the balance point off pi/2 by atan(e / H_g)) or wrong
 thrust coefficients leave a torque the computed torque does not know. An integral of the
 angle error, k_i I_p int(theta_d - theta), added to tau, estimates it (a disturbance observer
-of the constant kind; k_i < k_p k_v keeps the loop stable). It integrates on fresh steps only,
-not while the support is in the model (the gimbals carry the load), not on the floor, and not
-while the thrust is saturated in the direction it would grow (anti-windup); it is kept within
+of the constant kind; k_i < k_p k_v keeps the loop stable). It integrates once the reference
+has arrived (a constant torque error shows as the offset the vehicle settles at; during the
+profile the tracking transient would wind it up), on fresh steps only, not on the gimbals
+(within their engage angle of upright, the support carries the load), not on the floor, and
+not while the thrust is saturated in the direction it would grow (anti-windup); it is kept within
 ``integral_limit`` m g l and carried over an abort (the vehicle has not changed). Lying down,
 on the floor the integral lets go over done_time: the floor takes the load.
 
@@ -368,7 +370,8 @@ class TransitionController:
             # lying down, the floor takes the load at the end: the integral lets go over
             # done_time
             self.integral *= max(0.0, 1.0 - dt / max(c.done_time, 1e-3))
-        elif c.ki > 0 and dt > 0 and not sup_on and not pinned:
+        elif (c.ki > 0 and dt > 0 and tau_t >= c.duration and not pinned
+              and not (sup_on and abs(theta - UPRIGHT) < self.support.engage)):
             lim = c.integral_limit * v.weight * v.geometry.pivot_to_cg
             self.integral = min(max(grow, -lim), lim)
         cmd_thr = allocation.transition_thrusts(v, f * h)
