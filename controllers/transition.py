@@ -33,8 +33,13 @@ is only feasible when contact.friction * friction_margin exceeds that; the defau
 
 Touchdown: lying down, once theta <= floor_angle the vehicle is on the floor: the rate there
 is the touchdown rate (checked against touchdown_rate_max), and from then on the lift is kept
-between 0 and the gravity hold m g l cos(theta), ramped to zero over done_time, so the rotors
-hand the weight to the floor instead of lifting the vehicle back onto its rim.
+between 0 and floor_hold times the gravity hold m g l cos(theta), ramped to zero over
+done_time, so the rotors hand the weight to the floor instead of lifting the vehicle back onto
+its rim (floor_hold < 1: a vehicle whose weight moment is a little less than the model's, a CG
+nearer the pivot, is not tipped up again). The reference
+aims 2 floor_angle below the floor (the floor stops it there), and the integral keeps working
+until the floor is reached: rotors a few % stronger than the model's would otherwise hold the
+vehicle a few mm off the floor.
 
 Limits (each reported in Status.saturated when it binds):
 - rotor thrust: the pair's torque range, reversed spin for negative torque ("thrust");
@@ -46,7 +51,8 @@ Limits (each reported in Status.saturated when it binds):
   friction_margin (the pivot does not slide) ("contact");
 - overshoot: when the stopping angle theta + |theta'| 2 T_m + theta'^2 / (2 |a_brake|) under
   the strongest braking the limits allow (T_m the rotor time constant) passes the target, the
-  controller brakes at once ("brake").
+  controller brakes at once ("brake"); T_m is at least ``brake_lag`` / 2 (a true motor lag
+  longer than the model's, an ESC's reversal delay).
 Stale measurements: the reference runs on the time in which theta was fresh. A step whose
 measurement is stale (``fresh=False``: the pivot-angle filter has had no attitude for longer
 than its timeout) repeats the last command, does not advance the reference and judges no
@@ -54,7 +60,22 @@ tracking error; only the timeout still runs. Theta and the rotors share the flig
 controller's link, so a gap in one is a gap in the other, and a vehicle whose attitude stalls
 is not one that has left its reference (the fakes' plant even freezes with it).
 
-Completion: |theta - target| <= done_angle and |theta'| <= done_rate for done_time. Abort on
+Robustness: the model's torque is only as good as m, H_g, I_p and k_f; a centre of gravity off
+its estimate (along the axle it moves the balance point off pi/2 by atan(e / H_g)) or wrong
+thrust coefficients leave a torque the computed torque does not know. An integral of the
+angle error, k_i I_p int(theta_d - theta), added to tau, estimates it (a disturbance observer
+of the constant kind; k_i < k_p k_v keeps the loop stable). It integrates once the reference
+has arrived (a constant torque error shows as the offset the vehicle settles at; during the
+profile the tracking transient would wind it up), on fresh steps only, not on the gimbals
+(within their engage angle of upright, the support carries the load), not on the floor, and
+not while the thrust is saturated in the direction it would grow (anti-windup); it is kept within
+``integral_limit`` m g l and carried over an abort (the vehicle has not changed). Lying down,
+on the floor the integral lets go over done_time: the floor takes the load.
+
+Completion: |theta - target| <= done_angle and |theta'| <= done_rate for done_time, and
+standing up, the gimbals holding (the support engaged at the measured angle: a vehicle left
+short of upright falls back once the rotors let go), lying down, the floor reached
+(floor_angle). Abort on
 timeout, on overshoot past overshoot_limit, or when the tracking error exceeds abort_error
 (or the thrust stays saturated for abort_saturated_time while the error grows): a new
 reference then heads back to the side the transition started from (given max(timeout,
@@ -158,6 +179,8 @@ class TransitionController:
         self.last_cmd: TransitionCommand | None = None
         self.held = 0.0
         """[s] time the reference has been held on stale measurements in this leg"""
+        self.integral = 0.0
+        """[N m] the integral action's torque (see the module docstring)"""
 
     def start(self, target: Target, theta: float, rate: float, t: float) -> None:
         """Begin a transition to ``target`` from the measured angle [rad] at time t [s]."""
@@ -169,6 +192,7 @@ class TransitionController:
         self.engaged = d <= sup.window if target == "flat" else d < sup.engage
         self.theta_last = theta
         self._begin(target, theta, t, "running")
+        self.integral = 0.0
         self.max_overshoot = 0.0
         self.touchdown_rate = None
 
@@ -206,8 +230,9 @@ class TransitionController:
             return self._safe("idle: no transition requested", ok=True)
         if not fresh:
             return self._hold(theta, t)
+        dt = max(0.0, t - self.t_prev)
         self.t_prev = t
-        cmd, st = self._step(theta, rate, t)
+        cmd, st = self._step(theta, rate, t, dt)
         self.last_cmd = cmd
         return cmd, st
 
@@ -278,10 +303,14 @@ class TransitionController:
                 chi = min(chi, root)
         return max(lo, clo), min(hi, chi), [] if clo <= chi else ["contact"]
 
-    def _step(self, theta: float, rate: float, t: float) -> tuple[TransitionCommand, Status]:
+    def _step(self, theta: float, rate: float, t: float,
+              dt: float = 0.0) -> tuple[TransitionCommand, Status]:
         c, v = self.cfg, self.vehicle
         tau_t = t - self.t0 - self.held
-        th_d, w_d, a_d = min_jerk(self.theta0, self.goal, c.duration, tau_t)
+        # lying down aims 2 floor_angle below the floor, so that rotors a little stronger than
+        # the model's cannot hold the vehicle just above it: the floor stops it
+        aim = self.goal - 2.0 * c.floor_angle if self.goal == FLAT else self.goal
+        th_d, w_d, a_d = min_jerk(self.theta0, aim, c.duration, tau_t)
         last = theta if self.theta_last is None else self.theta_last
         self.engaged = self.support.engaged_after(self.engaged, last, theta)
         self.theta_last = theta
@@ -294,7 +323,11 @@ class TransitionController:
             self.max_overshoot = max(self.max_overshoot, theta - UPRIGHT)
         sat: list[str] = []
         tau_prime = a_d + c.kv * (w_d - rate) + c.kp * (th_d - theta)
-        tau = self.inertia * tau_prime + pendulum.gravity_torque(v, theta) - ms
+        on_floor = self.goal == FLAT and (self.floor_since is not None
+                                          or theta <= c.floor_angle)
+        err = th_d - theta
+        grow = self.integral + c.ki * self.inertia * err * dt
+        tau = self.inertia * tau_prime + pendulum.gravity_torque(v, theta) - ms + self.integral
         h = v.geometry.pivot_to_thrust
         f = tau / h
         f_lo, f_hi, flags = self._thrust_bounds(theta, rate, ms)
@@ -305,19 +338,21 @@ class TransitionController:
             f_brake = f_lo if direction > 0 else f_hi
             acc_brake = pendulum.angular_acceleration(v, theta, f_brake * h)
             if direction * acc_brake < 0:
-                # the rotors need about two time constants to reach the braking thrust
-                lag = 2.0 * v.rotor.time_constant
+                # the rotors need about two time constants to reach the braking thrust, more
+                # when the true lag is longer or an ESC reverses first (brake_lag)
+                lag = max(2.0 * v.rotor.time_constant, c.brake_lag)
                 stop = theta + direction * (abs(rate) * lag
                                             + rate * rate / (2 * abs(acc_brake)))
                 if direction * (stop - self.goal) > c.done_angle:
                     f = f_brake
                     sat.append("brake")
-        if self.goal == FLAT and (self.floor_since is not None or theta <= c.floor_angle):
+        if on_floor:
             # on the floor: never lift it again; hand the weight to the floor over done_time
             if self.floor_since is None:
                 self.floor_since = t
             ramp = max(0.0, 1.0 - (t - self.floor_since) / max(c.done_time, 1e-3))
-            f = min(max(f, 0.0), ramp * max(pendulum.gravity_torque(v, theta), 0.0) / h)
+            f = min(max(f, 0.0),
+                    c.floor_hold * ramp * max(pendulum.gravity_torque(v, theta), 0.0) / h)
         if f_lo > f_hi:  # contact cannot be kept: choose the side nearest the rotor limits
             f_lo = f_hi = min(max(f, self.tau_min / h), self.tau_max / h)
         if f < f_lo or f > f_hi:
@@ -328,6 +363,17 @@ class TransitionController:
             elif f_c != f:
                 sat.append("contact")
             f = f_c
+        # integral action (anti-windup: not while the thrust is pinned the way it would grow)
+        pinned = ("thrust" in sat or "contact" in sat) and (
+            (err > 0 and f >= f_hi - 1e-9) or (err < 0 and f <= f_lo + 1e-9))
+        if on_floor:
+            # lying down, the floor takes the load at the end: the integral lets go over
+            # done_time
+            self.integral *= max(0.0, 1.0 - dt / max(c.done_time, 1e-3))
+        elif (c.ki > 0 and dt > 0 and tau_t >= c.duration and not pinned
+              and not (sup_on and abs(theta - UPRIGHT) < self.support.engage)):
+            lim = c.integral_limit * v.weight * v.geometry.pivot_to_cg
+            self.integral = min(max(grow, -lim), lim)
         cmd_thr = allocation.transition_thrusts(v, f * h)
         sat += [s for s in cmd_thr.saturated if s not in sat]
         torque = float(cmd_thr.thrusts[0] + cmd_thr.thrusts[3]) * h
@@ -346,6 +392,10 @@ class TransitionController:
         if self.goal == FLAT and theta <= c.floor_angle and self.touchdown_rate is None:
             self.touchdown_rate = abs(rate)
         in_band = abs(theta - self.goal) <= c.done_angle and abs(rate) <= c.done_rate
+        if self.goal == UPRIGHT and not self.engaged:
+            in_band = False  # short of upright: the gimbals do not hold it yet
+        if self.goal == FLAT and self.floor_since is None and self.phase == "running":
+            in_band = False  # lying down ends on the floor, not held just above it
         if in_band:
             if self.in_band_since is None:
                 self.in_band_since = t

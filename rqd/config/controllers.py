@@ -35,6 +35,11 @@ class Mpc(Model):
     formulation: Literal["path", "world"] = Field(
         "path", description="Error dynamics in the path frame (constant constraint matrix on "
                             "lines and arcs) or the world frame linearised about the reference")
+    cost: Literal["ours", "paper"] = Field(
+        "ours", description="'ours': R on the input's deviation from the reference's "
+                            "feed-forward, Q on all four errors; 'paper': Eq. 16 as printed, "
+                            "R on the input itself (||u||_R) and Q, S on position only (a "
+                            "circle then pays for its own yaw rate: a steady offset)")
     corridor_weight: float = Field(1e3, gt=0, le=1e9,
                                    description="Penalty on corridor violation (soft constraint, "
                                                "quadratic and linear) [1/m^2, 1/m]")
@@ -91,6 +96,13 @@ class Transition(Model):
     duration: float = Field(2.0, gt=0.1, le=30, description="Reference profile duration [s]")
     kp: float = Field(36.0, gt=0, le=1e4, description="k_p [1/s^2]")
     kv: float = Field(12.0, gt=0, le=1e3, description="k_v [1/s]")
+    ki: float = Field(40.0, ge=0, le=1e4,
+                      description="k_i [1/s^3]: integral action on the angle error, the "
+                                  "estimate of a torque the model lacks (CG off its estimate, "
+                                  "thrust coefficients); below k_p k_v for stability; 0: off")
+    integral_limit: float = Field(0.3, ge=0, le=1,
+                                  description="The integral's torque is kept within this "
+                                              "fraction of m g l [-]")
     done_angle: float = Field(0.03, gt=0, le=0.5, description="Completion band on theta [rad]")
     done_rate: float = Field(0.1, gt=0, le=5, description="Completion band on theta rate [rad/s]")
     done_time: float = Field(0.3, ge=0, le=10, description="Time inside the band to finish [s]")
@@ -107,6 +119,16 @@ class Transition(Model):
                                            "floor: the touchdown rate is taken there and the "
                                            "lift is capped at the gravity hold, ramped to zero "
                                            "over done_time [rad]")
+    brake_lag: float = Field(0.12, ge=0, le=1,
+                             description="Overshoot braking counts on the rotors taking at "
+                                         "least this long to reach the braking thrust (two "
+                                         "nominal time constants are 60 ms; a lag 50 % longer "
+                                         "and an ESC's reversal delay take up to 0.12 s) [s]")
+    floor_hold: float = Field(0.85, gt=0, le=1,
+                              description="On the floor the lift starts from this fraction of "
+                                          "the model's gravity hold (below 1: a true weight "
+                                          "moment up to this much smaller is not tipped up "
+                                          "again) [-]")
     release_lead: float = Field(0.06, ge=0, le=0.5,
                                 description="Lying down, the support is dropped from the "
                                             "model when theta + theta' release_lead leaves "
