@@ -133,8 +133,8 @@ def true_vehicle(nominal: Vehicle, truth: Truth) -> Vehicle:
     rot["k_m"] = _scaled(rot["k_m"], _mean(t.k_m_rel))
     rot["k_f_rev"] = _scaled(rot["k_f_rev"], _mean(t.k_f_rev_rel))
     rot["time_constant"] = _scaled(rot["time_constant"], _mean(t.time_constant_rel))
-    rot.pop("thrust_max")
-    rot.pop("thrust_rev_max")
+    rot.pop("thrust_max", None)  # derived again from the true k_f (dumps leave it out)
+    rot.pop("thrust_rev_max", None)
     wh = d["wheel"]
     wh["torque_constant"] = _scaled(wh["torque_constant"], t.torque_constant_rel)
     wh["rolling_resistance"] = _scaled(wh["rolling_resistance"], t.rolling_resistance_rel)

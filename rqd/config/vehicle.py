@@ -75,10 +75,11 @@ class Rotor(Model):
                        description="Drag-torque coefficient [N m/(rad/s)^2]")
     k_f_rev: float = Field(4.14e-7, gt=0, le=1e-3,
                            description="Thrust coefficient in reversed spin [N/(rad/s)^2]")
-    thrust_max: float = Field(..., gt=0, le=200,
+    # exclude: a dumped config re-validates with whatever k_f or DShot fit it then has
+    thrust_max: float = Field(..., gt=0, le=200, exclude=True,
                               description="Forward thrust limit [N]: k_f at Eq. 2's top speed "
                                           "(derived when left out; a given value must agree)")
-    thrust_rev_max: float = Field(..., gt=0, le=200,
+    thrust_rev_max: float = Field(..., gt=0, le=200, exclude=True,
                                   description="Reversed thrust limit (magnitude) [N]: k_f_rev "
                                               "at Eq. 2's top speed (derived when left out)")
     time_constant: float = Field(0.03, gt=0, le=1.0,
