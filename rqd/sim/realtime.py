@@ -29,7 +29,7 @@ from rqd.sim.fast import SimResult, links_ready
 from rqd.sim.metrics import Metrics
 from rqd.sim.pilot import MavlinkPilot, angle_max_of
 from rqd.sim.rig import truth_key
-from rqd.sim.scenario import Scenario, ScriptRunner
+from rqd.sim.scenario import Scenario, ScriptRunner, Step
 
 READY_TIMEOUT = 45.0  # s for fakes + daemon to come up and the links to be ok
 COMMAND_TIMEOUT = 5.0  # s per command round trip
@@ -154,6 +154,8 @@ class Drive:
     metrics: Metrics = field(init=False)
     t_sim: float = 0.0
     loop_stats: dict[str, Any] = field(default_factory=dict)
+    pilot: MavlinkPilot | None = field(default=None, init=False)
+    """The RC pilot of the step under way, if it is one."""
 
     def __post_init__(self) -> None:
         self.runner = ScriptRunner(self.sc)
@@ -161,63 +163,90 @@ class Drive:
 
     def run(self) -> None:
         """Play the script to its end; RuntimeError names what broke."""
-        states, runner, metrics, sc = self.states, self.runner, self.metrics, self.sc
-        first = states.wait(lambda s: links_ready(s), READY_TIMEOUT)
+        states = self.states
+        t_start = float(self._wait_ready()["t"])
+        self.metrics.ready_at = t_start
+        seen = states.count
+        try:
+            while not self.runner.finished:
+                self._check_procs()
+                s = states.wait(_newer_than(states, seen), 1.0)
+                if s is None:
+                    continue
+                seen = states.count
+                if not self._on_state(s, t_start):
+                    break
+            if states.latest is not None:
+                self.loop_stats = states.latest.get("loop", {})
+        finally:
+            if self.pilot is not None:
+                self.pilot.stop()
+                self.pilot = None
+
+    def _wait_ready(self) -> dict[str, Any]:
+        """The first state with the links up (the latest one after the start line, if any)."""
+        first = self.states.wait(lambda s: links_ready(s), READY_TIMEOUT)
         if first is None:
             raise RuntimeError(f"{self.vid}: the daemon's links did not come up within "
                                f"{READY_TIMEOUT:g} s; see {self.logs}")
         if self.ready is not None:
             self.ready()
-            first = states.latest or first
-        metrics.ready_at = float(first["t"])
-        t_start = float(first["t"])
-        seen = states.count
-        pilot: MavlinkPilot | None = None
-        try:
-            while not runner.finished:
-                for name, proc, log in self.procs:
-                    if proc.poll() is not None:
-                        raise RuntimeError(f"{self.vid}: the {name} exited with "
-                                           f"{proc.returncode}; see {log}")
-                s = states.wait(_newer_than(states, seen), 1.0)
-                if s is None:
-                    continue
-                seen = states.count
-                self.t_sim = t_sim = float(s["t"])
-                if t_sim - t_start > sc.time_limit:
-                    runner.failed = (f"time limit {sc.time_limit:g} s reached at step "
-                                     f"{runner.index}")
-                    break
-                tr = self.truth.take()
-                if tr is not None:
-                    metrics.on_sample(t_sim, s, tr)
-                if self.progress is not None:
-                    self.progress(t_sim, s)
-                if pilot is not None and pilot.finished:
-                    p = pilot.pilot
-                    pilot.stop()
-                    runner.on_reply(t_sim, {"ok": True} if p.phase == "done" else
-                                    {"ok": False, "error": {"code": "pilot",
-                                                            "message": p.failure or pilot.error}})
-                    pilot = None
-                step = runner.poll(t_sim, s)
-                if step is not None and step.pilot is not None:
-                    # the RC pilot: a ground station on the fake FC's UDP port, system id 255
-                    sysid = int(self.cfg.fakes.fc_params.get("MAV_GCS_SYSID", 255))
-                    pilot = MavlinkPilot(step.pilot, self.fc_port, angle_max_of(self.cfg),
-                                         sysid=sysid)
-                    metrics.pilot = pilot.pilot
-                    pilot.start()
-                elif step is not None:
-                    reply = self.client.command(step.verb, step.args, vehicle=self.vid,
-                                                timeout=COMMAND_TIMEOUT)
-                    runner.on_reply(float(states.latest["t"]) if states.latest else t_sim,
-                                    reply)
-            if states.latest is not None:
-                self.loop_stats = states.latest.get("loop", {})
-        finally:
-            if pilot is not None:
-                pilot.stop()
+            first = self.states.latest or first
+        return first
+
+    def _check_procs(self) -> None:
+        """RuntimeError when a process of the run has exited."""
+        for name, proc, log in self.procs:
+            if proc.poll() is not None:
+                raise RuntimeError(f"{self.vid}: the {name} exited with "
+                                   f"{proc.returncode}; see {log}")
+
+    def _on_state(self, s: dict[str, Any], t_start: float) -> bool:
+        """One new state message: measure it, finish a pilot step, send what is due; False
+        when the scenario's time limit is reached."""
+        runner, sc = self.runner, self.sc
+        self.t_sim = t_sim = float(s["t"])
+        if t_sim - t_start > sc.time_limit:
+            runner.failed = (f"time limit {sc.time_limit:g} s reached at step "
+                             f"{runner.index}")
+            return False
+        tr = self.truth.take()
+        if tr is not None:
+            self.metrics.on_sample(t_sim, s, tr)
+        if self.progress is not None:
+            self.progress(t_sim, s)
+        self._pilot_done(t_sim)
+        step = runner.poll(t_sim, s)
+        if step is not None:
+            self._send(step, t_sim)
+        return True
+
+    def _pilot_done(self, t_sim: float) -> None:
+        """A finished RC pilot step: its outcome as the step's reply."""
+        pilot = self.pilot
+        if pilot is None or not pilot.finished:
+            return
+        p = pilot.pilot
+        pilot.stop()
+        self.runner.on_reply(t_sim, {"ok": True} if p.phase == "done" else
+                             {"ok": False, "error": {"code": "pilot",
+                                                     "message": p.failure or pilot.error}})
+        self.pilot = None
+
+    def _send(self, step: Step, t_sim: float) -> None:
+        """Start a step: the RC pilot, or a command over Zenoh whose reply the runner takes."""
+        if step.pilot is not None:
+            # the RC pilot: a ground station on the fake FC's UDP port, system id 255
+            sysid = int(self.cfg.fakes.fc_params.get("MAV_GCS_SYSID", 255))
+            self.pilot = MavlinkPilot(step.pilot, self.fc_port, angle_max_of(self.cfg),
+                                      sysid=sysid)
+            self.metrics.pilot = self.pilot.pilot
+            self.pilot.start()
+            return
+        reply = self.client.command(step.verb, step.args, vehicle=self.vid,
+                                    timeout=COMMAND_TIMEOUT)
+        latest = self.states.latest
+        self.runner.on_reply(float(latest["t"]) if latest else t_sim, reply)
 
 
 def run_realtime(cfg: Config, sc: Scenario, out: Path,
