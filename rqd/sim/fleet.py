@@ -35,9 +35,11 @@ from typing import Any
 from rqd.config import Config
 from rqd.drivers.fake.plant import Plant
 from rqd.drivers.fake.world import Box, Collider, World, body_axis, wheel_box, wheel_gap
+from rqd.net.client import Client, StateWaiter
 from rqd.runtime.channels import Other
+from rqd.runtime.procs import first_line, free_port, spawn, stop_all
 from rqd.sim.fast import FastVehicle, SimResult
-from rqd.sim.realtime import TruthSamples
+from rqd.sim.realtime import Drive, TruthSamples, finish, write_run_config
 from rqd.sim.rig import TRUTH_RATE, place, truth_key, truth_sample
 from rqd.sim.scenario import Criterion, Scenario, load_scenario
 
@@ -245,6 +247,48 @@ def _world_pose(plant: Plant, offset: Vec2) -> tuple[Vec3, Vec3]:
             body_axis((float(q[0]), float(q[1]), float(q[2]), float(q[3]))))
 
 
+def _fast_vehicle(m: Member, out: Path | None, progress: Progress | None) -> FastVehicle:
+    """Member ``m``'s fast vehicle on a plant in its world (its files in ``out/<vid>``)."""
+    plant = Plant.from_config(m.cfg, world=m.world)
+    place(plant, m.sc.start)
+    vout = None
+    if out is not None:
+        vout = out / m.vid
+        vout.mkdir(parents=True, exist_ok=True)
+    cb = None if progress is None else (
+        lambda t, s, vid=m.vid: progress(vid, t, s))
+    return FastVehicle(m.cfg, m.sc, vout, cb, plant=plant)
+
+
+def _share_poses(vehicles: list[FastVehicle], members: list[Member], prox: Proximity,
+                 colliders: list[Collider], radius: float, hw: float) -> None:
+    """Every vehicle's world pose to the proximity figures, and to every other vehicle (its
+    ``others``, in that one's frame, and its wheel's box in that one's plant)."""
+    poses = [_world_pose(v.plant, m.offset) for v, m in zip(vehicles, members, strict=True)]
+    for i, m in enumerate(members):
+        prox.update(m.vid, *poses[i], vehicles[i].t)
+        vehicles[i].others = tuple(
+            Other(o.vid, (poses[j][0][0] - m.offset[0], poses[j][0][1] - m.offset[1],
+                          poses[j][0][2]), _quat4(vehicles[j].plant.attitude()))
+            for j, o in enumerate(members) if j != i)
+        for j, o in enumerate(members):
+            if j != i:
+                (x, y, z), axis = poses[j]
+                colliders[i].move(m.movers[o.vid], wheel_box(
+                    (x - m.offset[0], y - m.offset[1], z), axis, radius, hw,
+                    mover_name(o.vid)))
+
+
+def _count_contacts(vehicles: list[FastVehicle], members: list[Member], prox: Proximity,
+                    seen: list[int]) -> None:
+    """The collisions each plant reported since ``seen`` (advanced) to the proximity."""
+    for i, v in enumerate(vehicles):
+        for ev in v.contacts[seen[i]:]:
+            if ev["kind"] == "collision":
+                prox.contact(members[i].vid, str(ev["detail"]))
+        seen[i] = len(v.contacts)
+
+
 def run_fleet_fast(lead: Scenario, members: list[Member], out: Path | None = None,
                    progress: Progress | None = None) -> FleetResult:
     """All vehicles in one virtual time: each plant step of one is a plant step of all."""
@@ -255,41 +299,16 @@ def run_fleet_fast(lead: Scenario, members: list[Member], out: Path | None = Non
     vehicles: list[FastVehicle] = []
     try:
         for m in members:
-            plant = Plant.from_config(m.cfg, world=m.world)
-            place(plant, m.sc.start)
-            vout = None
-            if out is not None:
-                vout = out / m.vid
-                vout.mkdir(parents=True, exist_ok=True)
-            cb = None if progress is None else (
-                lambda t, s, vid=m.vid: progress(vid, t, s))
-            vehicles.append(FastVehicle(m.cfg, m.sc, vout, cb, plant=plant))
+            vehicles.append(_fast_vehicle(m, out, progress))
         every = max(1, round(members[0].cfg.fakes.plant_rate / OBSTACLE_RATE))
         colliders = [collider_of(v.plant) for v in vehicles]
         seen = [0] * len(vehicles)
         k = 0
         while True:
             if k % every == 0:
-                poses = [_world_pose(v.plant, m.offset) for v, m in zip(vehicles, members,
-                                                                         strict=True)]
-                for i, m in enumerate(members):
-                    prox.update(m.vid, *poses[i], vehicles[i].t)
-                    vehicles[i].others = tuple(
-                        Other(o.vid, (poses[j][0][0] - m.offset[0], poses[j][0][1] - m.offset[1],
-                                      poses[j][0][2]), _quat4(vehicles[j].plant.attitude()))
-                        for j, o in enumerate(members) if j != i)
-                    for j, o in enumerate(members):
-                        if j != i:
-                            (x, y, z), axis = poses[j]
-                            colliders[i].move(m.movers[o.vid], wheel_box(
-                                (x - m.offset[0], y - m.offset[1], z), axis, radius, hw,
-                                mover_name(o.vid)))
+                _share_poses(vehicles, members, prox, colliders, radius, hw)
             going = [v.advance() for v in vehicles]
-            for i, v in enumerate(vehicles):
-                for ev in v.contacts[seen[i]:]:
-                    if ev["kind"] == "collision":
-                        prox.contact(members[i].vid, str(ev["detail"]))
-                seen[i] = len(v.contacts)
+            _count_contacts(vehicles, members, prox, seen)
             if not any(going):
                 break
             k += 1
@@ -367,126 +386,175 @@ def fleet_pki(out: Path, members: list[Member], router_ep: str
     return router, vehicles, with_tls(members[0].cfg, op)
 
 
+@dataclass
+class _FleetRun:
+    """The processes, Zenoh subscriptions and drives of a real-time fleet run, as far as
+    they have been started (:meth:`close` stops whatever is)."""
+
+    members: list[Member]
+    out: Path
+    router_ep: str
+    prox: Proximity
+    router: subprocess.Popen[str] | None = None
+    fakes: dict[str, subprocess.Popen[str]] = field(default_factory=dict)
+    daemons: dict[str, subprocess.Popen[str]] = field(default_factory=dict)
+    fc_ports: dict[str, int] = field(default_factory=dict)
+    client: Client | None = None
+    subs: list[Any] = field(default_factory=list)
+    drives: dict[str, Drive] = field(default_factory=dict)
+    events: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
+    failures: dict[str, str] = field(default_factory=dict)
+    """Vehicle id -> why its drive failed."""
+    barrier: threading.Barrier | None = None
+    rcs: dict[str, tuple[int | None, int | None]] = field(default_factory=dict)
+    """Vehicle id -> (daemon, fakes) exit codes, once closed."""
+    router_rc: int | None = None
+
+    def __post_init__(self) -> None:
+        self.events = {m.vid: [] for m in self.members}
+
+    def start_router(self, config: Path, announce: Callable[[str], None] | None) -> None:
+        """``rqd router`` on :attr:`router_ep`; RuntimeError when it does not start."""
+        out = self.out
+        self.router = spawn(["router", "--config", str(config), "--listen", self.router_ep],
+                            out / "router.log")
+        line = first_line(self.router, ROUTER_TIMEOUT)
+        if not line.startswith("{"):
+            raise RuntimeError(f"rqd router did not start: {line!r}; see {out / 'router.log'}")
+        if announce is not None:
+            announce(f"rqd sim: {len(self.members)} vehicles "
+                     f"({', '.join(m.vid for m in self.members)}) through the router "
+                     f"{self.router_ep} over mutual TLS (rqd fleet watch "
+                     f"--config {out / 'operator.toml'})")
+
+    def start_fakes(self) -> None:
+        """Each vehicle's run config, fakes spec and fakes process; RuntimeError when one
+        does not start."""
+        for m in self.members:
+            vout = self.out / m.vid
+            vout.mkdir(parents=True, exist_ok=True)
+            self.fc_ports[m.vid] = fc = free_port(socket.SOCK_DGRAM)
+            cfg_path = write_run_config(m.cfg, vout, fc, free_port(), 0, router=self.router_ep)
+            spec = vout / "fleet-fakes.json"
+            spec.write_text(json.dumps(_spec(m, self.members, cfg_path, self.router_ep)))
+            self.fakes[m.vid] = spawn(["fakes", str(spec)], vout / "fakes.log",
+                                      module="rqd.sim.fleet")
+        for m in self.members:
+            line = first_line(self.fakes[m.vid], ROUTER_TIMEOUT)
+            if not line.startswith("{"):
+                raise RuntimeError(f"{m.vid}: the fakes did not start: {line!r}; see "
+                                   f"{self.out / m.vid / 'fakes.log'}")
+
+    def start_daemons(self) -> None:
+        """Each vehicle's ``rqd run`` on its run config."""
+        for m in self.members:
+            vout = self.out / m.vid
+            self.daemons[m.vid] = spawn(["run", "--config", str(vout / "run-config.toml"),
+                                         "--log", str(vout / "log.mcap")], vout / "daemon.log")
+
+    def connect(self, operator: Config, progress: Progress | None) -> None:
+        """The operator's client of the router, and one :class:`Drive` per vehicle on its
+        states, events and ground truth, all held at one start line."""
+        assert self.router is not None
+        client = self.client = Client(operator.zenoh, connect=(self.router_ep,))
+        barrier = self.barrier = threading.Barrier(len(self.members))
+
+        def ready() -> None:
+            # the fleet starts together (fast runs do too); a vehicle that never comes
+            # up breaks the barrier and the others go on
+            try:
+                barrier.wait(timeout=READY_WAIT)
+            except threading.BrokenBarrierError:
+                pass
+
+        for m in self.members:
+            vout = self.out / m.vid
+            states = StateWaiter()
+            client.on_state(states, vehicle=m.vid)
+            client.on_event(self.events[m.vid].append, vehicle=m.vid)
+            truth = _FleetTruth(m.vid, m.offset, self.prox)
+            self.subs.append(client.session.declare_subscriber(truth_key(m.vid), truth))
+            cb = None if progress is None else (lambda t, s, vid=m.vid: progress(vid, t, s))
+            self.drives[m.vid] = Drive(m.cfg, m.sc, client, m.vid, states, truth,
+                                       self.fc_ports[m.vid],
+                                       [("daemon", self.daemons[m.vid], vout / "daemon.log"),
+                                        ("fakes", self.fakes[m.vid], vout / "fakes.log"),
+                                        ("router", self.router, self.out / "router.log")],
+                                       f"{vout / 'daemon.log'} and {vout / 'fakes.log'}", cb,
+                                       ready)
+
+    def _drive(self, vid: str) -> None:
+        assert self.barrier is not None
+        try:
+            self.drives[vid].run()
+        except RuntimeError as e:
+            self.failures[vid] = str(e)
+            self.barrier.abort()
+        except Exception as e:  # a thread must report, not vanish
+            self.failures[vid] = f"{vid}: {type(e).__name__}: {e}"
+            self.barrier.abort()
+
+    def drive_all(self) -> None:
+        """Every vehicle's script, one thread each, to their ends."""
+        threads = [threading.Thread(target=self._drive, args=(m.vid,), name=f"drive-{m.vid}")
+                   for m in self.members]
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join()
+
+    def close(self) -> None:
+        """Stop everything started (daemons, then fakes, then the router) and keep the
+        exit codes."""
+        if self.barrier is not None:
+            self.barrier.abort()  # a drive thread still at the start line stops waiting
+        for sub in self.subs:
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+        if self.client is not None:
+            self.client.close()
+        vids = [m.vid for m in self.members]
+        d_vids = [v for v in vids if v in self.daemons]
+        f_vids = [v for v in vids if v in self.fakes]
+        dmap = dict(zip(d_vids, stop_all([self.daemons[v] for v in d_vids]), strict=True))
+        fmap = dict(zip(f_vids, stop_all([self.fakes[v] for v in f_vids]), strict=True))
+        self.router_rc = stop_all([self.router])[0] if self.router is not None else None
+        self.rcs = {v: (dmap.get(v), fmap.get(v)) for v in vids}
+
+    def result(self, m: Member, failure: str, wall: float) -> SimResult:
+        """Vehicle ``m``'s result (its drive's failure first, else the run's)."""
+        why = self.failures.get(m.vid, "") or failure
+        rc_daemon, rc_fakes = self.rcs[m.vid]
+        r = finish(self.drives.get(m.vid), m.cfg, m.sc, why, rc_daemon, rc_fakes,
+                   self.events[m.vid], self.out / m.vid, wall)
+        r.figures["router_exit"] = self.router_rc
+        return r
+
+
 def run_fleet_realtime(lead: Scenario, members: list[Member], out: Path,
                        progress: Progress | None = None,
                        announce: Callable[[str], None] | None = None) -> FleetResult:
     """N daemons and N fakes processes, all Zenoh clients of one ``rqd router``."""
-    from rqd.net.client import Client, StateWaiter
-    from rqd.runtime.procs import first_line, free_port, spawn, stop_all
-    from rqd.sim.realtime import Drive, finish, write_run_config
     wall0 = time.monotonic()
     out.mkdir(parents=True, exist_ok=True)
     g = members[0].cfg.vehicle.geometry
     prox = Proximity([m.vid for m in members], g.wheel_radius, g.width_rolling / 2)
     router_ep = f"tls/127.0.0.1:{free_port()}"
     router_cfg, members, operator = fleet_pki(out, members, router_ep)  # mTLS, as on a LAN
-    router: subprocess.Popen[str] | None = None
-    fakes: dict[str, subprocess.Popen[str]] = {}
-    daemons: dict[str, subprocess.Popen[str]] = {}
-    client: Client | None = None
-    subs: list[Any] = []
-    drives: dict[str, Drive] = {}
-    events: dict[str, list[dict[str, Any]]] = {m.vid: [] for m in members}
-    failures: dict[str, str] = {}
+    run = _FleetRun(members, out, router_ep, prox)
     failure = ""
-    fc_ports: dict[str, int] = {}
-    rcs: dict[str, tuple[int | None, int | None]] = {}
-    router_rc: int | None = None
-    barrier: threading.Barrier | None = None
     try:
-        router = spawn(["router", "--config", str(router_cfg), "--listen", router_ep],
-                       out / "router.log")
-        line = first_line(router, ROUTER_TIMEOUT)
-        if not line.startswith("{"):
-            raise RuntimeError(f"rqd router did not start: {line!r}; see {out / 'router.log'}")
-        if announce is not None:
-            announce(f"rqd sim: {len(members)} vehicles ({', '.join(m.vid for m in members)})"
-                     f" through the router {router_ep} over mutual TLS (rqd fleet watch "
-                     f"--config {out / 'operator.toml'})")
-        for m in members:
-            vout = out / m.vid
-            vout.mkdir(parents=True, exist_ok=True)
-            fc_ports[m.vid] = fc = free_port(socket.SOCK_DGRAM)
-            cfg_path = write_run_config(m.cfg, vout, fc, free_port(), 0, router=router_ep)
-            spec = vout / "fleet-fakes.json"
-            spec.write_text(json.dumps(_spec(m, members, cfg_path, router_ep)))
-            fakes[m.vid] = spawn(["fakes", str(spec)], vout / "fakes.log",
-                                  module="rqd.sim.fleet")
-        for m in members:
-            line = first_line(fakes[m.vid], ROUTER_TIMEOUT)
-            if not line.startswith("{"):
-                raise RuntimeError(f"{m.vid}: the fakes did not start: {line!r}; see "
-                                   f"{out / m.vid / 'fakes.log'}")
-        for m in members:
-            vout = out / m.vid
-            daemons[m.vid] = spawn(["run", "--config", str(vout / "run-config.toml"),
-                                     "--log", str(vout / "log.mcap")], vout / "daemon.log")
-        client = Client(operator.zenoh, connect=(router_ep,))
-        barrier = threading.Barrier(len(members))
-        for m in members:
-            vout = out / m.vid
-            states = StateWaiter()
-            client.on_state(states, vehicle=m.vid)
-            client.on_event(events[m.vid].append, vehicle=m.vid)
-            truth = _FleetTruth(m.vid, m.offset, prox)
-            subs.append(client.session.declare_subscriber(truth_key(m.vid), truth))
-            cb = None if progress is None else (lambda t, s, vid=m.vid: progress(vid, t, s))
-
-            def ready(b: threading.Barrier = barrier) -> None:
-                # the fleet starts together (fast runs do too); a vehicle that never comes
-                # up breaks the barrier and the others go on
-                try:
-                    b.wait(timeout=READY_WAIT)
-                except threading.BrokenBarrierError:
-                    pass
-
-            drives[m.vid] = Drive(m.cfg, m.sc, client, m.vid, states, truth,
-                                  fc_ports[m.vid],
-                                  [("daemon", daemons[m.vid], vout / "daemon.log"),
-                                   ("fakes", fakes[m.vid], vout / "fakes.log"),
-                                   ("router", router, out / "router.log")],
-                                  f"{vout / 'daemon.log'} and {vout / 'fakes.log'}", cb, ready)
-
-        def drive(vid: str) -> None:
-            try:
-                drives[vid].run()
-            except RuntimeError as e:
-                failures[vid] = str(e)
-                barrier.abort()
-            except Exception as e:  # a thread must report, not vanish
-                failures[vid] = f"{vid}: {type(e).__name__}: {e}"
-                barrier.abort()
-
-        threads = [threading.Thread(target=drive, args=(m.vid,), name=f"drive-{m.vid}")
-                   for m in members]
-        for th in threads:
-            th.start()
-        for th in threads:
-            th.join()
+        run.start_router(router_cfg, announce)
+        run.start_fakes()
+        run.start_daemons()
+        run.connect(operator, progress)
+        run.drive_all()
     except RuntimeError as e:
         failure = str(e)
     finally:  # also on SIGTERM (procs.Terminated): nothing of the run may outlive it
-        if barrier is not None:
-            barrier.abort()  # a drive thread still at the start line stops waiting
-        for sub in subs:
-            with contextlib.suppress(Exception):
-                sub.undeclare()
-        if client is not None:
-            client.close()
-        d_rc = stop_all([daemons[m.vid] for m in members if m.vid in daemons])
-        f_rc = stop_all([fakes[m.vid] for m in members if m.vid in fakes])
-        router_rc = stop_all([router])[0] if router is not None else None
-        dmap = dict(zip([m.vid for m in members if m.vid in daemons], d_rc, strict=True))
-        fmap = dict(zip([m.vid for m in members if m.vid in fakes], f_rc, strict=True))
-        rcs = {m.vid: (dmap.get(m.vid), fmap.get(m.vid)) for m in members}
+        run.close()
     wall = time.monotonic() - wall0
-    results = []
-    for m in members:
-        why = failures.get(m.vid, "") or failure
-        r = finish(drives.get(m.vid), m.cfg, m.sc, why, rcs[m.vid][0], rcs[m.vid][1],
-                   events[m.vid], out / m.vid, wall)
-        r.figures["router_exit"] = router_rc
-        results.append(r)
+    results = [run.result(m, failure, wall) for m in members]
     _complete(lead, members, results, prox)
     return FleetResult("realtime", members, results, prox.table(), wall, failure)
 
