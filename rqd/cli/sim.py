@@ -16,11 +16,14 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rqd.config import ConfigError, bundled_config_dir, load_config, parse_config
 from rqd.sim.report import all_table, report_dict, summary_table, write_report
 from rqd.sim.scenario import list_scenarios, load_scenario, parse_sets
+
+if TYPE_CHECKING:
+    from rqd.sim.fast import SimResult
 
 
 def register(sub: Any) -> None:
@@ -161,80 +164,115 @@ def run(args: argparse.Namespace) -> int:
     if args.scenario is None:
         args.scenario = "hybrid"
     if args.list:
-        for name in list_scenarios():
-            sc = load_scenario(name)
-            exp = f"exp. {sc.experiment}" if sc.experiment else "-"
-            print(f"{name:<8} {exp:<9} {sc.description}")
+        _list()
         return 0
     try:
         sets = parse_sets(args.set)
     except ValueError as e:
         print(f"rqd sim: {e}", file=sys.stderr)
         return 2
-    if args.truth_seed is not None and args.truth_seed < 0:
-        print("rqd sim: --truth-seed must be >= 0", file=sys.stderr)
-        return 2
-    if args.profile is not None:
-        from rqd.drivers.fake.profiles import PROFILES
-        if args.profile not in PROFILES:
-            print(f"rqd sim: no profile {args.profile!r} (known: {', '.join(PROFILES)})",
-                  file=sys.stderr)
-            return 2
-    names = list_scenarios() if args.scenario == "all" else [args.scenario]
     mode = "fast" if args.fast else "realtime"
-    if args.fc == "sitl" and mode == "fast":
-        print("rqd sim: --fc sitl runs in real time (SITL is a process of its own): drop "
-              "--fast", file=sys.stderr)
+    bad = _bad_usage(args, mode)
+    if bad is not None:
+        print(f"rqd sim: {bad}", file=sys.stderr)
         return 2
+    names = list_scenarios() if args.scenario == "all" else [args.scenario]
     results = []
     for name in names:
-        try:
-            over = sets
-            if len(names) > 1:
-                known = load_scenario(name).vars
-                over = {k: v for k, v in sets.items() if k in known}
-            sc = load_scenario(name, over)
-            cfg, cfg_path = _config(args, sc.config_overrides)
-        except ConfigError as e:
-            for p in e.problems:
-                print(f"rqd sim: {e.source}: {p}", file=sys.stderr)
+        rep = _run_one(args, name, len(names) > 1, sets, mode)
+        if rep is None:
             return 2
-        out = (Path(args.out) if args.out and len(names) == 1
-               else Path(args.out or "out/sim") / sc.name)
-        out.mkdir(parents=True, exist_ok=True)
-        prog = _Progress(sc.name, len(sc.steps), args.quiet)
-        if mode == "fast":
-            from rqd.sim.fast import run_fast
-            res = run_fast(cfg, sc, out, progress=prog, live=cfg.foxglove.enabled,
-                           announce=lambda m: print(m, file=sys.stderr, flush=True))
-        else:
-            from rqd.sim.realtime import run_realtime
-            res = run_realtime(cfg, sc, out, progress=prog, free_ports=args.free_ports,
-                               announce=lambda m: print(m, file=sys.stderr, flush=True))
-        prog.done()
-        rep = report_dict(res, mode, cfg_path, cfg.fakes.seed, sc.experiment, sc.description)
-        if not cfg.fakes.truth.nominal:
-            rep["truth"] = cfg.fakes.truth.model_dump(mode="json")
-        if sc.paper.get("compare_mpc_cost") and cfg.controllers.mpc.cost == "ours":
-            rep["mpc_cost"] = cost_comparison(cfg, sc, res.figures)
-        try:
-            from rqd.sim.plots import write_plots
-            rep["plots"] = [str(p) for p in write_plots(out, res)]
-        except ImportError:
-            rep["plots"] = []
-        write_report(out, rep)
         results.append(rep)
-        if args.json:
-            print(json.dumps(rep, default=str))
-        else:
-            print(summary_table(rep))
-            if "mpc_cost" in rep:
-                print(cost_table(rep["mpc_cost"]))
-            print(f"  report: {out / 'report.json'}")
     if len(results) > 1 and not args.json:
         print()
         print(all_table(results))
     return 0 if all(r["passed"] for r in results) else 1
+
+
+def _list() -> None:
+    """One line per bundled scenario: name, experiment, description."""
+    for name in list_scenarios():
+        sc = load_scenario(name)
+        exp = f"exp. {sc.experiment}" if sc.experiment else "-"
+        print(f"{name:<8} {exp:<9} {sc.description}")
+
+
+def _bad_usage(args: argparse.Namespace, mode: str) -> str | None:
+    """What is wrong with ``--truth-seed``, ``--profile`` or ``--fc`` for ``mode``, if
+    anything."""
+    if args.truth_seed is not None and args.truth_seed < 0:
+        return "--truth-seed must be >= 0"
+    if args.profile is not None:
+        from rqd.drivers.fake.profiles import PROFILES
+        if args.profile not in PROFILES:
+            return f"no profile {args.profile!r} (known: {', '.join(PROFILES)})"
+    if args.fc == "sitl" and mode == "fast":
+        return "--fc sitl runs in real time (SITL is a process of its own): drop --fast"
+    return None
+
+
+def _config_error(e: ConfigError) -> None:
+    for p in e.problems:
+        print(f"rqd sim: {e.source}: {p}", file=sys.stderr)
+
+
+def _run_one(args: argparse.Namespace, name: str, many: bool, sets: dict[str, Any],
+             mode: str) -> dict[str, Any] | None:
+    """Scenario ``name`` run, reported (``out``'s files, stdout) and its report returned;
+    None on a bad scenario or config (said on stderr). ``many``: one of several (then only
+    the variables it has are set, and its report goes to ``--out``/NAME)."""
+    try:
+        over = sets
+        if many:
+            known = load_scenario(name).vars
+            over = {k: v for k, v in sets.items() if k in known}
+        sc = load_scenario(name, over)
+        cfg, cfg_path = _config(args, sc.config_overrides)
+    except ConfigError as e:
+        _config_error(e)
+        return None
+    out = (Path(args.out) if args.out and not many
+           else Path(args.out or "out/sim") / sc.name)
+    out.mkdir(parents=True, exist_ok=True)
+    prog = _Progress(sc.name, len(sc.steps), args.quiet)
+    if mode == "fast":
+        from rqd.sim.fast import run_fast
+        res = run_fast(cfg, sc, out, progress=prog, live=cfg.foxglove.enabled,
+                       announce=_say)
+    else:
+        from rqd.sim.realtime import run_realtime
+        res = run_realtime(cfg, sc, out, progress=prog, free_ports=args.free_ports,
+                           announce=_say)
+    prog.done()
+    rep = report_dict(res, mode, cfg_path, cfg.fakes.seed, sc.experiment, sc.description)
+    if not cfg.fakes.truth.nominal:
+        rep["truth"] = cfg.fakes.truth.model_dump(mode="json")
+    if sc.paper.get("compare_mpc_cost") and cfg.controllers.mpc.cost == "ours":
+        rep["mpc_cost"] = cost_comparison(cfg, sc, res.figures)
+    _write(out, rep, res)
+    if args.json:
+        print(json.dumps(rep, default=str))
+    else:
+        print(summary_table(rep))
+        if "mpc_cost" in rep:
+            print(cost_table(rep["mpc_cost"]))
+        print(f"  report: {out / 'report.json'}")
+    return rep
+
+
+def _say(message: str) -> None:
+    """A runner's announcement, on stderr."""
+    print(message, file=sys.stderr, flush=True)
+
+
+def _write(out: Path, rep: dict[str, Any], res: SimResult) -> None:
+    """The plots (none without the plots extra) and ``report.json`` in ``out``."""
+    try:
+        from rqd.sim.plots import write_plots
+        rep["plots"] = [str(p) for p in write_plots(out, res)]
+    except ImportError:
+        rep["plots"] = []
+    write_report(out, rep)
 
 
 class _FleetProgress:
@@ -290,8 +328,7 @@ def run_fleet(args: argparse.Namespace) -> int:
 
         members = plan(args.vehicles, sc, config_of)
     except ConfigError as e:
-        for p in e.problems:
-            print(f"rqd sim: {e.source}: {p}", file=sys.stderr)
+        _config_error(e)
         return 2
     except ValueError as e:
         print(f"rqd sim: {e}", file=sys.stderr)
@@ -303,20 +340,14 @@ def run_fleet(args: argparse.Namespace) -> int:
     if mode == "fast":
         res = run_fleet_fast(sc, members, out, progress=prog)
     else:
-        res = run_fleet_realtime(sc, members, out, progress=prog,
-                                 announce=lambda m: print(m, file=sys.stderr, flush=True))
+        res = run_fleet_realtime(sc, members, out, progress=prog, announce=_say)
     prog.done()
     reps = []
     for m, r in zip(members, res.results, strict=True):
         rep = report_dict(r, mode, cfg_path, m.cfg.fakes.seed, m.sc.experiment,
                           m.sc.description)
         rep["vehicle"] = m.vid
-        try:
-            from rqd.sim.plots import write_plots
-            rep["plots"] = [str(p) for p in write_plots(out / m.vid, r)]
-        except ImportError:
-            rep["plots"] = []
-        write_report(out / m.vid, rep)
+        _write(out / m.vid, rep, r)
         reps.append(rep)
     fleet = {"scenario": sc.name, "mode": mode, "vehicles": len(members),
              "passed": res.passed, "failure": res.failure, "wall_time_s": res.wall_time,
