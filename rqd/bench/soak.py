@@ -350,72 +350,75 @@ class _Replies:
                            payload="{}", timeout=COMMAND_TIMEOUT)
 
 
-def _soak(client: Client, states: _States, sentinel: _Sentinel, pid: int,
-          fakes: subprocess.Popen[str], daemon: subprocess.Popen[str], duration: float,
-          warmup_min: float, rate: float) -> dict[str, Any]:
-    script = _Script()
-    replies = _Replies()
-    vid = client.z.vehicle_id
-    t0 = time.monotonic()
-    end = t0 + duration
-    rss: list[tuple[float, float]] = [(0.0, rss_mib(pid))]
-    blocks: list[tuple[float, int]] = []
-    """(t, blocks Python's allocator has out in the daemon, from its state's ``process``)"""
-    next_rss = t0 + RSS_PERIOD
-    sent: dict[str, int] = {}
-    late_slots = 0
-    slot = t0
-    modes_seen: dict[str, int] = {}
-    last_mode: str | None = None
-    first_cycle: float | None = None
-    states.misses.clear()
-    with states.lock:
-        recv0 = len(states.recv)
-    while True:
-        now = time.monotonic()
-        if now >= end:
-            break
-        for name, p in (("daemon", daemon), ("fakes", fakes)):
-            if p.poll() is not None:
-                raise RuntimeError(f"the {name} exited with {p.returncode} during the soak")
-        s = states.latest
-        if s is not None and s.get("mode") != last_mode:
-            last_mode = str(s.get("mode"))
-            modes_seen[last_mode] = modes_seen.get(last_mode, 0) + 1
-        verb, args = script.next(s, now)
-        if first_cycle is None and script.counts["cycles"] >= 1:
-            first_cycle = now - t0
-        sent[verb] = sent.get(verb, 0) + 1
-        if verb == "status":
-            replies.status_query(client, vid)
-        else:  # a scripted step: its reply decides the script's next move
-            a = time.monotonic()
-            reply = client.command(verb, args, timeout=COMMAND_TIMEOUT)
-            replies.add(a, reply if reply.get("error", {}).get("code") != "no_reply" else None)
-            script.on_reply(verb, reply, time.monotonic())
+class _CommandLoop:
+    """The soak's 50 ms command slots and what they gather: memory samples, commands sent,
+    modes entered, late slots, when the script first completed a cycle."""
+
+    def __init__(self, pid: int, duration: float) -> None:
+        self.pid = pid
+        self.t0 = time.monotonic()
+        self.end = self.t0 + duration
+        self.rss: list[tuple[float, float]] = [(0.0, rss_mib(pid))]
+        self.blocks: list[tuple[float, int]] = []
+        """(t, blocks Python's allocator has out in the daemon, from its state's ``process``)"""
+        self.next_rss = self.t0 + RSS_PERIOD
+        self.sent: dict[str, int] = {}
+        self.late_slots = 0
+        self.slot = self.t0
+        self.modes_seen: dict[str, int] = {}
+        self.last_mode: str | None = None
+        self.first_cycle: float | None = None
+
+    def see(self, s: dict[str, Any] | None) -> None:
+        """Count a mode entered."""
+        if s is not None and s.get("mode") != self.last_mode:
+            self.last_mode = str(s.get("mode"))
+            self.modes_seen[self.last_mode] = self.modes_seen.get(self.last_mode, 0) + 1
+
+    def count(self, verb: str, script: _Script, now: float) -> None:
+        """A command about to be sent (and the first full cycle, once the script has one)."""
+        if self.first_cycle is None and script.counts["cycles"] >= 1:
+            self.first_cycle = now - self.t0
+        self.sent[verb] = self.sent.get(verb, 0) + 1
+
+    def sample(self, latest: dict[str, Any] | None) -> None:
+        """The daemon's memory, when a sample is due."""
         b = time.monotonic()
-        if b >= next_rss:
-            rss.append((b - t0, rss_mib(pid)))
-            proc = (states.latest or {}).get("process") or {}
-            if isinstance(proc.get("py_blocks"), int):
-                blocks.append((b - t0, proc["py_blocks"]))
-            next_rss += RSS_PERIOD
-        slot += COMMAND_PERIOD
-        d = slot - time.monotonic()
+        if b < self.next_rss:
+            return
+        self.rss.append((b - self.t0, rss_mib(self.pid)))
+        proc = (latest or {}).get("process") or {}
+        if isinstance(proc.get("py_blocks"), int):
+            self.blocks.append((b - self.t0, proc["py_blocks"]))
+        self.next_rss += RSS_PERIOD
+
+    def pace(self) -> None:
+        """Sleep to the next slot; a slot missed is counted, more than one skipped."""
+        self.slot += COMMAND_PERIOD
+        d = self.slot - time.monotonic()
         if d > 0:
             time.sleep(d)
         else:
-            late_slots += 1
+            self.late_slots += 1
             if -d > COMMAND_PERIOD:
-                slot = time.monotonic()
-    time.sleep(COMMAND_TIMEOUT + 0.2)  # the last replies
-    # warm-up: the first full cycle (every code path once), and at least warmup_min
-    warmup = max(warmup_min, first_cycle if first_cycle is not None else duration / 2)
-    after = [m for t, m in rss if t >= warmup]
-    growth = _growth(after)
-    blocks_growth = _growth([float(n) for t, n in blocks if t >= warmup])
-    # loop deadlines
-    t_warm = t0 + warmup
+                self.slot = time.monotonic()
+
+
+def _send(client: Client, replies: _Replies, script: _Script, verb: str,
+          args: dict[str, Any]) -> None:
+    """``status`` without waiting; a scripted step waited for, its reply deciding the
+    script's next move."""
+    if verb == "status":
+        replies.status_query(client, client.z.vehicle_id)
+        return
+    a = time.monotonic()
+    reply = client.command(verb, args, timeout=COMMAND_TIMEOUT)
+    replies.add(a, reply if reply.get("error", {}).get("code") != "no_reply" else None)
+    script.on_reply(verb, reply, time.monotonic())
+
+
+def _deadline_misses(states: _States, sentinel: _Sentinel, t_warm: float) -> tuple[int, int]:
+    """Missed deadlines after ``t_warm``: (in host stalls, outside them)."""
     unexplained = explained = 0
     for ta, tb, n in states.misses:
         if tb < t_warm:
@@ -424,67 +427,133 @@ def _soak(client: Client, states: _States, sentinel: _Sentinel, pid: int,
             explained += n
         else:
             unexplained += n
-    loop = (states.latest or {}).get("loop", {})
-    # state rate: per 1 s window against what the mode's loop rate allows
+    return explained, unexplained
+
+
+def _state_windows(pairs: list[tuple[float, float]]) -> list[tuple[int, float, bool]]:
+    """Per whole 1 s window from the first (receive time, expected interval) pair: (count,
+    expected rate, whether the expected interval changed within it)."""
+    windows: list[tuple[int, float, bool]] = []
+    if not pairs:
+        return windows
+    w0 = pairs[0][0]
+    n_win = int((pairs[-1][0] - w0) // 1.0)
+    buckets: list[list[float]] = [[] for _ in range(max(n_win, 0))]
+    for t, iv in pairs:
+        k = int((t - w0) // 1.0)
+        if k < n_win:
+            buckets[k].append(iv)
+    for b_ in buckets:
+        if b_:
+            windows.append((len(b_), 1.0 / statistics.median(b_), max(b_) - min(b_) > 1e-6))
+        else:
+            windows.append((0, float("nan"), True))
+    return windows
+
+
+def _state_rate(states: _States, recv0: int, rate: float, t_warm: float) -> dict[str, Any]:
+    """The state rate after ``t_warm``, per 1 s window against what the mode's loop rate
+    allows, and the longest gap."""
     with states.lock:
         pairs = [(t, max(1.0 / rate, p)) for t, p in zip(states.recv[recv0:],
                                                           states.period[recv0:], strict=False)
                  if t >= t_warm]
-    windows: list[tuple[int, float, bool]] = []  # (count, expected, mixed periods)
-    if pairs:
-        w0 = pairs[0][0]
-        n_win = int((pairs[-1][0] - w0) // 1.0)
-        buckets: list[list[float]] = [[] for _ in range(max(n_win, 0))]
-        for t, iv in pairs:
-            k = int((t - w0) // 1.0)
-            if k < n_win:
-                buckets[k].append(iv)
-        for b_ in buckets:
-            if b_:
-                windows.append((len(b_), 1.0 / statistics.median(b_),
-                                max(b_) - min(b_) > 1e-6))
-            else:
-                windows.append((0, float("nan"), True))
+    windows = _state_windows(pairs)
     plain = [(c, e) for c, e, mixed in windows if not mixed]
     steady = sum(1 for c, e in plain if abs(c - e) <= STATE_STEADY * e)
     gaps = [(b - a) / iv for (a, _), (b, iv) in itertools.pairwise(pairs)]
-    host_stalls = [x for x in sentinel.stalls if x[0] >= t_warm]
-    with replies.lock:
-        rtt = list(replies.rtt)
-        codes = dict(replies.codes)
+    return {"windows": len(windows), "windows_with_a_rate_change": len(windows) - len(plain),
+            "median_ratio": statistics.median([c / e for c, e in plain])
+            if plain else float("nan"),
+            "min_ratio": min((c / e for c, e in plain), default=float("nan")),
+            "steady_fraction": steady / len(plain) if plain else float("nan"),
+            "max_gap_intervals": max(gaps, default=float("nan"))}
+
+
+def _memory(lp: _CommandLoop, warmup: float) -> dict[str, Any]:
+    """The daemon's resident memory and Python allocator blocks: figures and traces."""
+    rss, blocks = lp.rss, lp.blocks
+    after = [m for t, m in rss if t >= warmup]
     return {
-        "warmup_s": warmup, "first_cycle_s": first_cycle,
         "rss_mib": {"start": rss[0][1], "at_warmup": after[0] if after else float("nan"),
                     "end": rss[-1][1], "max": max(m for _, m in rss),
-                    "growth_after_warmup": growth, "samples": len(rss)},
+                    "growth_after_warmup": _growth(after), "samples": len(rss)},
         "rss_trace": [[round(t, 1), round(m, 2)] for t, m in rss],
         "py_blocks": {"at_warmup": next((n for t, n in blocks if t >= warmup), None),
                       "end": blocks[-1][1] if blocks else None,
-                      "growth_after_warmup": blocks_growth},
-        "py_blocks_trace": [[round(t, 1), n] for t, n in blocks],
-        "deadlines": {"missed_total": loop.get("missed"), "daemon_stalls": loop.get("stalls"),
-                      "ticks": loop.get("ticks"), "missed_after_warmup_in_host_stalls":
-                      explained, "missed_after_warmup_outside_host_stalls": unexplained,
-                      "late_median_us": 1e6 * float(loop.get("late_median_s") or 0.0),
-                      "late_p99_us": 1e6 * float(loop.get("late_p99_s") or 0.0),
-                      "tick_errors": loop.get("tick_errors")},
-        "host_stalls": {"count": len(host_stalls),
-                        "max_ms": 1e3 * max((x[1] for x in host_stalls), default=0.0),
-                        "sentinel_hz": SENTINEL_HZ, "threshold_ms": 1e3 * SENTINEL_LATE},
-        "state_rate": {"windows": len(windows), "windows_with_a_rate_change":
-                       len(windows) - len(plain),
-                       "median_ratio": statistics.median([c / e for c, e in plain])
-                       if plain else float("nan"),
-                       "min_ratio": min((c / e for c, e in plain), default=float("nan")),
-                       "steady_fraction": steady / len(plain) if plain else float("nan"),
-                       "max_gap_intervals": max(gaps, default=float("nan"))},
-        "commands": {"sent": sum(sent.values()), "by_verb": sent, "replies": codes,
-                     "rtt_median_ms": 1e3 * _pct(rtt, 0.5), "rtt_p99_ms": 1e3 * _pct(rtt, 0.99),
-                     "late_slots": late_slots},
-        "script": {**script.counts, "modes_entered": modes_seen,
-                   "failsafes_seen": dict(states.failsafes)},
-    }
+                      "growth_after_warmup": _growth([float(n) for t, n in blocks
+                                                      if t >= warmup])},
+        "py_blocks_trace": [[round(t, 1), n] for t, n in blocks]}
 
+
+def _deadlines(states: _States, sentinel: _Sentinel, t_warm: float) -> dict[str, Any]:
+    """The daemon's loop figures from its last state, and its misses after ``t_warm`` in
+    and outside host stalls."""
+    explained, unexplained = _deadline_misses(states, sentinel, t_warm)
+    loop = (states.latest or {}).get("loop", {})
+    return {"missed_total": loop.get("missed"), "daemon_stalls": loop.get("stalls"),
+            "ticks": loop.get("ticks"), "missed_after_warmup_in_host_stalls": explained,
+            "missed_after_warmup_outside_host_stalls": unexplained,
+            "late_median_us": 1e6 * float(loop.get("late_median_s") or 0.0),
+            "late_p99_us": 1e6 * float(loop.get("late_p99_s") or 0.0),
+            "tick_errors": loop.get("tick_errors")}
+
+
+def _host_stalls(sentinel: _Sentinel, t_warm: float) -> dict[str, Any]:
+    """The sentinel's stalls after ``t_warm``."""
+    host_stalls = [x for x in sentinel.stalls if x[0] >= t_warm]
+    return {"count": len(host_stalls),
+            "max_ms": 1e3 * max((x[1] for x in host_stalls), default=0.0),
+            "sentinel_hz": SENTINEL_HZ, "threshold_ms": 1e3 * SENTINEL_LATE}
+
+
+def _commands(lp: _CommandLoop, replies: _Replies) -> dict[str, Any]:
+    """Commands sent, their outcomes and round trips."""
+    with replies.lock:
+        rtt = list(replies.rtt)
+        codes = dict(replies.codes)
+    return {"sent": sum(lp.sent.values()), "by_verb": lp.sent, "replies": codes,
+            "rtt_median_ms": 1e3 * _pct(rtt, 0.5), "rtt_p99_ms": 1e3 * _pct(rtt, 0.99),
+            "late_slots": lp.late_slots}
+
+
+def _check_alive(daemon: subprocess.Popen[str], fakes: subprocess.Popen[str]) -> None:
+    """RuntimeError when the daemon or the fakes have exited."""
+    for name, p in (("daemon", daemon), ("fakes", fakes)):
+        if p.poll() is not None:
+            raise RuntimeError(f"the {name} exited with {p.returncode} during the soak")
+
+
+def _soak(client: Client, states: _States, sentinel: _Sentinel, pid: int,
+          fakes: subprocess.Popen[str], daemon: subprocess.Popen[str], duration: float,
+          warmup_min: float, rate: float) -> dict[str, Any]:
+    script = _Script()
+    replies = _Replies()
+    lp = _CommandLoop(pid, duration)
+    states.misses.clear()
+    with states.lock:
+        recv0 = len(states.recv)
+    while (now := time.monotonic()) < lp.end:
+        _check_alive(daemon, fakes)
+        s = states.latest
+        lp.see(s)
+        verb, args = script.next(s, now)
+        lp.count(verb, script, now)
+        _send(client, replies, script, verb, args)
+        lp.sample(states.latest)
+        lp.pace()
+    time.sleep(COMMAND_TIMEOUT + 0.2)  # the last replies
+    # warm-up: the first full cycle (every code path once), and at least warmup_min
+    first_cycle = lp.first_cycle
+    warmup = max(warmup_min, first_cycle if first_cycle is not None else duration / 2)
+    t_warm = lp.t0 + warmup
+    return {"warmup_s": warmup, "first_cycle_s": first_cycle, **_memory(lp, warmup),
+            "deadlines": _deadlines(states, sentinel, t_warm),
+            "host_stalls": _host_stalls(sentinel, t_warm),
+            "state_rate": _state_rate(states, recv0, rate, t_warm),
+            "commands": _commands(lp, replies),
+            "script": {**script.counts, "modes_entered": lp.modes_seen,
+                       "failsafes_seen": dict(states.failsafes)}}
 
 def _growth(xs: list[float]) -> float:
     """Median of the last five samples minus median of the first five (nan under ten)."""
