@@ -157,41 +157,82 @@ class _Receiver:
                 self.lat.append(now - sent)
 
 
+def _start_workers(workers: list[subprocess.Popen[str]], n: int, router: str, template: Path,
+                   rate: float, seconds: float) -> None:
+    """The publisher processes of ``n`` vehicles, :data:`SESSIONS_PER_WORKER` each, appended
+    to ``workers`` as they start (their logs beside ``template``)."""
+    vids = [f"bench{i + 1}" for i in range(n)]
+    for first in range(0, n, SESSIONS_PER_WORKER):
+        spec = {"vids": vids[first:first + SESSIONS_PER_WORKER], "first": first, "n_all": n,
+                "rate": rate, "seconds": seconds, "router": router, "template": str(template)}
+        workers.append(spawn(["worker", json.dumps(spec)],
+                             template.parent / f"worker-{n}-{first}.log",
+                             module="rqd.bench.fleet", stdin=True))
+
+
+def _not_ready(workers: list[subprocess.Popen[str]], n: int, logs: Path) -> dict[str, Any] | None:
+    """None once every publisher has opened its sessions, else the failed step's figures."""
+    try:
+        for w in workers:
+            json_line(w, START_TIMEOUT)
+    except RuntimeError as e:
+        errs = [ln for f in sorted(logs.glob(f"worker-{n}-*.log"))
+                for ln in f.read_text().splitlines() if ln.strip()]
+        return {"vehicles": n, "publishers": len(workers), "ok": False, "saturated": True,
+                "why": f"the publishers could not open {n} sessions ({e}; "
+                       f"{errs[-1][:160] if errs else 'no error output'}): the machine "
+                       "saturates"}
+    return None
+
+
+def _measure(workers: list[subprocess.Popen[str]], receiver: _Receiver, router_pid: int,
+             warmup: float, seconds: float) -> tuple[list[dict[str, Any]], float | None]:
+    """Start the publishers together and wait for their reports; (reports, the router's
+    CPU share meanwhile, None without /proc). The receiver measures from after the warm-up."""
+    time.sleep(0.3)  # the router has the subscriptions of every session by now
+    with receiver.lock:
+        receiver.lat, receiver.count = [], 0
+        receiver.measure_from = time.monotonic() + 0.05 + warmup
+    cpu0, t0 = _cpu_s(router_pid), time.monotonic()
+    for w in workers:
+        assert w.stdin is not None
+        w.stdin.write("go\n")
+        w.stdin.flush()
+    reports = [json_line(w, warmup + seconds + 60.0) for w in workers]
+    time.sleep(0.2)  # the last messages in flight
+    cpu1, t1 = _cpu_s(router_pid), time.monotonic()
+    return reports, ((cpu1 - cpu0) / (t1 - t0) if cpu0 is not None and cpu1 is not None
+                     else None)
+
+
+def _judged(out: dict[str, Any], p99: float, rate: float) -> dict[str, Any]:
+    """``out`` with ``ok``, ``saturated`` and ``why`` (the bars it broke)."""
+    reasons = []
+    if not p99 <= P99_BAR:
+        reasons.append(f"p99 {p99 * 1e3:.1f} ms > {P99_BAR * 1e3:g} ms")
+    if out["stall_share"] > STALL_SHARE:
+        reasons.append(f"{out['stall_share']:.1%} of messages >= {STALL * 1e3:g} ms")
+    if out["delivered"] < DELIVERED_MIN:
+        reasons.append(f"only {out['delivered']:.1%} delivered")
+    saturated = out["rate_share"] < RATE_MIN
+    if saturated:
+        reasons.append(f"publishers kept {out['rate_share']:.0%} of {rate:g} Hz: the machine "
+                       "saturates")
+    out["ok"] = not reasons
+    out["saturated"] = saturated
+    out["why"] = "; ".join(reasons)
+    return out
+
+
 def _step(n: int, router: str, template: Path, rate: float, seconds: float, warmup: float,
           router_pid: int, receiver: _Receiver) -> dict[str, Any]:
     workers: list[subprocess.Popen[str]] = []
-    logs = template.parent
-    vids = [f"bench{i + 1}" for i in range(n)]
     try:
-        for first in range(0, n, SESSIONS_PER_WORKER):
-            spec = {"vids": vids[first:first + SESSIONS_PER_WORKER], "first": first, "n_all": n,
-                    "rate": rate, "seconds": warmup + seconds, "router": router,
-                    "template": str(template)}
-            workers.append(spawn(["worker", json.dumps(spec)],
-                                 logs / f"worker-{n}-{first}.log", module="rqd.bench.fleet",
-                                 stdin=True))
-        try:
-            for w in workers:
-                json_line(w, START_TIMEOUT)
-        except RuntimeError as e:
-            errs = [ln for f in sorted(logs.glob(f"worker-{n}-*.log"))
-                    for ln in f.read_text().splitlines() if ln.strip()]
-            return {"vehicles": n, "publishers": len(workers), "ok": False, "saturated": True,
-                    "why": f"the publishers could not open {n} sessions ({e}; "
-                           f"{errs[-1][:160] if errs else 'no error output'}): the machine "
-                           "saturates"}
-        time.sleep(0.3)  # the router has the subscriptions of every session by now
-        with receiver.lock:
-            receiver.lat, receiver.count = [], 0
-            receiver.measure_from = time.monotonic() + 0.05 + warmup
-        cpu0, t0 = _cpu_s(router_pid), time.monotonic()
-        for w in workers:
-            assert w.stdin is not None
-            w.stdin.write("go\n")
-            w.stdin.flush()
-        reports = [json_line(w, warmup + seconds + 60.0) for w in workers]
-        time.sleep(0.2)  # the last messages in flight
-        cpu1, t1 = _cpu_s(router_pid), time.monotonic()
+        _start_workers(workers, n, router, template, rate, warmup + seconds)
+        failed = _not_ready(workers, n, template.parent)
+        if failed is not None:
+            return failed
+        reports, router_cpu = _measure(workers, receiver, router_pid, warmup, seconds)
     finally:
         for w in workers:
             stop(w)
@@ -199,29 +240,14 @@ def _step(n: int, router: str, template: Path, rate: float, seconds: float, warm
         lat, received = list(receiver.lat), receiver.count
     sent = sum(int(r["sent"]) for r in reports)
     s = summarize(lat, STALL)
-    rate_share = min(float(r["rate_share"]) for r in reports)
-    out: dict[str, Any] = {
+    return _judged({
         "vehicles": n, "publishers": len(workers), "sent": sent, "received": received,
-        "delivered": received / sent if sent else 0.0, "rate_share": rate_share,
+        "delivered": received / sent if sent else 0.0,
+        "rate_share": min(float(r["rate_share"]) for r in reports),
         "latency_us": s.as_dict(1e6), "stall_share": s.stalls / s.n if s.n else 0.0,
-        "router_cpu": ((cpu1 - cpu0) / (t1 - t0) if cpu0 is not None and cpu1 is not None
-                       else None),
-        "publisher_late_p99_ms": max(float(r["late_p99_s"]) for r in reports) * 1e3}
-    reasons = []
-    if not s.p99 <= P99_BAR:
-        reasons.append(f"p99 {s.p99 * 1e3:.1f} ms > {P99_BAR * 1e3:g} ms")
-    if out["stall_share"] > STALL_SHARE:
-        reasons.append(f"{out['stall_share']:.1%} of messages >= {STALL * 1e3:g} ms")
-    if out["delivered"] < DELIVERED_MIN:
-        reasons.append(f"only {out['delivered']:.1%} delivered")
-    saturated = rate_share < RATE_MIN
-    if saturated:
-        reasons.append(f"publishers kept {rate_share:.0%} of {rate:g} Hz: the machine "
-                       "saturates")
-    out["ok"] = not reasons
-    out["saturated"] = saturated
-    out["why"] = "; ".join(reasons)
-    return out
+        "router_cpu": router_cpu,
+        "publisher_late_p99_ms": max(float(r["late_p99_s"]) for r in reports) * 1e3},
+        s.p99, rate)
 
 
 def run(quick: bool = False) -> dict[str, Any]:
