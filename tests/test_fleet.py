@@ -388,6 +388,29 @@ async def test_fleet_through_router(sim_config: Config, tmp_path: Path,
     assert rc == 0
 
 
+@pytest.mark.realtime
+def test_the_helpers_run_router_and_vehicle_as_tied_children(tmp_path: Path) -> None:
+    # through rqd.runtime.procs.spawn: each leads a process group of its own and starts
+    # through rqd.runtime.child (it dies with the test process however that dies)
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router, banner = start_router(ROOT / "configs" / "router.toml", ep)
+    vehicle: subprocess.Popen[str] | None = None
+    try:
+        assert banner["listen"] == [ep]
+        cfg = tmp_path / "rq1.toml"
+        cfg.write_text(f'include = ["vehicle-client.toml"]\n[zenoh]\nconnect = ["{ep}"]\n'
+                       '[logging]\nenabled = false\n[foxglove]\nenabled = false\n')
+        vehicle = start_vehicle(cfg)
+        for p in (router, vehicle):
+            assert os.getpgid(p.pid) == p.pid
+            argv = Path(f"/proc/{p.pid}/cmdline").read_bytes().split(b"\0")
+            assert b"rqd.runtime.child" in argv, argv
+    finally:
+        rc_vehicle = stop_process(vehicle) if vehicle is not None else None
+        rc_router = stop_process(router)
+    assert (rc_vehicle, rc_router) == (0, 0)
+
+
 class _Lines:
     """A write-only text stream collecting whole lines (thread-local stdout for a CLI)."""
 

@@ -59,6 +59,23 @@ def test_spawn_logs_stderr_and_stop_all_kills_what_ignores_sigterm(tmp_path: Pat
     assert stop(None) is None
 
 
+def test_spawn_runs_in_the_folder_with_the_variables_asked_but_keeps_its_tie(
+        tmp_path: Path) -> None:
+    (tmp_path / "probe_child.py").write_text(
+        "import json, os\n"
+        "print(json.dumps({'cwd': os.getcwd(), 'x': os.environ.get('RQD_TEST_X')}), "
+        "flush=True)\n")
+    work = tmp_path / "work"
+    work.mkdir()
+    # a parent pid of 1 would make the child exit at once ("parent gone"): the tie's wins
+    p = spawn([], subprocess.PIPE, module="probe_child", cwd=work,
+              env={"PYTHONPATH": str(tmp_path), "RQD_TEST_X": "42", "RQD_PARENT_PID": "1"})
+    try:
+        assert json_line(p, 20.0) == {"cwd": str(work), "x": "42"}
+    finally:
+        assert stop(p, 5.0) == 0
+
+
 def test_free_port_is_free_and_port_free_sees_a_bound_one() -> None:
     port = free_port()
     assert port_free(port)

@@ -14,6 +14,8 @@ from rqd.runtime.procs import (
     ProcessError,
     free_port,  # noqa: F401 (re-exported for the tests)
     json_line,
+    spawn,
+    stop,
 )
 
 
@@ -23,12 +25,12 @@ def daemon_zenoh(port: int, vid: str = "rq1", **kw: object) -> Zenoh:
 
 
 # -- fleet helpers: a router subprocess, a stand-in vehicle subprocess --------------------
+# Both start through rqd.runtime.procs.spawn, as every runner's children do: a process group
+# of their own, SIGTERM when the test process dies however it dies (PR_SET_PDEATHSIG from the
+# main thread, a pidfd watch from any), SIGKILL with their group ORPHAN_GRACE later.
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def _python() -> str:
-    return sys.executable
+TESTS = ROOT / "tests"
 
 
 def read_json_line(proc: subprocess.Popen[str], timeout: float) -> dict[str, object]:
@@ -47,11 +49,10 @@ def read_json_line(proc: subprocess.Popen[str], timeout: float) -> dict[str, obj
 
 def start_router(config: str | os.PathLike[str], listen: str = "tcp/127.0.0.1:0",
                  prefix: tuple[str, ...] = ()) -> tuple[subprocess.Popen[str], dict[str, object]]:
-    """``rqd router`` as a subprocess (optionally under ``prefix``, e.g. ip netns exec NS);
-    returns it and its start banner."""
-    p = subprocess.Popen([*prefix, _python(), "-m", "rqd.cli.router", "--config", str(config),
-                          "--listen", listen], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True, cwd=ROOT)
+    """``rqd router`` as a child of the test (optionally under ``prefix``, e.g. ip netns exec
+    NS, which execs it: the test stays its parent); returns it and its start banner."""
+    p = spawn(["--config", str(config), "--listen", listen], subprocess.PIPE,
+              module="rqd.cli.router", wrapper=prefix, cwd=ROOT)
     try:
         return p, read_json_line(p, 15.0)
     except BaseException:
@@ -60,27 +61,22 @@ def start_router(config: str | os.PathLike[str], listen: str = "tcp/127.0.0.1:0"
 
 
 def stop_process(p: subprocess.Popen[str], timeout: float = 5.0) -> int:
-    """SIGTERM, then SIGKILL after ``timeout``; its exit code."""
-    if p.poll() is None:
-        p.terminate()
-        try:
-            p.wait(timeout)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(timeout)
-    for f in (p.stdout, p.stderr):
-        if f is not None:
-            f.close()
+    """SIGTERM, then SIGKILL to its process group after ``timeout``
+    (:func:`rqd.runtime.procs.stop`); its exit code."""
+    stop(p, timeout)
+    if p.stderr is not None:
+        p.stderr.close()
     return int(p.returncode)
 
 
 def start_vehicle(config: str | os.PathLike[str], prefix: tuple[str, ...] = (),
                   wait: bool = True) -> subprocess.Popen[str]:
-    """A stand-in vehicle (the daemon with test_daemon's StandInIO) as a subprocess; returns
-    once its Zenoh API is up (``wait``), else at once (then read_json_line it)."""
-    p = subprocess.Popen([*prefix, _python(), str(ROOT / "tests" / "zenoh_util.py"), "vehicle",
-                          str(config)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True, cwd=ROOT)
+    """A stand-in vehicle (the daemon with test_daemon's StandInIO) as a child of the test
+    (this module's ``vehicle`` command, tests/ on its path); returns once its Zenoh API is up
+    (``wait``), else at once (then read_json_line it)."""
+    path = os.pathsep.join(x for x in (str(TESTS), os.environ.get("PYTHONPATH")) if x)
+    p = spawn(["vehicle", str(config)], subprocess.PIPE, module="zenoh_util", wrapper=prefix,
+              cwd=ROOT, env={"PYTHONPATH": path})
     if not wait:
         return p
     try:
@@ -120,5 +116,5 @@ def _vehicle_main(config: str) -> int:
 if __name__ == "__main__":
     if len(sys.argv) == 3 and sys.argv[1] == "vehicle":
         sys.exit(_vehicle_main(sys.argv[2]))
-    print("usage: zenoh_util.py vehicle CONFIG", file=sys.stderr)
+    print("usage: python -m zenoh_util vehicle CONFIG (tests/ on the path)", file=sys.stderr)
     sys.exit(2)

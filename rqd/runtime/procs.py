@@ -32,7 +32,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -155,22 +155,25 @@ def child_env() -> dict[str, str]:
 
 
 def spawn(args: list[str], log: Path | int | None, module: str = "rqd", stdin: bool = False,
-          wrapper: tuple[str, ...] = ()) -> subprocess.Popen[str]:
+          wrapper: tuple[str, ...] = (), cwd: Path | None = None,
+          env: Mapping[str, str] | None = None) -> subprocess.Popen[str]:
     """``python -m module *args`` as a child of this runner (see the module's docstring: its
     own process group, dies with this process, stopped on SIGTERM as on SIGINT), stdout a
     pipe, stderr to the file ``log`` (or ``subprocess.PIPE``/``DEVNULL``; None: this
     process's), stdin a pipe if asked, else /dev/null (a child in a process group of its own
-    must not read the terminal), behind ``wrapper`` if given (e.g. ``chrt -f 50``). Call it
-    from the main thread (then PR_SET_PDEATHSIG applies)."""
+    must not read the terminal), behind ``wrapper`` if given (e.g. ``chrt -f 50``), in the
+    folder ``cwd`` (None: this one's), with ``env`` added to its environment (the tie's own
+    variables win). Call it from the main thread (then PR_SET_PDEATHSIG applies)."""
     stop_children_on_sigterm()
-    cmd, env = child_command(args, module, wrapper), child_env()
+    extra = {k: v for k, v in (env or {}).items() if k not in (PARENT_ENV, DEATHSIG_ENV)}
+    cmd, env_ = child_command(args, module, wrapper), {**child_env(), **extra}
     stdin_ = subprocess.PIPE if stdin else subprocess.DEVNULL  # never the terminal's
     if isinstance(log, Path):
         with open(log, "w") as err:
             return subprocess.Popen(cmd, stdout=subprocess.PIPE, stdin=stdin_, stderr=err,
-                                    text=True, env=env, process_group=0)
+                                    text=True, env=env_, process_group=0, cwd=cwd)
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stdin=stdin_, stderr=log, text=True,
-                            env=env, process_group=0)
+                            env=env_, process_group=0, cwd=cwd)
 
 
 def _set_pdeathsig(sig: int) -> bool:
