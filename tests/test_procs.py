@@ -72,8 +72,9 @@ def test_spawn_runs_in_the_folder_with_the_variables_asked_but_keeps_its_tie(
               env={"PYTHONPATH": str(tmp_path), "RQD_TEST_X": "42", "RQD_PARENT_PID": "1"})
     try:
         assert json_line(p, 20.0) == {"cwd": str(work), "x": "42"}
+        assert p.wait(20.0) == 0
     finally:
-        assert stop(p, 5.0) == 0
+        stop(p, 5.0)
 
 
 def test_free_port_is_free_and_port_free_sees_a_bound_one() -> None:
