@@ -220,45 +220,59 @@ def margin(c: dict[str, Any]) -> float:
     return -abs(x - v) / scale
 
 
-def summarise(records: list[dict[str, Any]], profile: str) -> dict[str, Any]:
-    """The campaign's report (JSON-able) from its run records."""
+def _by_scenario(records: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
     by: dict[str, list[dict[str, Any]]] = {}
     for r in records:
         by.setdefault(r["scenario"], []).append(r)
-    out: dict[str, Any] = {"profile": profile, "runs": len(records), "scenarios": {}}
-    for name, rs in sorted(by.items()):
-        rs.sort(key=lambda r: r["seed"])
-        k, n = sum(r["passed"] for r in rs), len(rs)
-        lo, hi = wilson(k, n)
-        crit: dict[str, Any] = {}
-        for c0 in rs[0]["criteria"]:
-            m = c0["metric"]
-            xs = [c["measured"] for r in rs for c in r["criteria"]
-                  if c["metric"] == m and c["measured"] is not None]
-            fails = sum(1 for r in rs for c in r["criteria"] if c["metric"] == m and not c["pass"])
-            entry: dict[str, Any] = {"op": c0["op"], "value": c0["value"], "measured": len(xs),
-                                     "fails": fails}
-            if xs:
-                a = np.asarray(xs, dtype=float)
-                entry.update({f"p{q}": float(np.percentile(a, q)) for q in PERCENTILES})
-                entry.update({"min": float(a.min()), "max": float(a.max())})
-            crit[m] = entry
+    return by
 
-        def worst_key(r: dict[str, Any]) -> tuple[int, float]:
-            return (int(r["passed"]), min((margin(c) for c in r["criteria"]), default=math.inf))
-        worst = sorted(rs, key=worst_key)[:WORST]
-        out["scenarios"][name] = {
-            "runs": n, "passed": k, "success_rate": k / n, "wilson95": [lo, hi],
-            "criteria": crit,
-            "worst": [{"seed": r["seed"], "passed": r["passed"], "failure": r["failure"],
-                       "failed": [c["metric"] for c in r["criteria"] if not c["pass"]],
-                       "tightest": min(r["criteria"], key=margin)["metric"]
-                       if r["criteria"] else "",
-                       "replay": r["replay"]} for r in worst],
+
+def _criterion(rs: list[dict[str, Any]], c0: dict[str, Any]) -> dict[str, Any]:
+    """One criterion over the runs ``rs``: its bar, how many measured it and failed it, the
+    percentiles and range of its figure."""
+    m = c0["metric"]
+    xs = [c["measured"] for r in rs for c in r["criteria"]
+          if c["metric"] == m and c["measured"] is not None]
+    fails = sum(1 for r in rs for c in r["criteria"] if c["metric"] == m and not c["pass"])
+    entry: dict[str, Any] = {"op": c0["op"], "value": c0["value"], "measured": len(xs),
+                             "fails": fails}
+    if xs:
+        a = np.asarray(xs, dtype=float)
+        entry.update({f"p{q}": float(np.percentile(a, q)) for q in PERCENTILES})
+        entry.update({"min": float(a.min()), "max": float(a.max())})
+    return entry
+
+
+def _worst_key(r: dict[str, Any]) -> tuple[int, float]:
+    return (int(r["passed"]), min((margin(c) for c in r["criteria"]), default=math.inf))
+
+
+def _worst(rs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The :data:`WORST` runs (failed first, then by their tightest margin)."""
+    return [{"seed": r["seed"], "passed": r["passed"], "failure": r["failure"],
+             "failed": [c["metric"] for c in r["criteria"] if not c["pass"]],
+             "tightest": min(r["criteria"], key=margin)["metric"] if r["criteria"] else "",
+             "replay": r["replay"]} for r in sorted(rs, key=_worst_key)[:WORST]]
+
+
+def _scenario_summary(rs: list[dict[str, Any]]) -> dict[str, Any]:
+    """One scenario's runs (sorted by seed here): success rate and interval, criteria,
+    worst runs, time."""
+    rs.sort(key=lambda r: r["seed"])
+    k, n = sum(r["passed"] for r in rs), len(rs)
+    lo, hi = wilson(k, n)
+    crit = {c0["metric"]: _criterion(rs, c0) for c0 in rs[0]["criteria"]}
+    return {"runs": n, "passed": k, "success_rate": k / n, "wilson95": [lo, hi],
+            "criteria": crit, "worst": _worst(rs),
             "wall_time_s": sum(r["wall_time_s"] for r in rs),
-            "sim_time_s": sum(r["sim_time_s"] for r in rs),
-        }
-    return out
+            "sim_time_s": sum(r["sim_time_s"] for r in rs)}
+
+
+def summarise(records: list[dict[str, Any]], profile: str) -> dict[str, Any]:
+    """The campaign's report (JSON-able) from its run records."""
+    return {"profile": profile, "runs": len(records),
+            "scenarios": {name: _scenario_summary(rs)
+                          for name, rs in sorted(_by_scenario(records).items())}}
 
 
 def table(summary: dict[str, Any]) -> str:
@@ -309,69 +323,89 @@ def write_plots(out: Path, records: list[dict[str, Any]], top: int = 4) -> list[
     import matplotlib.pyplot as plt
 
     out.mkdir(parents=True, exist_ok=True)
-    paths: list[Path] = []
-    by: dict[str, list[dict[str, Any]]] = {}
-    for r in records:
-        by.setdefault(r["scenario"], []).append(r)
+    by = _by_scenario(records)
     metrics: dict[str, dict[str, Any]] = {}
     for r in records:
         for c in r["criteria"]:
             metrics.setdefault(c["metric"], c)
-    for m, c0 in metrics.items():
-        fig, ax = plt.subplots(figsize=(6, 4))
-        drawn = False
-        for name, rs in sorted(by.items()):
-            xs = np.sort([c["measured"] for r in rs for c in r["criteria"]
-                          if c["metric"] == m and c["measured"] is not None])
-            if xs.size:
-                ax.step(xs, np.arange(1, xs.size + 1) / xs.size, where="post", label=name)
-                drawn = True
-        if not drawn:
-            plt.close(fig)
-            continue
-        if c0["op"] in ("<=", ">="):
-            ax.axvline(float(c0["value"]), color="k", ls="--", lw=1, label=f"bar {c0['op']} "
-                                                                          f"{c0['value']:g}")
-        ax.set_xlabel(m)
-        ax.set_ylabel("fraction of runs")
-        ax.set_title(f"CDF of {m}")
-        ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=7)
-        p = out / f"cdf_{m}.png"
-        fig.tight_layout()
-        fig.savefig(p, dpi=90)
-        plt.close(fig)
-        paths.append(p)
+    paths = [p for m, c0 in metrics.items() if (p := _cdf(plt, out, m, c0, by)) is not None]
     for name, rs in sorted(by.items()):
-        keys = sorted({k for r in rs for k in r["deviations"]})
-        if len(rs) < 3 or not keys:
-            continue
-        dev = np.array([[r["deviations"].get(k, 0.0) for k in keys] for r in rs])
-        for m in metrics:
-            ys = [next((c["measured"] for c in r["criteria"] if c["metric"] == m), None)
-                  for r in rs]
-            if any(y is None for y in ys) or np.ptp(np.asarray(ys, dtype=float)) == 0:
-                continue
-            y = np.asarray(ys, dtype=float)
-            rho = [abs(_spearman(dev[:, j], y)) for j in range(len(keys))]
-            order = np.argsort(rho)[::-1][:top]
-            fig, axs = plt.subplots(1, len(order), figsize=(3.2 * len(order), 3), sharey=True)
-            axs = np.atleast_1d(axs)
-            ok = np.array([r["passed"] for r in rs])
-            for ax, j in zip(axs, order, strict=True):
-                ax.scatter(dev[ok, j], y[ok], s=10, label="passed")
-                ax.scatter(dev[~ok, j], y[~ok], s=14, c="r", marker="x", label="failed")
-                ax.set_xlabel(f"{keys[j]} (rho {rho[j]:.2f})", fontsize=8)
-                ax.grid(True, alpha=0.3)
-            axs[0].set_ylabel(m, fontsize=8)
-            axs[0].legend(fontsize=7)
-            fig.suptitle(f"{name}: {m} against the deviations it follows most", fontsize=9)
-            fig.tight_layout()
-            p = out / f"scatter_{name}_{m}.png"
-            fig.savefig(p, dpi=80)
-            plt.close(fig)
-            paths.append(p)
+        paths += _scatters(plt, out, name, rs, list(metrics), top)
     return paths
+
+
+def _cdf(plt: Any, out: Path, m: str, c0: dict[str, Any],
+         by: dict[str, list[dict[str, Any]]]) -> Path | None:
+    """``cdf_<m>.png``: criterion ``m``'s CDF per scenario and its bar; None if no run
+    measured it."""
+    fig, ax = plt.subplots(figsize=(6, 4))
+    drawn = False
+    for name, rs in sorted(by.items()):
+        xs = np.sort([c["measured"] for r in rs for c in r["criteria"]
+                      if c["metric"] == m and c["measured"] is not None])
+        if xs.size:
+            ax.step(xs, np.arange(1, xs.size + 1) / xs.size, where="post", label=name)
+            drawn = True
+    if not drawn:
+        plt.close(fig)
+        return None
+    if c0["op"] in ("<=", ">="):
+        ax.axvline(float(c0["value"]), color="k", ls="--", lw=1, label=f"bar {c0['op']} "
+                                                                      f"{c0['value']:g}")
+    ax.set_xlabel(m)
+    ax.set_ylabel("fraction of runs")
+    ax.set_title(f"CDF of {m}")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7)
+    p = out / f"cdf_{m}.png"
+    fig.tight_layout()
+    fig.savefig(p, dpi=90)
+    plt.close(fig)
+    return p
+
+
+def _scatters(plt: Any, out: Path, name: str, rs: list[dict[str, Any]], metrics: list[str],
+              top: int) -> list[Path]:
+    """Scenario ``name``'s scatter plots, one per criterion that varies (none under three
+    runs or without deviations)."""
+    keys = sorted({k for r in rs for k in r["deviations"]})
+    if len(rs) < 3 or not keys:
+        return []
+    dev = np.array([[r["deviations"].get(k, 0.0) for k in keys] for r in rs])
+    ok = np.array([r["passed"] for r in rs])
+    paths = []
+    for m in metrics:
+        ys = [next((c["measured"] for c in r["criteria"] if c["metric"] == m), None)
+              for r in rs]
+        if any(y is None for y in ys) or np.ptp(np.asarray(ys, dtype=float)) == 0:
+            continue
+        y = np.asarray(ys, dtype=float)
+        paths.append(_scatter(plt, out / f"scatter_{name}_{m}.png",
+                              f"{name}: {m} against the deviations it follows most", m, keys,
+                              dev, y, ok, top))
+    return paths
+
+
+def _scatter(plt: Any, p: Path, title: str, m: str, keys: list[str], dev: np.ndarray,
+             y: np.ndarray, ok: np.ndarray, top: int) -> Path:
+    """Criterion ``m`` (``y``) against the ``top`` deviations (columns of ``dev``) it
+    follows most, passed and failed runs apart, to ``p``."""
+    rho = [abs(_spearman(dev[:, j], y)) for j in range(len(keys))]
+    order = np.argsort(rho)[::-1][:top]
+    fig, axs = plt.subplots(1, len(order), figsize=(3.2 * len(order), 3), sharey=True)
+    axs = np.atleast_1d(axs)
+    for ax, j in zip(axs, order, strict=True):
+        ax.scatter(dev[ok, j], y[ok], s=10, label="passed")
+        ax.scatter(dev[~ok, j], y[~ok], s=14, c="r", marker="x", label="failed")
+        ax.set_xlabel(f"{keys[j]} (rho {rho[j]:.2f})", fontsize=8)
+        ax.grid(True, alpha=0.3)
+    axs[0].set_ylabel(m, fontsize=8)
+    axs[0].legend(fontsize=7)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(p, dpi=80)
+    plt.close(fig)
+    return p
 
 
 def _spearman(x: np.ndarray, y: np.ndarray) -> float:
