@@ -54,23 +54,14 @@ def local_cluster(workers: int) -> Any:
 
 def run(args: argparse.Namespace) -> int:
     """Run the campaign and write its report."""
-    from rqd.drivers.fake.profiles import PROFILES
-    from rqd.sim.campaign import Progress, run_campaign, specs, summarise, table, write_plots
-    from rqd.sim.scenario import list_scenarios, load_scenario
+    from rqd.sim.campaign import Progress, run_campaign, specs, summarise
 
-    if args.profile not in PROFILES:
-        print(f"rqd campaign: no profile {args.profile!r} (known: {', '.join(PROFILES)})",
-              file=sys.stderr)
+    bad = _bad_usage(args)
+    if bad is not None:
+        print(f"rqd campaign: {bad}", file=sys.stderr)
         return 2
-    if args.runs < 1 or (args.workers is not None and args.workers < 1) or args.seed < 0:
-        print("rqd campaign: --runs and --workers must be >= 1, --seed >= 0", file=sys.stderr)
-        return 2
-    names = ([n for n in list_scenarios() if n != "fleet"] if args.scenario == "all"
-             else [args.scenario])
     try:
-        names = [load_scenario(n).name if n.endswith(".toml") else n for n in names]
-        for n in names:
-            load_scenario(n)
+        names = _scenarios(args.scenario)
     except ConfigError as e:
         for pr in e.problems:
             print(f"rqd campaign: {e.source}: {pr}", file=sys.stderr)
@@ -100,6 +91,41 @@ def run(args: argparse.Namespace) -> int:
     summary = summarise(records, args.profile)
     summary["command"] = " ".join(["rqd", "campaign", *sys.argv[2:]]) \
         if sys.argv[1:2] == ["campaign"] else ""
+    _report(args, out, summary, records)
+    return 0 if all(r["passed"] for r in records) else 1
+
+
+def _bad_usage(args: argparse.Namespace) -> str | None:
+    """What is wrong with ``--profile``, ``--runs``, ``--workers`` or ``--seed``, if
+    anything."""
+    from rqd.drivers.fake.profiles import PROFILES
+
+    if args.profile not in PROFILES:
+        return f"no profile {args.profile!r} (known: {', '.join(PROFILES)})"
+    if args.runs < 1 or (args.workers is not None and args.workers < 1) or args.seed < 0:
+        return "--runs and --workers must be >= 1, --seed >= 0"
+    return None
+
+
+def _scenarios(scenario: str) -> list[str]:
+    """The campaign's scenario names (a file's by its name; 'all': every bundled one but the
+    fleet's), each loaded once; ConfigError names a bad one."""
+    from rqd.sim.scenario import list_scenarios, load_scenario
+
+    names = ([n for n in list_scenarios() if n != "fleet"] if scenario == "all"
+             else [scenario])
+    names = [load_scenario(n).name if n.endswith(".toml") else n for n in names]
+    for n in names:
+        load_scenario(n)
+    return names
+
+
+def _report(args: argparse.Namespace, out: Path, summary: dict[str, Any],
+            records: list[dict[str, Any]]) -> None:
+    """The plots (unless ``--no-plots``), ``campaign.json`` and the table or JSON on
+    stdout."""
+    from rqd.sim.campaign import table, write_plots
+
     plots: list[str] = []
     if not args.no_plots:
         try:
@@ -115,4 +141,3 @@ def run(args: argparse.Namespace) -> int:
         print(table(summary))
         print(f"\n  report: {out / 'campaign.json'}" + (f", plots: {out / 'plots'}"
                                                          if plots else ""))
-    return 0 if all(r["passed"] for r in records) else 1
