@@ -103,7 +103,8 @@ class LiveChannels:
         self.scene_period = 1.0 / scene_rate
         self.json: dict[str, foxglove.Channel] = {}
         for topic, (name, desc) in JSON_CHANNELS.items():
-            schema = {"title": name, "description": desc, "type": "object"}
+            schema = {"title": name, "description": desc, "type": "object", "properties": {},
+                      "additionalProperties": True}  # Studio 1.x wants properties
             self.json[topic] = self._json_channel(topic, name, schema)
         for topic, (name, _) in PLOTS.items():
             self.json[topic] = self._json_channel(topic, name, plot_schema(topic))
@@ -160,16 +161,23 @@ def layout() -> str:
     """The Foxglove layout that ships as ``configs/foxglove/rqd.json`` (JSON): the 3D panel on
     the scene following the body, plots of the tracking error and of theta with its
     reference, the mode and failsafe timeline, the battery and the loop's lateness, and the
-    event log. Regenerate the file with ``python -m rqd.net.foxglove``."""
+    event log. Regenerate the file (and ``rqd-studio.json``, :func:`studio_layout`) with
+    ``python -m rqd.net.foxglove``."""
     import foxglove.layouts as fl
 
     def plot(title: str, *series: tuple[str, str]) -> fl.PlotPanel:
         return fl.PlotPanel(title=title, config=fl.PlotConfig(
             paths=[fl.PlotSeries(value=v, label=lab) for v, lab in series],
-            show_legend=True, legend_display="top"))
+            show_legend=True, legend_display="floating"))  # "top" leaves a short panel no plot
 
     three_d = fl.ThreeDeePanel(title="vehicle", config=fl.ThreeDeeConfig(
         follow_tf="body", fixed_frame="world", follow_mode="follow-position",
+        # 1.6 m from the body, 55 deg down from the vertical: the rim (r 0.2 m) and the path
+        # (a 0.25 m circle) fill the panel; near 1 cm so that zooming in does not clip
+        camera_state=fl.ThreeDeeCameraState(distance=1.6, phi=55.0, theta_offset=45.0,
+                                            near=0.01, far=500.0),
+        scene=fl.BaseRendererSceneSettings(  # frame names drawn 0.5 m high would hide the rim
+            transforms=fl.BaseRendererTransforms(show_label=False)),
         topics={"/scene": fl.BaseRendererSceneUpdateTopicSettings(visible=True),
                 "/pose": fl.BaseRendererPoseTopicSettings(visible=False)}))
     timeline = fl.StateTransitionsPanel(title="mode and failsafes", config=fl.StateTransitionsConfig(
@@ -199,6 +207,72 @@ def layout() -> str:
     return json.dumps(json.loads(root.to_json()), indent=2) + "\n"
 
 
+# Foxglove Studio 1.x (the open-source app, and its fork Lichtblick) keeps a layout as
+# LayoutData: panels by id ("<type>!<name>") with their configs, and a binary split tree.
+# The SDK's layout names its panels differently; the title lives in the panel's config.
+STUDIO_PANEL_TYPES = {"ThreeDee": "3D", "Plot": "Plot", "StateTransitions": "StateTransitions",
+                      "Log": "RosOut"}
+STUDIO_TITLE_KEY = "foxglovePanelTitle"
+
+
+def _studio_config(kind: str, config: dict[str, Any]) -> dict[str, Any]:
+    """One panel's config as Studio 1.x reads it: the SDK's keys (the same camelCase names)
+    with the fields Studio needs and the SDK leaves out (each series' timestamp source)."""
+    out = dict(config)
+    if kind in ("Plot", "StateTransitions"):
+        out["paths"] = [{"enabled": True, "timestampMethod": "receiveTime", **p}
+                        for p in config.get("paths", [])]
+        out.setdefault("isSynced", True)
+    if kind == "Plot":
+        out.setdefault("xAxisVal", "timestamp")
+    if kind == "Log":
+        out = {"searchTerms": [], "minLogLevel": 1, **out}
+    return out
+
+
+def studio_layout(sdk_layout: str) -> str:
+    """The SDK layout (the JSON of :func:`layout`) in Foxglove Studio 1.x's format (JSON), for
+    the open-source Foxglove Studio and Lichtblick, which do not read the SDK's format.
+
+    An n-way split becomes nested two-way splits, each ``splitPercentage`` [%] the first
+    item's share of the proportions that remain. Panel ids are ``<type>!rqd<n>`` in tree
+    order. Raises :class:`FoxgloveError` naming a panel type Studio 1.x has no panel for."""
+    config_by_id: dict[str, dict[str, Any]] = {}
+
+    def panel(node: dict[str, Any]) -> str:
+        kind = node["panelType"]
+        if kind not in STUDIO_PANEL_TYPES:
+            raise FoxgloveError(f"layout: panel type {kind!r} has no Foxglove Studio 1.x "
+                                f"panel (known: {sorted(STUDIO_PANEL_TYPES)})")
+        pid = f"{STUDIO_PANEL_TYPES[kind]}!rqd{len(config_by_id)}"
+        cfg = _studio_config(kind, node.get("config", {}))
+        if "title" in node:
+            cfg[STUDIO_TITLE_KEY] = node["title"]
+        config_by_id[pid] = cfg
+        return pid
+
+    def tree(node: dict[str, Any]) -> str | dict[str, Any]:
+        if node["type"] == "panel":
+            return panel(node)
+        if node["type"] != "split" or not node.get("items"):
+            raise FoxgloveError(f"layout: cannot convert a {node['type']!r} node "
+                                "(only panels and non-empty splits)")
+        items = [(float(i.get("proportion", 1.0)), tree(i["content"])) for i in node["items"]]
+
+        def join(rest: list[tuple[float, str | dict[str, Any]]]) -> str | dict[str, Any]:
+            if len(rest) == 1:
+                return rest[0][1]
+            total = sum(p for p, _ in rest)
+            return {"direction": node["direction"], "first": rest[0][1],
+                    "second": join(rest[1:]), "splitPercentage": 100.0 * rest[0][0] / total}
+        return join(items)
+
+    root = tree(json.loads(sdk_layout)["content"])
+    data = {"configById": config_by_id, "globalVariables": {}, "userNodes": {},
+            "playbackConfig": {"speed": 1.0}, "layout": root}
+    return json.dumps(data, indent=2) + "\n"
+
+
 if __name__ == "__main__":
     import sys
     from pathlib import Path
@@ -206,5 +280,8 @@ if __name__ == "__main__":
     out = Path(sys.argv[1]) if len(sys.argv) > 1 else (
         Path(__file__).resolve().parents[2] / "configs" / "foxglove" / "rqd.json")
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(layout())
-    print(out)
+    sdk = layout()
+    out.write_text(sdk)
+    studio = out.with_name(out.stem + "-studio.json")
+    studio.write_text(studio_layout(sdk))
+    print(out, studio)

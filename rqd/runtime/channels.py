@@ -228,7 +228,9 @@ def _num(x: Any, scale: float = 1.0) -> float | None:
 
 
 def plots(state: dict[str, Any]) -> dict[str, dict[str, Any]]:
-    """The numeric channels of one state message: topic -> JSON message (None: not known)."""
+    """The numeric channels of one state message: topic -> JSON message; a value not known
+    is left out (Foxglove's plot draws no point for it), so that each field is a plain JSON-schema
+    number (Foxglove Studio 1.x rejects ``["number", "null"]``)."""
     ref = state.get("reference") or {}
     err = ref.get("error") if ref.get("kind") == "path" else None
     tracking: dict[str, float | None] = {"along_cm": None, "cross_cm": None,
@@ -241,7 +243,7 @@ def plots(state: dict[str, Any]) -> dict[str, dict[str, Any]]:
     rem = _num(bat.get("remaining"))
     loop = state.get("loop") or {}
     fs = state.get("failsafes") or []
-    return {
+    out = {
         "/plot/tracking": tracking,
         "/plot/theta": {"theta_deg": _num(state.get("theta"), 180 / math.pi),
                         "reference_deg": (_num(ref.get("theta"), 180 / math.pi)
@@ -258,15 +260,16 @@ def plots(state: dict[str, Any]) -> dict[str, dict[str, Any]]:
                          "failsafe": ",".join(str(f) for f in fs) if fs else "none",
                          "armed": bool(state.get("armed", False))},
     }
+    return {topic: {k: v for k, v in msg.items() if v is not None} for topic, msg in out.items()}
 
 
 def plot_schema(topic: str) -> dict[str, Any]:
-    """The JSON schema of a numeric channel."""
+    """The JSON schema of a numeric channel (a field not known is absent, never null)."""
     name, fields = PLOTS[topic]
     props: dict[str, Any] = {}
     for k, desc in fields.items():
         kind = ("string" if k in _STRING_FIELDS else "boolean" if k == "armed"
-                else ["number", "null"])
+                else "number")
         props[k] = {"type": kind, "description": desc}
     return {"title": name, "type": "object", "properties": props}
 
