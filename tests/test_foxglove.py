@@ -28,12 +28,14 @@ from mcap.writer import Writer
 
 from rqd.config import Config
 from rqd.config.runtime import Foxglove
-from rqd.net.foxglove import JSON_CHANNELS, layout
+from rqd.net.foxglove import JSON_CHANNELS, FoxgloveError, layout, studio_layout
 from rqd.runtime.channels import (
+    PLOTS,
     TOPICS,
     Extras,
     Other,
     frame_transforms,
+    plot_schema,
     plots,
     scene_for,
     scene_update,
@@ -49,6 +51,7 @@ SUBPROTOCOLS = ["foxglove.websocket.v1", "foxglove.sdk.v1"]
 advertise, subscribe, binary message data)."""
 MESSAGE_DATA = 0x01  # the protocol's binary opcode for a message to a subscription
 LAYOUT = Path(__file__).resolve().parents[1] / "configs" / "foxglove" / "rqd.json"
+STUDIO_LAYOUT = LAYOUT.with_name("rqd-studio.json")
 
 
 def live_config(cfg: Config) -> Config:
@@ -71,15 +74,20 @@ class Decoder:
                 pool.FindMessageTypeByName(self.schema_name))
         else:
             assert self.encoding == "json", ch
-            self.props = set(json.loads(ch["schema"]).get("properties", {}))
+            self.props = {k: v["type"] for k, v in
+                          json.loads(ch["schema"]).get("properties", {}).items()}
 
     def __call__(self, data: bytes) -> dict[str, Any]:
         if self.encoding == "protobuf":
             return MessageToDict(self.cls.FromString(data))
         msg = json.loads(data)
         assert isinstance(msg, dict)
-        if self.props:  # the plots' schemas list their fields: each message has exactly those
-            assert set(msg) == self.props, (self.topic, set(msg), self.props)
+        if self.props:  # the plots' schemas list their fields: a message has some of those,
+            # each of its declared plain type (a value not known is absent, never null)
+            assert set(msg) <= set(self.props), (self.topic, set(msg), self.props)
+            kinds = {"number": (int, float), "string": str, "boolean": bool}
+            for k, v in msg.items():
+                assert isinstance(v, kinds[self.props[k]]), (self.topic, k, v)
         return msg
 
 
@@ -179,8 +187,8 @@ def test_a_live_client_decodes_every_channel_by_its_advertised_schema(
     assert any(s.startswith("mode:") for s in logs), logs
     modes = {m["mode"] for m in got["/plot/status"]}
     assert {"rolling", "transitioning", "flying"} <= modes
-    assert any(m["distance_cm"] is not None for m in got["/plot/tracking"])
-    assert any(m["reference_deg"] is not None for m in got["/plot/theta"])
+    assert any("distance_cm" in m for m in got["/plot/tracking"])
+    assert any("reference_deg" in m for m in got["/plot/theta"])
 
 
 @pytest.mark.slow
@@ -323,6 +331,51 @@ def test_the_shipped_layout_is_the_generated_one_and_names_real_topics() -> None
     named = set(re.findall(r'"(/[a-z_/]+)(?:\.|")', text))
     assert named and named <= topics | {"/"}, named - topics
     assert {"/scene", "/plot/tracking", "/plot/theta", "/plot/status", "/event"} <= named
+
+
+def _leaves(node: Any) -> list[str]:
+    return [node] if isinstance(node, str) else [*_leaves(node["first"]), *_leaves(node["second"])]
+
+
+def test_the_studio_layout_is_the_same_layout_in_studio_1x_format() -> None:
+    """rqd-studio.json (Foxglove Studio 1.x, Lichtblick) is generated from rqd.json: the
+    same panels, titles, topics and proportions as a binary split tree."""
+    text = STUDIO_LAYOUT.read_text()
+    assert json.loads(text) == json.loads(studio_layout(layout())), \
+        "regenerate: python -m rqd.net.foxglove"
+    data = json.loads(text)
+    by_id, tree = data["configById"], data["layout"]
+    assert sorted(_leaves(tree)) == sorted(by_id)  # every panel placed once, none dangling
+    assert [pid.split("!")[0] for pid in _leaves(tree)] == \
+        ["3D", "Plot", "Plot", "Plot", "StateTransitions", "RosOut"]
+    sdk = json.loads(layout())
+    assert tree["direction"] == sdk["content"]["direction"] == "row"
+    assert tree["splitPercentage"] == pytest.approx(60.0)  # proportions 3 : 2
+    assert tree["second"]["first"]["splitPercentage"] == pytest.approx(100 / 3)  # 1 : 1 : 1
+    titles = [c["foxglovePanelTitle"] for c in by_id.values()]
+    assert titles[0] == "vehicle" and "events" in titles
+    plot = by_id["Plot!rqd1"]
+    assert plot["paths"][0] == {"enabled": True, "timestampMethod": "receiveTime",
+                                "label": "cross-track", "value": "/plot/tracking.cross_cm"}
+    assert plot["xAxisVal"] == "timestamp"
+    assert by_id["RosOut!rqd5"]["topicToRender"] == "/event"
+    assert by_id["3D!rqd0"]["cameraState"]["distance"] == pytest.approx(1.6)
+    bad = json.dumps({"version": 1, "content": {"type": "panel", "panelType": "Map"}})
+    with pytest.raises(FoxgloveError, match="'Map'"):
+        studio_layout(bad)
+    with pytest.raises(FoxgloveError, match="tabs"):
+        studio_layout(json.dumps({"version": 1, "content": {"type": "tabs", "items": []}}))
+
+
+def test_plot_fields_not_known_are_left_out_and_schemas_are_plain_types() -> None:
+    """Foxglove Studio 1.x rejects a ``["number", "null"]`` field (seen: 'Unsupported type'
+    on every /plot channel) and a JSON schema without properties."""
+    p = plots({"mode": "flying", "failsafes": [], "reference": {"kind": "setpoint"}})
+    assert p["/plot/tracking"] == {} and p["/plot/theta"] == {}
+    for topic in PLOTS:
+        props = plot_schema(topic)["properties"]
+        assert all(isinstance(v["type"], str) for v in props.values()), topic
+        assert set(p[topic]) <= set(props)
 
 
 def test_frames_and_plots_are_pure_functions_of_the_state(sim_config: Config) -> None:

@@ -243,7 +243,7 @@ def plots(state: dict[str, Any]) -> dict[str, dict[str, Any]]:
     rem = _num(bat.get("remaining"))
     loop = state.get("loop") or {}
     fs = state.get("failsafes") or []
-    out = {
+    out: dict[str, dict[str, Any]] = {
         "/plot/tracking": tracking,
         "/plot/theta": {"theta_deg": _num(state.get("theta"), 180 / math.pi),
                         "reference_deg": (_num(ref.get("theta"), 180 / math.pi)

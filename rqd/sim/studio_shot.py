@@ -100,13 +100,13 @@ def serve(mods: Path, log: Path) -> ThreadingHTTPServer:
              ".png": "image/png", ".ttf": "font/ttf", ".mcap": "application/octet-stream"}
 
     class Handler(BaseHTTPRequestHandler):
-        def log_message(self, format: str, *args: object) -> None:  # noqa: A002 (stdlib's name)
+        def log_message(self, format: str, *args: object) -> None:
             pass
 
-        def do_GET(self) -> None:  # noqa: N802 (stdlib's name)
+        def do_GET(self) -> None:
             self.send(head=False)
 
-        def do_HEAD(self) -> None:  # noqa: N802
+        def do_HEAD(self) -> None:
             self.send(head=True)
 
         def send(self, head: bool) -> None:
@@ -187,8 +187,8 @@ def shoot(log: Path, out: Path, t: float, layout: Path, app: Path) -> dict[str, 
         env = {**os.environ, "NODE_PATH": str(mods)}
         try:
             proc = subprocess.run([node, str(HOST / "shot.cjs"), url, str(layout), str(out),
-                                   json.dumps(titles), f"{lead:.3f}"], env=env, capture_output=True, text=True,
-                                  timeout=SHOT_DEADLINE_S)
+                                   json.dumps(titles), f"{lead:.3f}"], env=env,
+                                  capture_output=True, text=True, timeout=SHOT_DEADLINE_S)
         except subprocess.TimeoutExpired as e:
             raise StudioError(f"the browser did not finish within {SHOT_DEADLINE_S} s") from e
     finally:
