@@ -9,8 +9,9 @@ the app's web bundle. It, React 17 and ``playwright-core`` are installed with np
 ``--app`` (default ``out/studio-app``, outside the repo's tracked files), the first time only.
 A small host page (``studio_host/index.html``) mounts the app with in-memory settings and
 layout storage and opens the log as a *remote file* served here on 127.0.0.1 (HTTP with
-ranges), seeked to ``T`` [s] after the log's start; Debian's ``chromium`` (apt) renders it
-(software WebGL). ``studio_host/shot.cjs`` imports ``configs/foxglove/rqd-studio.json``
+ranges), plays it from up to 13 s before ``T`` [s after the log's start] until the playback
+bar passes ``T`` and pauses (so the event log fills as it would live); Debian's ``chromium``
+(apt) renders it (software WebGL). ``studio_host/shot.cjs`` imports ``configs/foxglove/rqd-studio.json``
 through the app's own *Import layout* button, waits until every panel's title is on screen,
 and saves the screenshot. Exit status 0 only if the layout loaded and the page raised no
 error. Needs node/npm and chromium; not run in CI (about 40 MB of npm packages).
@@ -38,7 +39,7 @@ REPO = Path(__file__).resolve().parents[2]
 PACKAGES = ("@foxglove/studio-base@1.48.0", "react@17.0.2", "react-dom@17.0.2",
             "playwright-core@1.66.1")
 NPM_DEADLINE_S = 600.0
-SHOT_DEADLINE_S = 240.0
+SHOT_DEADLINE_S = 600.0
 PLAY_S = 13.0
 """Seconds of the log played up to the screenshot's time, so the event log holds what came in."""
 
@@ -180,14 +181,16 @@ def shoot(log: Path, out: Path, t: float, layout: Path, app: Path) -> dict[str, 
     thread.start()
     try:
         base = f"http://127.0.0.1:{server.server_address[1]}"
+        t0 = log_start(log)
         lead = min(t, PLAY_S)  # open the log this long before t and play up to t
-        when = rfc3339(log_start(log) + round((t - lead) * 1e9))
+        when = rfc3339(t0 + round((t - lead) * 1e9))
+        until = f"{(t0 / 1e9 + t) % 86400.0:.3f}" if lead > 0 else ""  # as the bar shows it
         url = f"{base}/?ds=remote-file&ds.url={base}/log.mcap&time={when}"
         out.parent.mkdir(parents=True, exist_ok=True)
         env = {**os.environ, "NODE_PATH": str(mods)}
         try:
             proc = subprocess.run([node, str(HOST / "shot.cjs"), url, str(layout), str(out),
-                                   json.dumps(titles), f"{lead:.3f}"], env=env,
+                                   json.dumps(titles), until], env=env,
                                   capture_output=True, text=True, timeout=SHOT_DEADLINE_S)
         except subprocess.TimeoutExpired as e:
             raise StudioError(f"the browser did not finish within {SHOT_DEADLINE_S} s") from e
