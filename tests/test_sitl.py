@@ -227,6 +227,31 @@ def test_a_resent_frame_is_answered_without_a_step(vehicle: Vehicle) -> None:
         b.stop()
 
 
+def test_the_bridge_measures_how_fast_sitl_time_runs(vehicle: Vehicle, tmp_path: Path) -> None:
+    import socket
+
+    from rqd.sim.realtime import sitl_speed
+
+    b = bridge(vehicle).start()
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.settimeout(2.0)
+    try:
+        assert b.speed() == (0.0, 0.0)           # before the first frame
+        for n in range(1, 101):                  # 100 frames of 1 ms
+            s.sendto(packet(outputs(1000, False), count=n, rate=1000), ("127.0.0.1", b.port))
+            s.recv(2048)
+        sim, wall = b.speed()
+        assert sim == pytest.approx(0.099, abs=1e-9) and wall > 0.0
+    finally:
+        s.close()
+        b.stop()
+    log = tmp_path / "fakes.log"
+    log.write_text("noise\nrqd fakes: SITL ran at 0.345 of real time (10.0 s simulated in "
+                   "29.0 s)\n")
+    assert sitl_speed(log) == 0.345
+    assert sitl_speed(tmp_path / "absent.log") is None
+
+
 def test_disarmed_nothing_spins_whatever_the_outputs_say(vehicle: Vehicle) -> None:
     b = bridge(vehicle, {"SERVO_BLH_3DMASK": 15.0})
     try:
@@ -305,7 +330,14 @@ def test_fakes_fc_config_refuses_bad_values(sim_config: Config) -> None:
     assert any("fakes.sitl.spedup" in str(p) for p in e.value.problems)
     del data["fakes"]["sitl"]["spedup"]
     cfg = parse_config(data)
-    assert cfg.fakes.fc == "sitl" and sitl.plant_rate(cfg) == 1200.0
+    assert cfg.fakes.fc == "sitl" and sitl.plant_rate(cfg) == 1000.0
+    data["fakes"]["sitl"]["frame_rate"] = 800
+    assert sitl.plant_rate(parse_config(data)) == 1600.0
+    # ArduCopter refuses to arm with its gyro (= SITL's frame) rate below 1.8 x 400 Hz
+    data["fakes"]["sitl"]["frame_rate"] = 400
+    with pytest.raises(ConfigError) as e:
+        parse_config(data)
+    assert any("fakes.sitl.frame_rate" in str(p) for p in e.value.problems)
 
 
 def test_bad_parameters_fail_before_anything_starts(vehicle: Vehicle, tmp_path: Path) -> None:

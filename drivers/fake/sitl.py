@@ -78,6 +78,9 @@ MAGIC_16 = 18458
 MAGIC_32 = 29569
 _PKT_16 = struct.Struct("<HHI16H")
 _PKT_32 = struct.Struct("<HHI32H")
+FRAME_RATE_MIN = 800
+"""[Hz] SITL's IMU rate is its frame rate, and ArduCopter refuses to arm below 1.8 x its loop
+rate (SCHED_LOOP_RATE 400): 'Arm: Gyro 0 rate 401Hz < loop ratex1.8 720Hz' (measured)."""
 ARMED_OUTPUT = 16
 """Output (1-based) on which ``sitl_hal.lua`` reports the arming state: > 1500 us armed."""
 MOTOR_FUNCTION_1 = 33
@@ -419,7 +422,7 @@ class SitlProcess:
     home: tuple[float, float, float, float]
     """lat [deg], lon [deg], altitude AMSL [m], heading [deg]."""
     speedup: float = 1.0
-    frame_rate: int = 1200
+    frame_rate: int = 1000
     scripts: Sequence[Path] = ()
     keep_dir: Path | None = None
     """Run in this directory instead of a temporary one (kept afterwards)."""
@@ -430,8 +433,10 @@ class SitlProcess:
     def __post_init__(self) -> None:
         if not (math.isfinite(self.speedup) and 0.0 < self.speedup <= 1000.0):
             raise ValueError(f"SITL speedup must be in (0, 1000], got {self.speedup}")
-        if not 400 <= self.frame_rate <= 10000:
-            raise ValueError(f"SITL frame rate must be 400..10000 Hz, got {self.frame_rate}")
+        if not FRAME_RATE_MIN <= self.frame_rate <= 10000:
+            raise ValueError(f"SITL frame rate must be {FRAME_RATE_MIN}..10000 Hz (ArduCopter "
+                             "refuses to arm when its gyro rate is below 1.8 x its 400 Hz "
+                             f"loop), got {self.frame_rate}")
         for p in self.parm_files:
             if not Path(p).is_file():
                 raise SitlError(f"SITL parameter file {p} does not exist")
@@ -631,6 +636,8 @@ class JsonBridge:
         self.sim_t = plant.t
         self.error: BaseException | None = None
         self.first_frame = threading.Event()
+        self._wall0: float | None = None
+        self._sim0 = self.sim_t
         self.stalls = 0
         """Kept for the fakes' interface: lock-stepped, the plant never skips ahead."""
         self.last_stall = (0.0, 0.0)
@@ -721,9 +728,20 @@ class JsonBridge:
                 reply = self.handle(data)
                 if reply is not None:
                     self.sock.sendto(reply, addr)
+                    if self._wall0 is None:
+                        self._wall0, self._sim0 = time.monotonic(), self.sim_t
                     self.first_frame.set()
         except BaseException as e:  # surfaced to the owner through .error
             self.error = e
+
+    def speed(self, now: float | None = None) -> tuple[float, float]:
+        """(simulated seconds, wall seconds) since the first frame answered: lock-stepped,
+        SITL's time is the plant's, and on a loaded host it runs slower than real time
+        (while a daemon on the wall clock sees the vehicle in slow motion)."""
+        if self._wall0 is None:
+            return 0.0, 0.0
+        wall = (time.monotonic() if now is None else now) - self._wall0
+        return self.sim_t - self._sim0, wall
 
     def stop(self) -> None:
         """Stop the thread and close the socket."""
@@ -746,7 +764,7 @@ class SitlFc:
     binary: Path
     home: tuple[float, float, float, float]
     speedup: float = 1.0
-    frame_rate: int = 1200
+    frame_rate: int = 1000
     parm_files: Sequence[Path] = field(default_factory=vehicle_parm_files)
     deadband: int = 0
     reversal_delay: float = 0.0

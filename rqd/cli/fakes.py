@@ -99,6 +99,11 @@ def run(args: argparse.Namespace) -> int:
                       f"t = {t:.2f} s and skipped ahead (stall {seen}); the vehicle stood "
                       "still meanwhile", file=sys.stderr, flush=True)
     finally:
+        if hw.sitl is not None:
+            sim, wall = hw.sitl.bridge.speed()
+            if wall > 0.0:
+                print(f"rqd fakes: SITL ran at {sim / wall:.3f} of real time ({sim:.1f} s "
+                      f"simulated in {wall:.1f} s)", file=sys.stderr)
         hw.stop_all()
         if runner.stalls:
             print(f"rqd fakes: {runner.stalls} stalls, the longest {runner.longest_stall:.3f} "

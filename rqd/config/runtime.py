@@ -170,9 +170,13 @@ class Sitl(Model):
     speedup: float = Field(1.0, gt=0, le=1000,
                            description="SITL's --speedup: at most this many times real time "
                                        "(lock-stepped; 1 when a daemon runs in real time) [-]")
-    frame_rate: int = Field(1200, ge=1000, le=10000,
+    frame_rate: int = Field(1000, ge=800, le=10000,
                             description="Physics frames per second of simulated time "
-                                        "(SIM_RATE_HZ); the plant steps at a multiple [Hz]")
+                                        "(SIM_RATE_HZ), one lock-stepped round trip each: "
+                                        "fewer keep SITL nearer real time on a loaded host; "
+                                        "ArduCopter refuses to arm below 1.8 x its 400 Hz "
+                                        "loop ('Arm: Gyro 0 rate ... < loop ratex1.8'); the "
+                                        "plant steps at a multiple [Hz]")
     parameters: tuple[Path, ...] = Field(
         (), description="Parameter files given to SITL after the vehicle's and sitl.parm "
                         "(later files win)")

@@ -32,6 +32,10 @@ from rqd.sim.rig import truth_key
 from rqd.sim.scenario import Scenario, ScriptRunner
 
 READY_TIMEOUT = 45.0  # s for fakes + daemon to come up and the links to be ok
+READY_TIMEOUT_SITL = 120.0
+"""[s] the same with ArduCopter SITL as the FC: its EKF3 has a position only after about 38 s
+of simulated time from a cold start (shared/sitl/README.md), and SITL runs slower than real
+time on a loaded host."""
 COMMAND_TIMEOUT = 5.0  # s per command round trip
 
 
@@ -162,10 +166,11 @@ class Drive:
     def run(self) -> None:
         """Play the script to its end; RuntimeError names what broke."""
         states, runner, metrics, sc = self.states, self.runner, self.metrics, self.sc
-        first = states.wait(lambda s: links_ready(s), READY_TIMEOUT)
+        ready_timeout = READY_TIMEOUT_SITL if self.cfg.fakes.fc == "sitl" else READY_TIMEOUT
+        first = states.wait(lambda s: links_ready(s), ready_timeout)
         if first is None:
             raise RuntimeError(f"{self.vid}: the daemon's links did not come up within "
-                               f"{READY_TIMEOUT:g} s; see {self.logs}")
+                               f"{ready_timeout:g} s; see {self.logs}")
         if self.ready is not None:
             self.ready()
             first = states.latest or first
@@ -304,6 +309,18 @@ def plant_stalls(log: Path) -> tuple[int, float]:
 
 
 _STALL_SUMMARY = re.compile(r"rqd fakes: (\d+) stalls, the longest ([0-9.]+) s")
+_SITL_SPEED = re.compile(r"rqd fakes: SITL ran at ([0-9.]+) of real time")
+
+
+def sitl_speed(log: Path) -> float | None:
+    """How fast SITL's (lock-stepped) time ran against the wall clock in a ``--fc sitl`` run,
+    from the line ``rqd fakes`` writes to its log as it stops; None when it wrote none. Below
+    1 the daemon, which runs on the wall clock, saw the vehicle in slow motion."""
+    try:
+        m = _SITL_SPEED.search(log.read_text(errors="replace"))
+    except OSError:
+        return None
+    return float(m.group(1)) if m else None
 
 
 def finish(drive: Drive | None, cfg: Config, sc: Scenario, failure: str,
@@ -320,6 +337,8 @@ def finish(drive: Drive | None, cfg: Config, sc: Scenario, failure: str,
     figures["fakes_exit"] = rc_fakes
     figures["daemon_loop"] = drive.loop_stats if drive is not None else {}
     figures["plant_stalls"], figures["plant_longest_stall_s"] = plant_stalls(out / "fakes.log")
+    if cfg.fakes.fc == "sitl":
+        figures["sitl_speed"] = sitl_speed(out / "fakes.log")
     crit = metrics.judge(figures)
     passed = not failure and all(c["pass"] for c in crit)
     return SimResult(sc.name, passed, drive.t_sim if drive is not None else 0.0, wall,
