@@ -659,3 +659,18 @@ def test_the_run_config_of_a_sitl_sim_points_the_daemon_at_sitls_tcp_port(
     assert run.fakes.fc == "sitl" and run.fakes.fc_port == 14600
     assert load_config(write_run_config(sim_config, tmp_path, 14600, 14601, 14602)
                        ).links.fc.url == "udpout://127.0.0.1:14600"
+
+
+def test_the_rc_pilot_flies_sitl_over_its_second_serial_port_as_its_gcs(
+        sim_config: Config) -> None:
+    from rqd.sim.realtime import pilot_link
+
+    fake_gcs = int(sim_config.fakes.fc_params.get("MAV_GCS_SYSID", 255))
+    assert pilot_link(sim_config, 14555) == ("udpout:127.0.0.1:14555", fake_gcs)
+    data = sim_config.model_dump(mode="json")
+    data["fakes"]["fc"] = "sitl"
+    url, sysid = pilot_link(parse_config(data), 40000)
+    # SERIAL1 (tcp:2) and the MAV_GCS_SYSID SITL boots with: ArduCopter takes MANUAL_CONTROL
+    # only from its GCS's system id
+    gcs = sitl.load_parms(sitl.vehicle_parm_files())["MAV_GCS_SYSID"]
+    assert (url, sysid) == ("tcp:127.0.0.1:40002", int(gcs))

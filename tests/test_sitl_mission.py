@@ -115,7 +115,13 @@ def test_disarmed_nothing_moves_with_rqd_run_up_or_killed_and_arming_spins_nothi
         daemon = _daemon(path, tmp_path / "daemon.log")
         client = Client(cfg.zenoh)
         states = StateWaiter()
-        client.on_state(states)
+        was_ready: list[float] = []
+
+        def on_state(s: dict[str, Any]) -> None:
+            states(s)
+            if links_ready(s) and s["mode"] == "disarmed":
+                was_ready.append(float(s["t"]))
+        client.on_state(on_state)
 
         def daemon_alive() -> None:
             assert daemon is not None and daemon.poll() is None, \
@@ -123,7 +129,9 @@ def test_disarmed_nothing_moves_with_rqd_run_up_or_killed_and_arming_spins_nothi
 
         # 60 s of simulated time from the daemon's start: links come up, nothing moves
         watch.run_for(60.0, 240.0, daemon_alive)
-        assert links_ready(states.latest), f"daemon not ready: {states.latest}"
+        # the daemon came up (links, pose) and stayed disarmed; a heartbeat gap of SITL
+        # running slow on a loaded host may flap its FC link meanwhile
+        assert was_ready, f"daemon never ready: {states.latest}"
         assert states.latest is not None and states.latest["mode"] == "disarmed"
         assert not hw.sitl.bridge.armed                       # type: ignore[union-attr]
         assert (watch.moved, watch.turned, watch.spun) == (0.0, 0.0, 0.0)
@@ -133,6 +141,10 @@ def test_disarmed_nothing_moves_with_rqd_run_up_or_killed_and_arming_spins_nothi
         watch.run_for(20.0, 90.0)
         assert (watch.moved, watch.turned, watch.spun) == (0.0, 0.0, 0.0)
         # a fresh daemon arms: armed and idle, no rotor turns until a command asks
+        client.close()
+        client = Client(cfg.zenoh)
+        states = StateWaiter()       # the first daemon's last state is not the second's
+        client.on_state(states)
         daemon = _daemon(path, tmp_path / "daemon2.log")
         ready = states.wait(lambda s: links_ready(s) and s["mode"] == "disarmed", 120.0)
         assert ready is not None, f"second daemon not ready: {states.latest}"

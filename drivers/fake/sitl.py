@@ -78,6 +78,8 @@ MAGIC_16 = 18458
 MAGIC_32 = 29569
 _PKT_16 = struct.Struct("<HHI16H")
 _PKT_32 = struct.Struct("<HHI32H")
+SPARE_OFFSET = 2
+"""SITL's SERIAL1 (``tcp:2``, a second MAVLink link) listens this far above SERIAL0."""
 FRAME_RATE_MIN = 800
 """[Hz] SITL's IMU rate is its frame rate, and ArduCopter refuses to arm below 1.8 x its loop
 rate (SCHED_LOOP_RATE 400): 'Arm: Gyro 0 rate 401Hz < loop ratex1.8 720Hz' (measured)."""
@@ -404,7 +406,7 @@ class SitlPorts:
     @property
     def mavlink_spare(self) -> int:
         """TCP port of a second MAVLink link (SERIAL1), e.g. a ground station."""
-        return self.base + 2
+        return self.base + SPARE_OFFSET
 
     @property
     def params(self) -> int:

@@ -539,9 +539,12 @@ class MavlinkPilot:
     """
 
     def __init__(self, spec: PilotSpec, port: int, angle_max: float, sysid: int = 255,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, url: str | None = None) -> None:
+        """``url``: a pymavlink connection string instead of ``udpout`` to ``port`` (SITL:
+        ``tcp:127.0.0.1:PORT``, its second serial port, as a ground station's)."""
         self.pilot = Pilot(spec, angle_max)
         self.port = port
+        self.url = url or f"udpout:127.0.0.1:{port}"
         self.sysid = sysid
         self.clock = clock
         self._stop = threading.Event()
@@ -586,7 +589,7 @@ class MavlinkPilot:
         from pymavlink.dialects.v20 import ardupilotmega as mav
         conn: Any = None
         try:
-            conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{self.port}",
+            conn = mavutil.mavlink_connection(self.url,
                                               source_system=self.sysid,
                                               source_component=GCS_COMPONENT, dialect="ardupilotmega")
             period = 1.0 / self.pilot.spec.rate

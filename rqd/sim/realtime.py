@@ -132,6 +132,20 @@ def choose_ports(cfg: Config, free: bool) -> tuple[int, int, int]:
     return out[0], out[1], out[2]
 
 
+def pilot_link(cfg: Config, fc_port: int) -> tuple[str, int]:
+    """(pymavlink connection string, system id) of the scripted RC pilot: the fake FC's UDP
+    port and its ``MAV_GCS_SYSID`` (default 255), or SITL's second MAVLink port (SERIAL1, TCP
+    ``fc_port + 2``) and the ``MAV_GCS_SYSID`` of the parameter files SITL boots with."""
+    if cfg.fakes.fc == "sitl":
+        from rqd.drivers.fake.sitl import SPARE_OFFSET, load_parms, vehicle_parm_files
+
+        parms = load_parms(vehicle_parm_files(cfg.fakes.sitl.parameters))
+        return (f"tcp:127.0.0.1:{fc_port + SPARE_OFFSET}",
+                int(parms.get("MAV_GCS_SYSID", 255)))
+    return (f"udpout:127.0.0.1:{fc_port}",
+            int(cfg.fakes.fc_params.get("MAV_GCS_SYSID", 255)))
+
+
 def _newer_than(states: StateWaiter, seen: int) -> Callable[[dict[str, Any]], bool]:
     """A wait predicate: a state message arrived after the ``seen``-th."""
     return lambda _s: states.count > seen
@@ -207,10 +221,12 @@ class Drive:
                     pilot = None
                 step = runner.poll(t_sim, s)
                 if step is not None and step.pilot is not None:
-                    # the RC pilot: a ground station on the fake FC's UDP port, system id 255
-                    sysid = int(self.cfg.fakes.fc_params.get("MAV_GCS_SYSID", 255))
+                    # the RC pilot: a ground station on the fake FC's UDP port (SITL: its
+                    # SERIAL1), with the FC's MAV_GCS_SYSID (ArduCopter takes MANUAL_CONTROL
+                    # only from that system)
+                    url, sysid = pilot_link(self.cfg, self.fc_port)
                     pilot = MavlinkPilot(step.pilot, self.fc_port, angle_max_of(self.cfg),
-                                         sysid=sysid)
+                                         sysid=sysid, url=url)
                     metrics.pilot = pilot.pilot
                     pilot.start()
                 elif step is not None:
