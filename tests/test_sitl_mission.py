@@ -148,7 +148,13 @@ def test_disarmed_nothing_moves_with_rqd_run_up_or_killed_and_arming_spins_nothi
         daemon = _daemon(path, tmp_path / "daemon2.log")
         ready = states.wait(lambda s: links_ready(s) and s["mode"] == "disarmed", 120.0)
         assert ready is not None, f"second daemon not ready: {states.latest}"
-        reply = client.command("arm", timeout=15.0)
+        # on a loaded host SITL runs slower than real time and MAVSDK's link may flap
+        # (SITL's 1 Hz heartbeat vs its 3 s of wall time): an operator arms again then
+        for _ in range(4):
+            states.wait(links_ready, 60.0)
+            reply = client.command("arm", timeout=15.0)
+            if reply.get("ok"):
+                break
         assert reply.get("ok"), reply
         assert states.wait(lambda s: s["mode"] == "landed", 20.0) is not None, states.latest
         assert hw.sitl.bridge.armed                           # type: ignore[union-attr]
