@@ -32,6 +32,10 @@ from rqd.sim.rig import truth_key
 from rqd.sim.scenario import Scenario, ScriptRunner, Step
 
 READY_TIMEOUT = 45.0  # s for fakes + daemon to come up and the links to be ok
+READY_TIMEOUT_SITL = 120.0
+"""[s] the same with ArduCopter SITL as the FC: its EKF3 has a position only after about 38 s
+of simulated time from a cold start (shared/sitl/README.md), and SITL runs slower than real
+time on a loaded host."""
 COMMAND_TIMEOUT = 5.0  # s per command round trip
 
 
@@ -128,6 +132,20 @@ def choose_ports(cfg: Config, free: bool) -> tuple[int, int, int]:
     return out[0], out[1], out[2]
 
 
+def pilot_link(cfg: Config, fc_port: int) -> tuple[str, int]:
+    """(pymavlink connection string, system id) of the scripted RC pilot: the fake FC's UDP
+    port and its ``MAV_GCS_SYSID`` (default 255), or SITL's second MAVLink port (SERIAL1, TCP
+    ``fc_port + 2``) and the ``MAV_GCS_SYSID`` of the parameter files SITL boots with."""
+    if cfg.fakes.fc == "sitl":
+        from rqd.drivers.fake.sitl import SPARE_OFFSET, load_parms, vehicle_parm_files
+
+        parms = load_parms(vehicle_parm_files(cfg.fakes.sitl.parameters))
+        return (f"tcp:127.0.0.1:{fc_port + SPARE_OFFSET}",
+                int(parms.get("MAV_GCS_SYSID", 255)))
+    return (f"udpout:127.0.0.1:{fc_port}",
+            int(cfg.fakes.fc_params.get("MAV_GCS_SYSID", 255)))
+
+
 def _newer_than(states: StateWaiter, seen: int) -> Callable[[dict[str, Any]], bool]:
     """A wait predicate: a state message arrived after the ``seen``-th."""
     return lambda _s: states.count > seen
@@ -185,10 +203,11 @@ class Drive:
 
     def _wait_ready(self) -> dict[str, Any]:
         """The first state with the links up (the latest one after the start line, if any)."""
-        first = self.states.wait(lambda s: links_ready(s), READY_TIMEOUT)
+        ready_timeout = READY_TIMEOUT_SITL if self.cfg.fakes.fc == "sitl" else READY_TIMEOUT
+        first = self.states.wait(lambda s: links_ready(s), ready_timeout)
         if first is None:
             raise RuntimeError(f"{self.vid}: the daemon's links did not come up within "
-                               f"{READY_TIMEOUT:g} s; see {self.logs}")
+                               f"{ready_timeout:g} s; see {self.logs}")
         if self.ready is not None:
             self.ready()
             first = self.states.latest or first
@@ -236,10 +255,11 @@ class Drive:
     def _send(self, step: Step, t_sim: float) -> None:
         """Start a step: the RC pilot, or a command over Zenoh whose reply the runner takes."""
         if step.pilot is not None:
-            # the RC pilot: a ground station on the fake FC's UDP port, system id 255
-            sysid = int(self.cfg.fakes.fc_params.get("MAV_GCS_SYSID", 255))
+            # the RC pilot: a ground station on the fake FC's UDP port (SITL: its SERIAL1),
+            # with the FC's MAV_GCS_SYSID (ArduCopter takes MANUAL_CONTROL from its GCS)
+            url, sysid = pilot_link(self.cfg, self.fc_port)
             self.pilot = MavlinkPilot(step.pilot, self.fc_port, angle_max_of(self.cfg),
-                                      sysid=sysid)
+                                      sysid=sysid, url=url)
             self.metrics.pilot = self.pilot.pilot
             self.pilot.start()
             return
@@ -333,6 +353,18 @@ def plant_stalls(log: Path) -> tuple[int, float]:
 
 
 _STALL_SUMMARY = re.compile(r"rqd fakes: (\d+) stalls, the longest ([0-9.]+) s")
+_SITL_SPEED = re.compile(r"rqd fakes: SITL ran at ([0-9.]+) of real time")
+
+
+def sitl_speed(log: Path) -> float | None:
+    """How fast SITL's (lock-stepped) time ran against the wall clock in a ``--fc sitl`` run,
+    from the line ``rqd fakes`` writes to its log as it stops; None when it wrote none. Below
+    1 the daemon, which runs on the wall clock, saw the vehicle in slow motion."""
+    try:
+        m = _SITL_SPEED.search(log.read_text(errors="replace"))
+    except OSError:
+        return None
+    return float(m.group(1)) if m else None
 
 
 def finish(drive: Drive | None, cfg: Config, sc: Scenario, failure: str,
@@ -349,6 +381,8 @@ def finish(drive: Drive | None, cfg: Config, sc: Scenario, failure: str,
     figures["fakes_exit"] = rc_fakes
     figures["daemon_loop"] = drive.loop_stats if drive is not None else {}
     figures["plant_stalls"], figures["plant_longest_stall_s"] = plant_stalls(out / "fakes.log")
+    if cfg.fakes.fc == "sitl":
+        figures["sitl_speed"] = sitl_speed(out / "fakes.log")
     crit = metrics.judge(figures)
     passed = not failure and all(c["pass"] for c in crit)
     return SimResult(sc.name, passed, drive.t_sim if drive is not None else 0.0, wall,
