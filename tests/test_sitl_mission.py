@@ -4,8 +4,10 @@ ArduCopter SITL flying rqd's plant (:mod:`rqd.drivers.fake.sitl`) under ``rqd ru
 * A disarmed vehicle with ``rqd run`` up does not move for 60 s of SITL's (simulated) time,
   and does not move after ``rqd run`` is SIGKILLed; arming spins nothing until a command asks
   (``transition``), and then the rotors do spin (the watch sees them).
-* ``rqd sim --fc sitl --scenario hybrid``: the hybrid mission passes the criteria it passes on
-  the fake flight controller.
+
+The hybrid mission on SITL (``rqd sim --fc sitl --scenario hybrid``) has no test yet: it
+does not pass while the daemon runs on the wall clock and lock-stepped SITL runs slower
+(README, *Flying against ArduPilot SITL*).
 """
 
 from __future__ import annotations
