@@ -7,7 +7,7 @@ import json
 import time
 from typing import Any
 
-from zenoh_util import daemon_zenoh, free_port
+from support.zenoh_util import daemon_zenoh, free_port
 
 from rqd.net.api import ZenohApi, error_reply
 from rqd.net.client import Client, StateWaiter

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from zenoh_util import free_port
+from support.zenoh_util import free_port
 
 from rqd.cli import main as rqd_main
 from rqd.config import bundled_config_dir, load_config
@@ -221,7 +221,7 @@ def test_every_secret_of_a_config_is_checked_up_front(tmp_path: Path) -> None:
     d = load_config(bundled_config_dir() / "jetson.toml").model_dump(mode="json")
     dic = _secret(tmp_path / "users.txt", "operator:x\n")
     d["zenoh"]["usrpwd"]["dictionary_file"] = str(dic)
-    from pki_support import make_pki
+    from support.pki_support import make_pki
 
     from rqd.config import parse_config
     from rqd.net.pki import mavlink_key

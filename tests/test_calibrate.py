@@ -9,11 +9,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fakeplant_stub import make_plant
-from fault_harness import GPS_FC_PARAMS
 from hypothesis import given
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mav
+from support.fakeplant_stub import make_plant
+from support.fault_harness import GPS_FC_PARAMS
 
 from rqd.calibrate import CalibrationError, calibrate_rotors, throttle_from_pwm
 from rqd.cli import calibrate as cli_calibrate

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from zenoh_util import daemon_zenoh, free_port
+from support.zenoh_util import daemon_zenoh, free_port
 
 from rqd.config import Config
 from rqd.net.client import Client, StateWaiter

@@ -7,12 +7,12 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from fakeplant_stub import make_plant
-from fault_harness import without_extnav
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink import DFReader
 from pymavlink.dialects.v20 import ardupilotmega as mav
+from support.fakeplant_stub import make_plant
+from support.fault_harness import without_extnav
 
 from rqd.config import load_config
 from rqd.drivers.fake.dataflash import ARDUPILOT_FORMATS, DataFlashError, DataFlashWriter

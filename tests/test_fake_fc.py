@@ -15,11 +15,11 @@ from typing import Any
 
 import numpy as np
 import pytest
-from fakeplant_stub import make_plant
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav
+from support.fakeplant_stub import make_plant
 
 from rqd.config import Config, load_config, parse_config
 from rqd.controllers.dshot import speed_from_dshot

@@ -9,7 +9,7 @@ from typing import Any
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from servo_support import WheelPlant
+from support.servo_support import WheelPlant
 
 from rqd.config import Config
 from rqd.config.vehicle import Wheel

@@ -8,7 +8,7 @@ from __future__ import annotations
 from typing import Any
 
 import pytest
-from fault_harness import FaultSim, with_config
+from support.fault_harness import FaultSim, with_config
 
 from rqd.config import Config
 

@@ -1,5 +1,5 @@
 """Issue 9 against the live daemon with its real drivers (MAVSDK over UDP, python-can over
-socketcand, Zenoh) and the fakes in this process (tests/fault_harness.py LiveRig): bad Zenoh
+socketcand, Zenoh) and the fakes in this process (tests/support/fault_harness.py LiveRig): bad Zenoh
 command payloads (item 8), a command flood (item 7), corrupted MAVLink bytes on the UDP link
 and CAN error frames / bus-off (items 1, 2). One daemon for the module; the tests that move
 the vehicle come last and put it back."""
@@ -16,9 +16,9 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from fault_harness import LiveRig
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from support.fault_harness import LiveRig
 
 from rqd.config import Config
 from rqd.core.requests import RequestError, parse_request

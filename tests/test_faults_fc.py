@@ -1,11 +1,11 @@
 """Issue 9, items 2 and 3: the flight-controller link, the FC's own failsafes, pose dropout and
-a velocity stream that stops, in virtual time (tests/fault_harness.py). Corrupted bytes on
+a velocity stream that stops, in virtual time (tests/support/fault_harness.py). Corrupted bytes on
 the real UDP link are in tests/test_faults_daemon.py."""
 
 from __future__ import annotations
 
 import pytest
-from fault_harness import FaultSim, with_config, without_extnav
+from support.fault_harness import FaultSim, with_config, without_extnav
 
 from rqd.config import Config
 

@@ -1,4 +1,4 @@
-"""Issue 9, item 5: physical faults in virtual time (tests/fault_harness.py): a push during
+"""Issue 9, item 5: physical faults in virtual time (tests/support/fault_harness.py): a push during
 the stand-up transition, rolling into a wall, a collision; and the host's fault that looks
 like one, a stalled fakes process freezing the vehicle mid stand-up."""
 
@@ -7,7 +7,7 @@ from __future__ import annotations
 import math
 
 import pytest
-from fault_harness import FaultSim, with_config
+from support.fault_harness import FaultSim, with_config
 
 from rqd.config import Config
 from rqd.drivers.fake.world import World, wall

@@ -1,6 +1,6 @@
 """Issue 9, item 1: faults on the servo's CAN link and in the servo, in virtual time (the
 stack of ``rqd sim --fast`` with the wire between rqd's adapter and the fake RMD-X made
-faulty, tests/fault_harness.py). Each test injects, asserts the safe outcome and the event.
+faulty, tests/support/fault_harness.py). Each test injects, asserts the safe outcome and the event.
 
 Covered elsewhere, referenced: no stale command after a bus-off or a reconnect is the servo
 driver's own test (tests/test_servo_driver.py); a CAN error frame through the real driver is
@@ -11,7 +11,7 @@ tests/test_odrive.py and tests/test_faults_fuzz.py.
 from __future__ import annotations
 
 import pytest
-from fault_harness import FaultSim
+from support.fault_harness import FaultSim
 
 from rqd.config import Config
 from rqd.drivers import rmdx

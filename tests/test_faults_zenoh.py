@@ -12,8 +12,8 @@ from typing import Any
 
 import pytest
 import zenoh
-from fault_harness import LiveRig
-from zenoh_util import free_port
+from support.fault_harness import LiveRig
+from support.zenoh_util import free_port
 
 from rqd.config import Config
 from rqd.config.zenoh import Zenoh

@@ -11,10 +11,10 @@ from typing import Any
 
 import numpy as np
 import pytest
-from fault_harness import without_extnav
 from hypothesis import given
 from hypothesis import strategies as st
-from mav_responder import MavResponder
+from support.fault_harness import without_extnav
+from support.mav_responder import MavResponder
 
 from rqd.config import Config
 from rqd.config.links import FlightControllerLink

@@ -19,10 +19,10 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import pytest
-from fault_harness import without_extnav
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav
-from sitl_fc import Sitl, run_sitl
+from support.fault_harness import without_extnav
+from support.sitl_fc import Sitl, run_sitl
 
 from rqd.config import Config, load_config
 from rqd.drivers.fake.fc import FakeFC

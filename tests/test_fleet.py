@@ -29,9 +29,9 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from pki_support import FleetPki, make_pki
+from support.pki_support import FleetPki, make_pki
+from support.zenoh_util import ROOT, free_port, read_json_line, start_router, start_vehicle, stop_process
 from test_daemon import StandInIO
-from zenoh_util import ROOT, free_port, read_json_line, start_router, start_vehicle, stop_process
 
 from rqd.cli import fleet as cli_fleet
 from rqd.cli.fleet import FleetView, fleet_row, follow, format_table

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from fault_harness import FaultSim, with_config
+from support.fault_harness import FaultSim, with_config
 
 from rqd.config import Config
 from rqd.controllers.estimator import MocapSample, heading

@@ -13,10 +13,10 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from fakeplant_stub import make_plant
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mav
+from support.fakeplant_stub import make_plant
 
 from rqd.config import Config, load_config, parse_config
 from rqd.config.links import FlightControllerLink, MavlinkSigning

@@ -9,7 +9,7 @@ from collections.abc import Iterator
 from typing import Any
 
 import pytest
-from fault_harness import LiveRig
+from support.fault_harness import LiveRig
 
 from rqd.config import Config
 

@@ -14,7 +14,7 @@ import pydantic
 import pytest
 from cryptography import x509
 from cryptography.x509.oid import ExtendedKeyUsageOID
-from pki_support import make_pki
+from support.pki_support import make_pki
 
 from rqd.cli import main as rqd_main
 from rqd.config import bundled_config_dir, load_config

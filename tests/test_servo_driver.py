@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import can
 import pytest
-from servo_support import WheelPlant, free_port
+from support.servo_support import WheelPlant, free_port
 
 from rqd.config import Config
 from rqd.config.links import ServoLink

@@ -104,7 +104,7 @@ def test_virtual_time_lifts_the_solvers_wall_clock_limit(sim_config: Config) -> 
     """A loaded host must not cut an MPC solve short in virtual time (the same seeds give
     the same run anywhere): the fast sim and the fault harness run with the limit lifted;
     the daemon's config keeps its real-time guard."""
-    from fault_harness import FaultSim
+    from support.fault_harness import FaultSim
 
     from rqd.sim.fast import FastVehicle
     from rqd.sim.scenario import load_scenario

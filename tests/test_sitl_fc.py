@@ -16,7 +16,7 @@ from typing import Any
 
 import pytest
 from pymavlink import mavutil
-from sitl_fc import PARM, ROOT, Sitl, run_sitl
+from support.sitl_fc import PARM, ROOT, Sitl, run_sitl
 
 pytestmark = [pytest.mark.sitl, pytest.mark.slow, pytest.mark.realtime]
 

@@ -19,7 +19,7 @@ from typing import Any
 
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
-from zenoh_util import free_port
+from support.zenoh_util import free_port
 
 from rqd.cli import main as rqd_main
 from rqd.drivers.mavlink_signing import Signing, SigningHop

@@ -10,7 +10,7 @@ from collections.abc import Iterator
 import can
 import pytest
 from can.interfaces.socketcand.socketcand import convert_ascii_message_to_can_message
-from servo_support import WheelPlant
+from support.servo_support import WheelPlant
 
 from rqd.config import Config
 from rqd.config.vehicle import Wheel

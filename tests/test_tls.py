@@ -24,9 +24,9 @@ from typing import Any
 
 import pydantic
 import pytest
-from pki_support import FleetPki, make_pki
+from support.pki_support import FleetPki, make_pki
+from support.zenoh_util import free_port
 from test_daemon import StandInIO
-from zenoh_util import free_port
 
 from rqd.config import Config, bundled_config_dir, load_config
 from rqd.config.zenoh import Tls, UserPassword, Zenoh

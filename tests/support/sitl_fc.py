@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 PARM = ROOT / "drivers" / "ardupilot" / "rqd.parm"
 SCRIPT = ROOT / "drivers" / "ardupilot" / "rqd_rotors.lua"
 HOME = "-35.363261,149.165230,584,353"

@@ -373,13 +373,12 @@ class LiveRig:
         import socket
         import threading
 
-        from zenoh_util import free_port
-
         from rqd.net.client import Client, StateWaiter
         from rqd.runtime.clock import MonotonicClock, RelativeClock
         from rqd.runtime.daemon import Daemon
         from rqd.runtime.hardware import DriverIO
         from rqd.sim.rig import FakeHardware
+        from support.zenoh_util import free_port
 
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             s.bind(("127.0.0.1", 0))

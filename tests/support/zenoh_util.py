@@ -29,7 +29,7 @@ def daemon_zenoh(port: int, vid: str = "rq1", **kw: object) -> Zenoh:
 # of their own, SIGTERM when the test process dies however it dies (PR_SET_PDEATHSIG from the
 # main thread, a pidfd watch from any), SIGKILL with their group ORPHAN_GRACE later.
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 TESTS = ROOT / "tests"
 
 
@@ -75,7 +75,7 @@ def start_vehicle(config: str | os.PathLike[str], prefix: tuple[str, ...] = (),
     (this module's ``vehicle`` command, tests/ on its path); returns once its Zenoh API is up
     (``wait``), else at once (then read_json_line it)."""
     path = os.pathsep.join(x for x in (str(TESTS), os.environ.get("PYTHONPATH")) if x)
-    p = spawn(["vehicle", str(config)], subprocess.PIPE, module="zenoh_util", wrapper=prefix,
+    p = spawn(["vehicle", str(config)], subprocess.PIPE, module="support.zenoh_util", wrapper=prefix,
               cwd=ROOT, env={"PYTHONPATH": path})
     if not wait:
         return p
@@ -116,5 +116,5 @@ def _vehicle_main(config: str) -> int:
 if __name__ == "__main__":
     if len(sys.argv) == 3 and sys.argv[1] == "vehicle":
         sys.exit(_vehicle_main(sys.argv[2]))
-    print("usage: python -m zenoh_util vehicle CONFIG (tests/ on the path)", file=sys.stderr)
+    print("usage: python -m support.zenoh_util vehicle CONFIG (tests/ on the path)", file=sys.stderr)
     sys.exit(2)
