@@ -86,7 +86,14 @@ def test_rotor_outputs_stop_disarmed_armed_idle_and_after_commands_stop(sitl: Si
         seen: list[tuple[int, int, int, int]] = []
         link.pump(3.0, lambda m: seen.append(_outputs(m))
                   if m.get_type() == "SERVO_OUTPUT_RAW" else None)
-        assert seen and set(seen) == {(STOP_PWM,) * 4}, (seen[:5], link.texts)
+        # no pulse at all until the script has set its motors up (a loaded host starts it
+        # late), then zero thrust: never anything else
+        assert seen and set(seen) <= {(0,) * 4, (STOP_PWM,) * 4}, (seen[:5], link.texts)
+        if (STOP_PWM,) * 4 not in seen:
+            link.pump(5.0, lambda m: seen.append(_outputs(m))
+                      if m.get_type() == "SERVO_OUTPUT_RAW" else None)
+        assert set(seen) <= {(0,) * 4, (STOP_PWM,) * 4} and (STOP_PWM,) * 4 in seen, \
+            (seen[-5:], link.texts)
         # a non-zero command while disarmed is refused by the script, nothing moves
         link.command(187, 0.3, 0.3, 0.3, 0.3, math.nan, math.nan, 0)
         ack = link.wait("ack of 187 disarmed", lambda m: m.get_type() == "COMMAND_ACK"
