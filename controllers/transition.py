@@ -307,52 +307,88 @@ class TransitionController:
               dt: float = 0.0) -> tuple[TransitionCommand, Status]:
         c, v = self.cfg, self.vehicle
         tau_t = t - self.t0 - self.held
+        th_d, w_d, a_d = self._reference(tau_t)
+        sup_on, ms = self._support_moment(theta, rate, th_d, w_d)
+        # overshoot bookkeeping
+        if self.target == "upright":
+            self.max_overshoot = max(self.max_overshoot, theta - UPRIGHT)
+        tau_prime = a_d + c.kv * (w_d - rate) + c.kp * (th_d - theta)
+        on_floor = self.goal == FLAT and (self.floor_since is not None
+                                          or theta <= c.floor_angle)
+        err = th_d - theta
+        tau = self.inertia * tau_prime + pendulum.gravity_torque(v, theta) - ms + self.integral
+        h = v.geometry.pivot_to_thrust
+        f_lo, f_hi, sat = self._thrust_bounds(theta, rate, ms)
+        f = self._brake_thrust(theta, rate, tau / h, f_lo, f_hi, sat)
+        if on_floor:
+            f = self._floor_thrust(theta, t, f)
+        f, f_lo, f_hi = self._limit_thrust(f, f_lo, f_hi, sat)
+        self._integrate(theta, err, dt, tau_t, f, f_lo, f_hi, sat, on_floor, sup_on)
+        cmd_thr = allocation.transition_thrusts(v, f * h)
+        sat += [s for s in cmd_thr.saturated if s not in sat]
+        torque = float(cmd_thr.thrusts[0] + cmd_thr.thrusts[3]) * h
+        status_reason = self._supervise(theta, rate, t, th_d, "thrust" in sat)
+        cmd = TransitionCommand(thrusts=cmd_thr.thrusts, torque=torque, theta_ref=th_d,
+                                rate_ref=w_d, phase=self.phase)
+        ok = self.phase in ("running", "done")
+        return cmd, Status(ok=ok, reason=status_reason, saturated=tuple(dict.fromkeys(sat)))
+
+    def _reference(self, tau_t: float) -> tuple[float, float, float]:
+        """The reference angle [rad], rate [rad/s] and acceleration [rad/s^2] at profile time
+        tau_t [s]."""
+        c = self.cfg
         # lying down aims 2 floor_angle below the floor, so that rotors a little stronger than
         # the model's cannot hold the vehicle just above it: the floor stops it
         aim = self.goal - 2.0 * c.floor_angle if self.goal == FLAT else self.goal
-        th_d, w_d, a_d = min_jerk(self.theta0, aim, c.duration, tau_t)
+        return min_jerk(self.theta0, aim, c.duration, tau_t)
+
+    def _support_moment(self, theta: float, rate: float, th_d: float,
+                        w_d: float) -> tuple[bool, float]:
+        """Follow the support's engagement at the measured angle; (whether the feedforward
+        counts it, its moment M_s [N m] along the reference)."""
         last = theta if self.theta_last is None else self.theta_last
         self.engaged = self.support.engaged_after(self.engaged, last, theta)
         self.theta_last = theta
         # the support lets go at the window; the rotors need release_lead to follow
         sup_on = self.engaged and self.support.engaged_after(True, theta,
-                                                             theta + rate * c.release_lead)
-        ms = self.support.torque(th_d, w_d, sup_on)
-        # overshoot bookkeeping
-        if self.target == "upright":
-            self.max_overshoot = max(self.max_overshoot, theta - UPRIGHT)
-        sat: list[str] = []
-        tau_prime = a_d + c.kv * (w_d - rate) + c.kp * (th_d - theta)
-        on_floor = self.goal == FLAT and (self.floor_since is not None
-                                          or theta <= c.floor_angle)
-        err = th_d - theta
-        grow = self.integral + c.ki * self.inertia * err * dt
-        tau = self.inertia * tau_prime + pendulum.gravity_torque(v, theta) - ms + self.integral
-        h = v.geometry.pivot_to_thrust
-        f = tau / h
-        f_lo, f_hi, flags = self._thrust_bounds(theta, rate, ms)
-        sat += flags
-        # overshoot prevention: strongest braking toward the goal
+                                                             theta + rate * self.cfg.release_lead)
+        return sup_on, self.support.torque(th_d, w_d, sup_on)
+
+    def _brake_thrust(self, theta: float, rate: float, f: float, f_lo: float, f_hi: float,
+                      sat: list[str]) -> float:
+        """Overshoot prevention: the strongest braking thrust [N] toward the goal when the
+        stopping angle passes it (appends "brake" to sat), else f."""
+        c, v = self.cfg, self.vehicle
         direction = 1.0 if self.goal > self.theta0 else -1.0
-        if direction * rate > 0:
-            f_brake = f_lo if direction > 0 else f_hi
-            acc_brake = pendulum.angular_acceleration(v, theta, f_brake * h)
-            if direction * acc_brake < 0:
-                # the rotors need about two time constants to reach the braking thrust, more
-                # when the true lag is longer or an ESC reverses first (brake_lag)
-                lag = max(2.0 * v.rotor.time_constant, c.brake_lag)
-                stop = theta + direction * (abs(rate) * lag
-                                            + rate * rate / (2 * abs(acc_brake)))
-                if direction * (stop - self.goal) > c.done_angle:
-                    f = f_brake
-                    sat.append("brake")
-        if on_floor:
-            # on the floor: never lift it again; hand the weight to the floor over done_time
-            if self.floor_since is None:
-                self.floor_since = t
-            ramp = max(0.0, 1.0 - (t - self.floor_since) / max(c.done_time, 1e-3))
-            f = min(max(f, 0.0),
-                    c.floor_hold * ramp * max(pendulum.gravity_torque(v, theta), 0.0) / h)
+        if direction * rate <= 0:
+            return f
+        f_brake = f_lo if direction > 0 else f_hi
+        acc_brake = pendulum.angular_acceleration(v, theta, f_brake * v.geometry.pivot_to_thrust)
+        if direction * acc_brake >= 0:
+            return f
+        # the rotors need about two time constants to reach the braking thrust, more
+        # when the true lag is longer or an ESC reverses first (brake_lag)
+        lag = max(2.0 * v.rotor.time_constant, c.brake_lag)
+        stop = theta + direction * (abs(rate) * lag + rate * rate / (2 * abs(acc_brake)))
+        if direction * (stop - self.goal) > c.done_angle:
+            sat.append("brake")
+            return f_brake
+        return f
+
+    def _floor_thrust(self, theta: float, t: float, f: float) -> float:
+        """On the floor: never lift it again; hand the weight to the floor over done_time."""
+        c, v = self.cfg, self.vehicle
+        if self.floor_since is None:
+            self.floor_since = t
+        ramp = max(0.0, 1.0 - (t - self.floor_since) / max(c.done_time, 1e-3))
+        return min(max(f, 0.0), c.floor_hold * ramp
+                   * max(pendulum.gravity_torque(v, theta), 0.0) / v.geometry.pivot_to_thrust)
+
+    def _limit_thrust(self, f: float, f_lo: float, f_hi: float,
+                      sat: list[str]) -> tuple[float, float, float]:
+        """(f, f_lo, f_hi) [N] with f clamped into the bounds ("thrust" or "contact" appended
+        to sat when it binds)."""
+        h = self.vehicle.geometry.pivot_to_thrust
         if f_lo > f_hi:  # contact cannot be kept: choose the side nearest the rotor limits
             f_lo = f_hi = min(max(f, self.tau_min / h), self.tau_max / h)
         if f < f_lo or f > f_hi:
@@ -363,25 +399,28 @@ class TransitionController:
             elif f_c != f:
                 sat.append("contact")
             f = f_c
-        # integral action (anti-windup: not while the thrust is pinned the way it would grow)
-        pinned = ("thrust" in sat or "contact" in sat) and (
-            (err > 0 and f >= f_hi - 1e-9) or (err < 0 and f <= f_lo + 1e-9))
+        return f, f_lo, f_hi
+
+    def _integrate(self, theta: float, err: float, dt: float, tau_t: float, f: float,
+                   f_lo: float, f_hi: float, sat: list[str], on_floor: bool,
+                   sup_on: bool) -> None:
+        """Integral action on the angle error err [rad] over dt [s] (anti-windup: not while
+        the thrust is pinned the way it would grow)."""
+        c, v = self.cfg, self.vehicle
         if on_floor:
             # lying down, the floor takes the load at the end: the integral lets go over
             # done_time
             self.integral *= max(0.0, 1.0 - dt / max(c.done_time, 1e-3))
-        elif (c.ki > 0 and dt > 0 and tau_t >= c.duration and not pinned
-              and not (sup_on and abs(theta - UPRIGHT) < self.support.engage)):
-            lim = c.integral_limit * v.weight * v.geometry.pivot_to_cg
-            self.integral = min(max(grow, -lim), lim)
-        cmd_thr = allocation.transition_thrusts(v, f * h)
-        sat += [s for s in cmd_thr.saturated if s not in sat]
-        torque = float(cmd_thr.thrusts[0] + cmd_thr.thrusts[3]) * h
-        status_reason = self._supervise(theta, rate, t, th_d, "thrust" in sat)
-        cmd = TransitionCommand(thrusts=cmd_thr.thrusts, torque=torque, theta_ref=th_d,
-                                rate_ref=w_d, phase=self.phase)
-        ok = self.phase in ("running", "done")
-        return cmd, Status(ok=ok, reason=status_reason, saturated=tuple(dict.fromkeys(sat)))
+            return
+        if not (c.ki > 0 and dt > 0 and tau_t >= c.duration):
+            return
+        pinned = ("thrust" in sat or "contact" in sat) and (
+            (err > 0 and f >= f_hi - 1e-9) or (err < 0 and f <= f_lo + 1e-9))
+        if pinned or (sup_on and abs(theta - UPRIGHT) < self.support.engage):
+            return
+        grow = self.integral + c.ki * self.inertia * err * dt
+        lim = c.integral_limit * v.weight * v.geometry.pivot_to_cg
+        self.integral = min(max(grow, -lim), lim)
 
     def _supervise(self, theta: float, rate: float, t: float, th_d: float,
                    thrust_sat: bool) -> str:
@@ -391,27 +430,8 @@ class TransitionController:
         # touchdown rate when arriving flat
         if self.goal == FLAT and theta <= c.floor_angle and self.touchdown_rate is None:
             self.touchdown_rate = abs(rate)
-        in_band = abs(theta - self.goal) <= c.done_angle and abs(rate) <= c.done_rate
-        if self.goal == UPRIGHT and not self.engaged:
-            in_band = False  # short of upright: the gimbals do not hold it yet
-        if self.goal == FLAT and self.floor_since is None and self.phase == "running":
-            in_band = False  # lying down ends on the floor, not held just above it
-        if in_band:
-            if self.in_band_since is None:
-                self.in_band_since = t
-            if t - self.in_band_since >= c.done_time:
-                if self.phase == "running":
-                    self.phase = "done"
-                    self.reason = "done"
-                    if (self.goal == FLAT and self.touchdown_rate is not None
-                            and self.touchdown_rate > c.touchdown_rate_max):
-                        self.reason = (f"done; touchdown rate {self.touchdown_rate:.2f} rad/s "
-                                       f"above {c.touchdown_rate_max} rad/s")
-                else:
-                    self.phase = "aborted"
-                return self.reason
-        else:
-            self.in_band_since = None
+        if self._settled(self._in_band(theta, rate), t):
+            return self.reason
         err = th_d - theta
         if thrust_sat and abs(err) > c.done_angle:
             if self.sat_since is None:
@@ -421,6 +441,45 @@ class TransitionController:
         if self.phase == "aborting":
             self._deadline(theta, t)
             return self.reason
+        self._check_abort(theta, t, err, thrust_sat)
+        return self.reason
+
+    def _in_band(self, theta: float, rate: float) -> bool:
+        """Whether the vehicle is at its goal: angle and rate within the done band, held by
+        the gimbals standing up, on the floor lying down."""
+        c = self.cfg
+        if not (abs(theta - self.goal) <= c.done_angle and abs(rate) <= c.done_rate):
+            return False
+        if self.goal == UPRIGHT and not self.engaged:
+            return False  # short of upright: the gimbals do not hold it yet
+        # lying down ends on the floor, not held just above it
+        return not (self.goal == FLAT and self.floor_since is None and self.phase == "running")
+
+    def _settled(self, in_band: bool, t: float) -> bool:
+        """Track the time in band; once done_time [s] in band, end the phase (done, or
+        aborted when aborting) and return True."""
+        if not in_band:
+            self.in_band_since = None
+            return False
+        if self.in_band_since is None:
+            self.in_band_since = t
+        if not t - self.in_band_since >= self.cfg.done_time:
+            return False
+        if self.phase != "running":
+            self.phase = "aborted"
+            return True
+        c = self.cfg
+        self.phase = "done"
+        self.reason = "done"
+        if (self.goal == FLAT and self.touchdown_rate is not None
+                and self.touchdown_rate > c.touchdown_rate_max):
+            self.reason = (f"done; touchdown rate {self.touchdown_rate:.2f} rad/s "
+                           f"above {c.touchdown_rate_max} rad/s")
+        return True
+
+    def _check_abort(self, theta: float, t: float, err: float, thrust_sat: bool) -> None:
+        """Abort on overshoot, the deadline, the tracking error or a lasting saturation."""
+        c = self.cfg
         if self.goal == UPRIGHT and theta - UPRIGHT > c.overshoot_limit:
             self._abort(f"overshoot {math.degrees(theta - UPRIGHT):.1f} deg past upright",
                         theta, t)
@@ -431,4 +490,3 @@ class TransitionController:
                         + (" with thrust saturated" if thrust_sat else ""), theta, t)
         elif (self.sat_since is not None and t - self.sat_since >= c.abort_saturated_time):
             self._abort(f"thrust saturated for {t - self.sat_since:.2f} s", theta, t)
-        return self.reason
