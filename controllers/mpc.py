@@ -535,7 +535,37 @@ class RollingMpc:
 
     def _compute(self, x: F64, ref: Horizon, t: float,
                  t0: float) -> tuple[MpcCommand, Status]:
-        cfg, n, lay = self.cfg, self.n, self.lay
+        bad = self._check_input(x, ref, t, t0)
+        if bad is not None:
+            return bad
+        xr, ur = ref.x, ref.u
+        if self.corridor is not None:
+            xr = project_reference(self.corridor, self.vehicle, self.corridor_margin, xr,
+                                   self.corridor_lead_in)
+        e0 = tracking_error(x, xr[0], self.cfg.formulation)
+        key, steady = self._update_dynamics(xr, ur)
+        qp = self._select_qp(xr)
+        if qp.dyn_version != self._dyn_version:
+            qp.set_dynamics(*self._dyn, self._dyn_version)
+        self._set_bounds(qp, e0, xr, ur)
+        sol = None if qp.corridor or qp.paper else self._explicit(qp, key, steady, e0)
+        if sol is not None:
+            z, y = sol
+            status, iters, stime = "solved", 0, time.perf_counter() - t0
+        else:
+            status, iters, stime, z, y = self._iterate(qp, t)
+            if status not in _GOOD or z.shape != (qp.nz,) or not np.isfinite(z).all():
+                return self._failed(float(x[2]), status, stime, iters, t, t0)
+        self._prev_x = z
+        self._prev_y = y
+        self._prev_t = t
+        return self._command(qp, z, e0, xr, ur, status, stime, iters)
+
+    def _check_input(self, x: F64, ref: Horizon, t: float,
+                     t0: float) -> tuple[MpcCommand, Status] | None:
+        """The braking answer to a non-finite measurement or time [s] or a malformed
+        reference, else None."""
+        n = self.n
         if not (all(map(math.isfinite, x.tolist())) and math.isfinite(t)):
             return self._brake(float(x[2]) if math.isfinite(x[2]) else 0.0,
                                "bad input: measurement or time not finite", t0)
@@ -543,11 +573,12 @@ class RollingMpc:
                 or not (np.isfinite(ref.x).all() and np.isfinite(ref.u).all())):
             return self._brake(float(x[2]), f"bad input: reference must be {n + 1} finite "
                                             f"states and {n} inputs", t0)
-        xr, ur = ref.x, ref.u
-        if self.corridor is not None:
-            xr = project_reference(self.corridor, self.vehicle, self.corridor_margin, xr,
-                                   self.corridor_lead_in)
-        e0 = tracking_error(x, xr[0], cfg.formulation)
+        return None
+
+    def _update_dynamics(self, xr: F64, ur: F64) -> tuple[bytes, bool]:
+        """Rebuild the error dynamics when the reference changed them; (their key, whether
+        they are the previous step's)."""
+        cfg, n = self.cfg, self.n
         # dynamics: they depend on (v_r, w_r) in the path frame, (v_r, yaw_r) in the world one
         key = xr[:n, 2].tobytes() + (ur[:, 1] if cfg.formulation == "path"
                                      else xr[:n, 3]).tobytes()
@@ -556,10 +587,12 @@ class RollingMpc:
             self._dyn = error_dynamics(xr[:n, 2], ur[:, 1], xr[:n, 3], cfg.dt, cfg.formulation)
             self._dyn_version += 1
             self._dyn_key = key
-        qp = self._select_qp(xr)
-        if qp.dyn_version != self._dyn_version:
-            qp.set_dynamics(*self._dyn, self._dyn_version)
-        # bounds
+        return key, steady
+
+    def _set_bounds(self, qp: _Qp, e0: F64, xr: F64, ur: F64) -> None:
+        """The QP's bounds for this step: the initial error e0, the inputs and the speeds
+        around the reference (and the paper formulation's linear input cost)."""
+        cfg = self.cfg
         lo, hi = qp.l, qp.u
         lo[0:NX] = e0
         hi[0:NX] = e0
@@ -569,43 +602,39 @@ class RollingMpc:
         np.subtract(cfg.speed_max, xr[1:, 2], out=qp.hi_v)
         if qp.paper:
             qp.set_input_cost(ur)  # a linear cost term: the explicit step assumes none
-        sol = None if qp.corridor or qp.paper else self._explicit(qp, key, steady, e0)
-        if sol is not None:
-            z, y = sol
-            status, iters, stime = "solved", 0, time.perf_counter() - t0
-        else:
-            qp.push()
-            if (self._prev_x is not None and self._prev_t is not None
-                    and self._prev_y is not None):
-                qp.warm_start(self._prev_x, self._prev_y, max(0.0, (t - self._prev_t) / cfg.dt))
-            status, iters, stime, z, y = qp.solve()
-            if status not in _GOOD or z.shape != (qp.nz,) or not np.isfinite(z).all():
-                held = self._previous_plan(t)
-                if held is not None:
-                    return held, Status(ok=False,
-                                        reason=f"solver: {status}; holding previous plan",
-                                        solve_time_s=stime, iterations=iters)
-                cmd, st = self._brake(float(x[2]), f"solver: {status}; braking", t0)
-                return cmd, Status(ok=False, reason=st.reason, solve_time_s=stime,
-                                   iterations=iters)
-        self._prev_x = z
-        self._prev_y = y
-        self._prev_t = t
+
+    def _iterate(self, qp: _Qp, t: float) -> tuple[str, int, float, F64, F64]:
+        """OSQP on the pushed QP, warm-started from the previous step's solution shifted to
+        time t [s]: (status, iterations, solve time [s], z, y)."""
+        qp.push()
+        if (self._prev_x is not None and self._prev_t is not None
+                and self._prev_y is not None):
+            qp.warm_start(self._prev_x, self._prev_y,
+                          max(0.0, (t - self._prev_t) / self.cfg.dt))
+        return qp.solve()
+
+    def _failed(self, speed: float, status: str, stime: float, iters: int, t: float,
+                t0: float) -> tuple[MpcCommand, Status]:
+        """A failed solve's answer: the previous plan while it is young, else brake from
+        speed [m/s]."""
+        held = self._previous_plan(t)
+        if held is not None:
+            return held, Status(ok=False, reason=f"solver: {status}; holding previous plan",
+                                solve_time_s=stime, iterations=iters)
+        cmd, st = self._brake(speed, f"solver: {status}; braking", t0)
+        return cmd, Status(ok=False, reason=st.reason, solve_time_s=stime, iterations=iters)
+
+    def _command(self, qp: _Qp, z: F64, e0: F64, xr: F64, ur: F64, status: str,
+                 stime: float, iters: int) -> tuple[MpcCommand, Status]:
+        """The command and status from the solution z: the plan's first input, the predicted
+        speed and the bounds that bind."""
+        cfg, n, lay = self.cfg, self.n, self.lay
         du = z[lay.iu:lay.isl].reshape(n, NU)
         plan = np.minimum(np.maximum(ur + du, self._neg_umax), self._umax)
         pl = plan[:2].tolist() if n > 1 else [plan[0].tolist()]
         a_cmd, w_cmd = pl[0]
         self._prev_plan = plan
-        sat: list[str] = []
-        if abs(a_cmd) >= cfg.accel_max * (1 - 1e-3):
-            sat.append("accel")
-        if abs(w_cmd) >= cfg.yaw_rate_max * (1 - 1e-3):
-            sat.append("yaw_rate")
         v1 = min(max(float(xr[1, 2] + z[lay.ie + NX + 2]), -cfg.speed_max), cfg.speed_max)
-        if abs(v1) >= cfg.speed_max * (1 - 1e-3):
-            sat.append("speed")
-        if qp.corridor and float(np.max(z[lay.isl:])) > 1e-4:
-            sat.append("corridor")
         self._prev_speed = v1
         e0l = e0.tolist()
         reason = "ok" if status == "solved" else f"solver: {status}"
@@ -614,7 +643,23 @@ class RollingMpc:
                            error=(e0l[0], e0l[1], e0l[2], e0l[3]),
                            plan=plan),
                 Status(ok=True, reason=reason, solve_time_s=stime, iterations=iters,
-                       saturated=tuple(sat)))
+                       saturated=self._saturated(qp, z, a_cmd, w_cmd, v1)))
+
+    def _saturated(self, qp: _Qp, z: F64, a_cmd: float, w_cmd: float,
+                   v1: float) -> tuple[str, ...]:
+        """The limits the command binds: acceleration a_cmd [m/s^2], yaw rate w_cmd [rad/s],
+        speed v1 [m/s], the corridor (a slack of z above zero)."""
+        cfg = self.cfg
+        sat: list[str] = []
+        if abs(a_cmd) >= cfg.accel_max * (1 - 1e-3):
+            sat.append("accel")
+        if abs(w_cmd) >= cfg.yaw_rate_max * (1 - 1e-3):
+            sat.append("yaw_rate")
+        if abs(v1) >= cfg.speed_max * (1 - 1e-3):
+            sat.append("speed")
+        if qp.corridor and float(np.max(z[self.lay.isl:])) > 1e-4:
+            sat.append("corridor")
+        return tuple(sat)
 
     def _explicit(self, qp: _Qp, key: bytes, steady: bool,
                   e0: F64) -> tuple[F64, F64] | None:
