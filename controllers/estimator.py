@@ -913,6 +913,23 @@ class ThetaState:
     stale: bool
 
 
+def _attitude_norm(t: float, quaternion: Sequence[float],
+                   rates: Sequence[float]) -> float | None:
+    """The quaternion's norm when the attitude is usable (four finite components of norm
+    0.5..2, three finite rates below 1e3 rad/s, a finite time t [s] within range), else None."""
+    try:
+        if not (len(quaternion) == 4 and len(rates) == 3 and math.isfinite(t)
+                and abs(t) <= _T_LIMIT
+                and all(math.isfinite(float(v)) for v in (*quaternion, *rates))):
+            return None
+        qn = math.sqrt(sum(float(v) ** 2 for v in quaternion))
+        if not (0.5 < qn < 2.0 and all(abs(float(v)) < 1e3 for v in rates)):
+            return None
+    except (TypeError, ValueError, OverflowError):
+        return None
+    return qn
+
+
 class ThetaEstimator:
     """[theta, theta rate] for the transition controller from the FC's attitude and gyro.
     A sample after a gap longer than the timeout, or ``reject_streak`` gated ones in a row,
@@ -948,27 +965,31 @@ class ThetaEstimator:
     def update(self, t: float, quaternion: Sequence[float], rates: Sequence[float]) -> Update:
         """An FC attitude (quaternion [w, x, y, z], body rates [rad/s]) stamped t [s]."""
         c = self.cfg
-        try:
-            ok_in = (len(quaternion) == 4 and len(rates) == 3 and math.isfinite(t)
-                     and abs(t) <= _T_LIMIT
-                     and all(math.isfinite(float(v)) for v in (*quaternion, *rates)))
-            qn = math.sqrt(sum(float(v) ** 2 for v in quaternion)) if ok_in else 0.0
-            ok_in = ok_in and 0.5 < qn < 2.0 and all(abs(float(v)) < 1e3 for v in rates)
-        except (TypeError, ValueError, OverflowError):
-            ok_in = False
-        if not ok_in:
+        qn = _attitude_norm(t, quaternion, rates)
+        if qn is None:
             self.invalid += 1
             return Update(False, "invalid: attitude", t=t)
         if self.initialised and t <= self._t:
             return Update(False, "duplicate" if t == self._t else "out of order", t=t)
         th_m, w_m = theta_and_rate([float(v) / qn for v in quaternion], rates)
-        ra, rw = c.angle_std ** 2, c.rate_std ** 2
         if not self.initialised or t - self._t > c.timeout:  # first, or after a gap: restart
             first = not self.initialised
-            self._t, self._x, self._p = t, (th_m, w_m), (ra, 0.0, rw)
-            self._streak = 0
+            self._restart(t, th_m, w_m)
             self.accepted += 1
             return Update(True, "initialised" if first else "reinitialised", t=t)
+        return self._fuse(t, th_m, w_m)
+
+    def _restart(self, t: float, th_m: float, w_m: float) -> None:
+        """Restart the filter from the measured angle th_m [rad] and rate w_m [rad/s] at t [s]."""
+        c = self.cfg
+        self._t, self._x, self._p = t, (th_m, w_m), (c.angle_std ** 2, 0.0, c.rate_std ** 2)
+        self._streak = 0
+
+    def _fuse(self, t: float, th_m: float, w_m: float) -> Update:
+        """Predict to t [s] and correct with the measured angle th_m [rad] and rate w_m
+        [rad/s], behind the innovation gate (reject_streak gated in a row: restart)."""
+        c = self.cfg
+        ra, rw = c.angle_std ** 2, c.rate_std ** 2
         (th, w), (p00, p01, p11) = self._pred(t - self._t)
         n0, n1 = wrap_angle(th_m - th), w_m - w
         s00, s01, s11 = p00 + ra, p01, p11 + rw
@@ -979,8 +1000,7 @@ class ThetaEstimator:
             self.rejected += 1
             self._streak += 1
             if self._streak >= c.reject_streak:
-                self._t, self._x, self._p = t, (th_m, w_m), (ra, 0.0, rw)
-                self._streak = 0
+                self._restart(t, th_m, w_m)
                 return Update(True, "reinitialised", nis, t=t)
             return Update(False, "gated", nis, t=t)
         self._streak = 0
