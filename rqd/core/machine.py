@@ -1005,34 +1005,45 @@ class _Step:
 
     # -- 4. pending replies and commands ------------------------------------------------------
     def settle_pending(self) -> None:
-        keep = []
-        i, c = self.inp, self.core.cfg
-        for p in self.s.pending:
-            if p.want_armed and self.s.mode is not Mode.DISARMED:
-                self.reply(p.request_id, p.verb, Reply.success(mode=self.s.mode.value,
-                                                               substate=self.s.substate.value))
-            elif not p.want_armed and i.fc.ok and not i.armed:
-                self.reply(p.request_id, p.verb, Reply.success(mode=self.s.mode.value))
-            elif p.want_armed and not i.armed and i.fc_refusal \
-                    and i.fc_refused_at >= p.deadline - c.links.fc.command_timeout:
-                self.reply(p.request_id, p.verb, Reply.failure(
-                    ErrorCode.REFUSED, f"the flight controller refused to arm: {i.fc_refusal}"))
-            elif self.now > p.deadline:
-                what = "arm" if p.want_armed else "disarm"
-                why = ""
-                if p.want_armed and i.armed:
-                    bad = [r for g in (Cond.FLAT, Cond.UPRIGHT)
-                           if (r := check(g, self.facts())) is not None]
-                    why = " (" + "; ".join(bad) + ")" if len(bad) == 2 else ""
-                self.reply(p.request_id, p.verb, Reply.failure(
-                    ErrorCode.TIMEOUT, f"the flight controller did not {what} within "
-                    f"{c.links.fc.command_timeout:.1f} s{why}"))
-                if p.want_armed and i.fc.ok and i.armed and self.s.mode is Mode.DISARMED:
-                    self.cmds.append(FlightAction("disarm"))
-            else:
-                keep.append(p)
+        keep = [p for p in self.s.pending if not self.settle(p)]
         if len(keep) != len(self.s.pending):
             self.s = replace(self.s, pending=tuple(keep))
+
+    def settle(self, p: Pending) -> bool:
+        """Reply to the pending arm or disarm p once it is settled: done, refused by the
+        flight controller or past its deadline; False while it is still waiting."""
+        i, c = self.inp, self.core.cfg
+        if p.want_armed and self.s.mode is not Mode.DISARMED:
+            self.reply(p.request_id, p.verb, Reply.success(mode=self.s.mode.value,
+                                                           substate=self.s.substate.value))
+        elif not p.want_armed and i.fc.ok and not i.armed:
+            self.reply(p.request_id, p.verb, Reply.success(mode=self.s.mode.value))
+        elif p.want_armed and not i.armed and i.fc_refusal \
+                and i.fc_refused_at >= p.deadline - c.links.fc.command_timeout:
+            self.reply(p.request_id, p.verb, Reply.failure(
+                ErrorCode.REFUSED, f"the flight controller refused to arm: {i.fc_refusal}"))
+        elif self.now > p.deadline:
+            self.timed_out(p)
+        else:
+            return False
+        return True
+
+    def timed_out(self, p: Pending) -> None:
+        """Fail the pending p on its deadline (naming why an armed vehicle was not taken: it
+        is neither flat nor upright); an arm the FC took while the core stayed disarmed is
+        undone."""
+        i, c = self.inp, self.core.cfg
+        what = "arm" if p.want_armed else "disarm"
+        why = ""
+        if p.want_armed and i.armed:
+            bad = [r for g in (Cond.FLAT, Cond.UPRIGHT)
+                   if (r := check(g, self.facts())) is not None]
+            why = " (" + "; ".join(bad) + ")" if len(bad) == 2 else ""
+        self.reply(p.request_id, p.verb, Reply.failure(
+            ErrorCode.TIMEOUT, f"the flight controller did not {what} within "
+            f"{c.links.fc.command_timeout:.1f} s{why}"))
+        if p.want_armed and i.fc.ok and i.armed and self.s.mode is Mode.DISARMED:
+            self.cmds.append(FlightAction("disarm"))
 
     def standing(self) -> list[Command]:
         s, fc_ok = self.s, self.inp.fc.ok
