@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support.sitl_fc import sitl_binary
 
 from rqd.config import Config, ConfigError, load_config, parse_config
 from rqd.config.vehicle import Vehicle
@@ -350,16 +351,6 @@ def test_bad_parameters_fail_before_anything_starts(vehicle: Vehicle, tmp_path: 
 
 
 # -- with SITL ------------------------------------------------------------------------------------
-def sitl_binary() -> Path:
-    b = os.environ.get("RQD_SITL")
-    if not b:
-        pytest.skip("RQD_SITL is not set (path of an ArduCopter SITL binary, e.g. "
-                    "../shared/sitl/arducopter)")
-    if not (Path(b).is_file() and os.access(b, os.X_OK)):
-        pytest.skip(f"RQD_SITL = {b} is not an executable")
-    return Path(b)
-
-
 def wait_msgs(conn, deadline: float, want, what: str):  # type: ignore[no-untyped-def]
     """Read MAVLink messages until ``want(msg)`` returns a value; fail naming ``what``."""
     while time.monotonic() < deadline:

@@ -12,7 +12,6 @@ does not pass while the daemon runs on the wall clock and lock-stepped SITL runs
 
 from __future__ import annotations
 
-import os
 import subprocess
 import time
 from collections.abc import Callable
@@ -21,6 +20,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from support.sitl_fc import sitl_binary
 
 from rqd.config import Config, load_config, parse_config
 from rqd.drivers.fake.plant import Plant
@@ -35,16 +35,6 @@ pytestmark = [pytest.mark.sitl, pytest.mark.realtime, pytest.mark.slow]
 
 SPEEDUP = 4.0
 """SITL's cap on simulated/wall time while nothing is controlled (a vehicle at rest)."""
-
-
-def sitl_binary() -> Path:
-    b = os.environ.get("RQD_SITL")
-    if not b:
-        pytest.skip("RQD_SITL is not set (path of an ArduCopter SITL binary, e.g. "
-                    "../shared/sitl/arducopter)")
-    if not (Path(b).is_file() and os.access(b, os.X_OK)):
-        pytest.skip(f"RQD_SITL = {b} is not an executable")
-    return Path(b)
 
 
 class Watch:

@@ -10,7 +10,6 @@ while the same command unsigned or signed with another key is ignored by the fir
 from __future__ import annotations
 
 import contextlib
-import os
 import subprocess
 import time
 from collections.abc import Callable, Iterator
@@ -19,6 +18,7 @@ from typing import Any
 
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
+from support.sitl_fc import sitl_binary
 from support.zenoh_util import free_port
 
 from rqd.cli import main as rqd_main
@@ -27,19 +27,8 @@ from rqd.runtime.secrets import read_signing_key
 
 pytestmark = [pytest.mark.sitl, pytest.mark.slow, pytest.mark.realtime]
 
-SITL = os.environ.get("RQD_SITL", "")
 GCS = (255, 190)
 """The command sender's (system, component) on SERIAL1."""
-
-
-def _sitl_binary() -> Path:
-    if not SITL:
-        pytest.skip("RQD_SITL is not set (the ArduCopter SITL binary, e.g. "
-                    "/work/shared/sitl/arducopter)")
-    p = Path(SITL)
-    if not p.is_file() or not os.access(p, os.X_OK):
-        pytest.skip(f"RQD_SITL={SITL} is not an executable file")
-    return p
 
 
 def _free_udp_port() -> int:
@@ -53,7 +42,7 @@ def _free_udp_port() -> int:
 def _sitl(tmp: Path, udp_port: int) -> Iterator[int]:
     """SITL (quad) in a fresh working directory; yields its SERIAL0 TCP port. Killed on every
     exit path."""
-    exe = _sitl_binary()
+    exe = sitl_binary()
     defaults = exe.parent / "defaults" / "copter.parm"
     run = tmp / "sitl"
     run.mkdir()
@@ -174,6 +163,6 @@ def test_the_firmware_accepts_only_what_rqds_hop_signs(tmp_path: Path,
 
 def test_sitl_skips_with_a_reason_when_unset(monkeypatch: pytest.MonkeyPatch) -> None:
     """Without RQD_SITL the firmware test skips and says why (it never silently passes)."""
-    monkeypatch.setattr(f"{__name__}.SITL", "")
+    monkeypatch.delenv("RQD_SITL", raising=False)
     with pytest.raises(pytest.skip.Exception, match="RQD_SITL is not set"):
-        _sitl_binary()
+        sitl_binary()
