@@ -119,11 +119,13 @@ class Transition(Model):
                                            "floor: the touchdown rate is taken there and the "
                                            "lift is capped at the gravity hold, ramped to zero "
                                            "over done_time [rad]")
-    brake_lag: float = Field(0.12, ge=0, le=1,
+    brake_lag: float = Field(0.06, ge=0, le=1,
                              description="Overshoot braking counts on the rotors taking at "
                                          "least this long to reach the braking thrust (two "
-                                         "nominal time constants are 60 ms; a lag 50 % longer "
-                                         "and an ESC's reversal delay take up to 0.12 s) [s]")
+                                         "nominal time constants: 60 ms; 0.12 s, for a lag 50 % "
+                                         "longer and an ESC's reversal, braked the real-time "
+                                         "stand-up back off the gimbals: the FC's attitude "
+                                         "reaches the tick late too) [s]")
     floor_hold: float = Field(0.85, gt=0, le=1,
                               description="On the floor the lift starts from this fraction of "
                                           "the model's gravity hold (below 1: a true weight "
